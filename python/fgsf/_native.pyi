@@ -1,0 +1,45 @@
+"""Type stubs for the Rust extension module (checked with ``python -m mypy.stubtest``)."""
+
+import numpy as np
+import numpy.typing as npt
+
+CHUNK: int
+
+def scrub_(
+    params: npt.NDArray[np.float32],
+    grads_sq: npt.NDArray[np.float32],
+    lam: float,
+    sigma: float,
+    damping: float,
+    power: float,
+    max_std: float | None,
+    seed: int,
+) -> float: ...
+def accumulate_(
+    fisher: npt.NDArray[np.float32],
+    grads_sq: npt.NDArray[np.float32],
+    count: int,
+    decay: float | None,
+) -> float: ...
+def accumulate_scrub_(
+    params: npt.NDArray[np.float32],
+    fisher: npt.NDArray[np.float32],
+    grads_sq: npt.NDArray[np.float32],
+    count: int,
+    decay: float | None,
+    lam: float,
+    sigma: float,
+    damping: float,
+    power: float,
+    max_std: float | None,
+    seed: int,
+) -> float: ...
+def check_options(lam: float, sigma: float, damping: float, power: float, max_std: float | None) -> None: ...
+def check_decay(decay: float | None) -> None: ...
+def manual_seed(seed: int) -> None: ...
+def next_seed() -> int: ...
+def get_rng_state() -> tuple[int, int]: ...
+def set_rng_state(key: int, counter: int) -> None: ...
+def set_num_threads(threads: int) -> None: ...
+def get_num_threads() -> int: ...
+def simd_backend() -> str: ...

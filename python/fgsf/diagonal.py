@@ -1,0 +1,130 @@
+"""The accumulated diagonal Fisher of one network, between scrubs."""
+
+from __future__ import annotations
+
+import torch
+
+from fgsf import _native
+from fgsf.kernels import (
+    Buffer,
+    as_numpy,
+    check_buffers,
+    check_entries_torch,
+    resolve_seed,
+    scrub_,
+    scrub_torch_,
+)
+
+__all__ = ["DiagonalFisher"]
+
+
+class DiagonalFisher:
+    """Running estimate of a network's diagonal Fisher, from batches of squared gradients.
+
+    With ``decay=None`` the estimate is the mean of every batch since the last reset; otherwise
+    an exponential moving average ``F = decay * F + (1 - decay) * g``. Either way the first batch
+    after a reset replaces the buffer, so an EMA carries no bias from its zero start.
+
+    Args:
+        numel: number of parameters (``FlatParameters.numel``).
+        decay: EMA decay in [0, 1), or None for a running mean.
+        device: where the buffer lives; CPU uses the Rust kernels, anything else torch.
+    """
+
+    def __init__(self, numel: int, *, decay: float | None = None,
+                 device: torch.device | str = "cpu") -> None:
+        if isinstance(numel, bool) or not isinstance(numel, int) or numel < 0:
+            raise ValueError(f"numel must be an int >= 0, got {numel!r}")
+        _native.check_decay(decay)
+        self._decay = decay
+        self._fisher = torch.zeros(numel, dtype=torch.float32, device=device)
+        self._count = 0
+
+    @property
+    def fisher(self) -> torch.Tensor:
+        """The Fisher buffer itself (a view, not a copy)."""
+        return self._fisher
+
+    @property
+    def count(self) -> int:
+        """Batches accumulated since the last reset."""
+        return self._count
+
+    @property
+    def decay(self) -> float | None:
+        return self._decay
+
+    def trace(self) -> float:
+        """Tr(F), summed in float64."""
+        return float(self._fisher.sum(dtype=torch.float64))
+
+    def _batch_weight(self) -> float:
+        if self._count == 0:
+            return 1.0
+        return 1.0 - self._decay if self._decay is not None else 1.0 / (self._count + 1)
+
+    def update_(self, grads_sq: Buffer) -> float:
+        """Folds one batch of squared gradients in; returns the new Tr(F)."""
+        check_buffers({"fisher": self._fisher, "grads_sq": grads_sq}, written=("fisher",))
+        if self._fisher.device.type == "cpu":
+            trace = _native.accumulate_(as_numpy(self._fisher), as_numpy(grads_sq),
+                                        self._count, self._decay)
+        else:
+            check_entries_torch("grads_sq", grads_sq)
+            w = self._batch_weight()
+            self._fisher.mul_(1.0 - w).add_(grads_sq.reshape(-1), alpha=w)
+            trace = self.trace()
+        self._count += 1
+        return trace
+
+    def scrub_(self, params: Buffer, lam: float, **options: object) -> float:
+        """Scrubs ``params`` from the current estimate (:func:`fgsf.scrub_`'s keywords)."""
+        return scrub_(params, self._fisher, lam, **options)  # type: ignore[arg-type]
+
+    def update_scrub_(
+        self,
+        grads_sq: Buffer,
+        params: Buffer,
+        lam: float,
+        *,
+        sigma: float = 1.0,
+        damping: float = 1e-8,
+        power: float = -0.25,
+        max_std: float | None = None,
+        seed: int | None = None,
+    ) -> float:
+        """:meth:`update_` then :meth:`scrub_`, in one pass over the buffers on the CPU.
+
+        Returns the new Tr(F). On error nothing changes: not the estimate, not ``params``.
+        """
+        buffers = {"params": params, "fisher": self._fisher, "grads_sq": grads_sq}
+        device = check_buffers(buffers, written=("params", "fisher"))
+        stream = resolve_seed(seed)
+        if device.type == "cpu":
+            trace = _native.accumulate_scrub_(
+                as_numpy(params), as_numpy(self._fisher), as_numpy(grads_sq), self._count,
+                self._decay, lam, sigma, damping, power, max_std, stream)
+            self._count += 1
+            return trace
+        _native.check_options(lam, sigma, damping, power, max_std)
+        self.update_(grads_sq)
+        scrub_torch_(params, self._fisher, lam, sigma=sigma, damping=damping, power=power,
+                     max_std=max_std, seed=stream)
+        return self.trace()
+
+    def reset_(self) -> None:
+        """Forgets every batch: zero buffer, count 0."""
+        self._fisher.zero_()
+        self._count = 0
+
+    def state_dict(self) -> dict[str, object]:
+        return {"fisher": self._fisher.clone(), "count": self._count, "decay": self._decay}
+
+    def load_state_dict(self, state: dict[str, object]) -> None:
+        fisher = state["fisher"]
+        if not isinstance(fisher, torch.Tensor) or fisher.shape != self._fisher.shape:
+            raise ValueError(f"state['fisher'] must be a tensor of shape {tuple(self._fisher.shape)}")
+        if state["decay"] != self._decay:
+            raise ValueError(f"state has decay {state['decay']!r} but this Fisher has {self._decay!r}")
+        self._fisher.copy_(fisher)
+        self._count = int(state["count"])  # type: ignore[call-overload]

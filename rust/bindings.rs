@@ -1,0 +1,302 @@
+//! `fgsf._native`: the thin PyO3 layer over the kernels.
+//!
+//! It takes 1-D float32 numpy arrays (the Python side hands torch CPU tensors over as zero-copy
+//! numpy views), checks what a slice cannot express (writability, aliasing between arrays),
+//! releases the GIL and runs the kernel on the package's own rayon pool. Every kernel error
+//! becomes a `ValueError` carrying the kernel's message.
+
+use crate::chunks::Par;
+use crate::error::KernelError;
+use crate::rng::{chunk_key, mix64};
+use crate::scrub::{self, Average, ScrubOptions};
+use numpy::{BorrowError, PyArray1, PyArrayMethods, PyReadonlyArray1, PyReadwriteArray1, PyUntypedArrayMethods};
+use pyo3::exceptions::{PyTypeError, PyValueError};
+use pyo3::prelude::*;
+use rayon::{ThreadPool, ThreadPoolBuilder};
+use std::sync::{Arc, Mutex, PoisonError};
+
+fn value_error(e: &KernelError) -> PyErr {
+    PyValueError::new_err(e.to_string())
+}
+
+// ---------------------------------------------------------------------------------------------
+// The package's generator: a key and a counter. Each call with `seed=None` takes the next
+// stream, so `manual_seed(s)` followed by the same calls replays the same noise.
+
+/// torch's default CPU seed, so an unseeded session is reproducible as torch's is.
+const DEFAULT_KEY: u64 = 67_280_421_310_721;
+
+static GENERATOR: Mutex<(u64, u64)> = Mutex::new((DEFAULT_KEY, 0));
+
+/// Seeds the generator that `scrub_` uses when `seed=None`.
+#[pyfunction]
+fn manual_seed(seed: u64) {
+    *GENERATOR.lock().unwrap_or_else(PoisonError::into_inner) = (seed, 0);
+}
+
+/// Advances the generator and returns the seed of the next noise stream.
+#[pyfunction]
+fn next_seed() -> u64 {
+    let mut g = GENERATOR.lock().unwrap_or_else(PoisonError::into_inner);
+    let (key, counter) = *g;
+    g.1 = counter.wrapping_add(1);
+    mix64(chunk_key(key, counter))
+}
+
+/// The generator's state as `(key, counter)`, for checkpoints.
+#[pyfunction]
+fn get_rng_state() -> (u64, u64) {
+    *GENERATOR.lock().unwrap_or_else(PoisonError::into_inner)
+}
+
+/// Restores a state from `get_rng_state`.
+#[pyfunction]
+fn set_rng_state(key: u64, counter: u64) {
+    *GENERATOR.lock().unwrap_or_else(PoisonError::into_inner) = (key, counter);
+}
+
+// ---------------------------------------------------------------------------------------------
+// The thread pool: separate from rayon's global one so that its size can change at run time,
+// which a process sharing two cores with PyTorch needs.
+
+static POOL: Mutex<Option<Arc<ThreadPool>>> = Mutex::new(None);
+
+fn build_pool(threads: usize) -> PyResult<Arc<ThreadPool>> {
+    ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(|i| format!("fgsf-{i}"))
+        .build()
+        .map(Arc::new)
+        .map_err(|e| PyValueError::new_err(format!("could not start {threads} kernel threads: {e}")))
+}
+
+fn pool() -> PyResult<Arc<ThreadPool>> {
+    let mut slot = POOL.lock().unwrap_or_else(PoisonError::into_inner);
+    if let Some(pool) = slot.as_ref() {
+        return Ok(Arc::clone(pool));
+    }
+    // 0 lets rayon read RAYON_NUM_THREADS, or use one thread per core.
+    let pool = build_pool(0)?;
+    *slot = Some(Arc::clone(&pool));
+    Ok(pool)
+}
+
+/// Sets the number of kernel threads (1 runs every kernel on the calling thread).
+#[pyfunction]
+fn set_num_threads(threads: usize) -> PyResult<()> {
+    if threads == 0 {
+        return Err(PyValueError::new_err("threads must be >= 1, got 0"));
+    }
+    *POOL.lock().unwrap_or_else(PoisonError::into_inner) = Some(build_pool(threads)?);
+    Ok(())
+}
+
+/// The number of kernel threads.
+#[pyfunction]
+fn get_num_threads() -> PyResult<usize> {
+    Ok(pool()?.current_num_threads())
+}
+
+/// The instruction set the kernels run with on this CPU: "avx2+fma" or "portable".
+#[pyfunction]
+fn simd_backend() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        return "avx2+fma";
+    }
+    "portable"
+}
+
+// ---------------------------------------------------------------------------------------------
+// Buffers.
+
+fn as_array<'a, 'py>(obj: &'a Bound<'py, PyAny>, name: &str) -> PyResult<&'a Bound<'py, PyArray1<f32>>> {
+    obj.cast::<PyArray1<f32>>()
+        .map_err(|_| PyTypeError::new_err(format!("{name} must be a 1-D float32 numpy array")))
+}
+
+/// Byte range of an array's data.
+fn span(a: &Bound<'_, PyArray1<f32>>) -> (usize, usize) {
+    let start = a.data() as usize;
+    (start, start + a.len() * std::mem::size_of::<f32>())
+}
+
+/// Refuses any two of `arrays` whose memory overlaps: rust-numpy's borrow check catches one
+/// array passed twice, but two numpy views of one torch storage can slip past it.
+fn check_disjoint(arrays: &[(&Bound<'_, PyArray1<f32>>, &str)]) -> PyResult<()> {
+    for (i, (a, name_a)) in arrays.iter().enumerate() {
+        for (b, name_b) in &arrays[i + 1..] {
+            let ((a0, a1), (b0, b1)) = (span(a), span(b));
+            if a0 < b1 && b0 < a1 {
+                return Err(PyValueError::new_err(format!(
+                    "{name_a} and {name_b} share memory; they must be separate buffers"
+                )));
+            }
+        }
+    }
+    Ok(())
+}
+
+fn writable<'py>(a: &Bound<'py, PyArray1<f32>>, name: &str) -> PyResult<PyReadwriteArray1<'py, f32>> {
+    a.try_readwrite().map_err(|e| match e {
+        BorrowError::NotWriteable => PyValueError::new_err(format!("{name} is read-only; it must be writable")),
+        _ => PyValueError::new_err(format!("{name} is already in use by another call")),
+    })
+}
+
+fn readable<'py>(a: &Bound<'py, PyArray1<f32>>, name: &str) -> PyResult<PyReadonlyArray1<'py, f32>> {
+    a.try_readonly()
+        .map_err(|_| PyValueError::new_err(format!("{name} is being written by another call")))
+}
+
+fn contiguous<T>(r: Result<T, numpy::AsSliceError>, name: &str) -> PyResult<T> {
+    r.map_err(|_| PyValueError::new_err(format!("{name} must be contiguous")))
+}
+
+fn options(lam: f64, sigma: f64, damping: f64, power: f64, max_std: Option<f64>) -> ScrubOptions {
+    ScrubOptions {
+        lam,
+        sigma,
+        damping,
+        power,
+        max_std,
+    }
+}
+
+fn average(decay: Option<f64>) -> Average {
+    decay.map_or(Average::Mean, |decay| Average::Ema { decay })
+}
+
+// ---------------------------------------------------------------------------------------------
+// Kernels.
+
+/// Checks the scalar arguments of a scrub without touching any buffer.
+///
+/// Raises:
+///     ValueError: naming the first argument outside its domain.
+#[pyfunction]
+fn check_options(lam: f64, sigma: f64, damping: f64, power: f64, max_std: Option<f64>) -> PyResult<()> {
+    options(lam, sigma, damping, power, max_std)
+        .noise_scale().map(|_| ()).map_err(|e| value_error(&e))
+}
+
+/// Checks an EMA decay (None for a running mean).
+#[pyfunction]
+#[pyo3(signature = (decay))]
+fn check_decay(decay: Option<f64>) -> PyResult<()> {
+    average(decay).batch_weight(1).map(|_| ()).map_err(|e| value_error(&e))
+}
+
+/// Adds Fisher-shaped noise to `params` in place.
+///
+/// Args:
+///     params: float32 weights, written in place.
+///     grads_sq: float32 diagonal Fisher, as long as `params`.
+///     lam, sigma, damping, power, max_std: see `fgsf.scrub_`.
+///     seed: the noise stream.
+///
+/// Returns:
+///     Tr(F) = sum(grads_sq), in float64.
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn scrub_(
+    py: Python<'_>,
+    params: &Bound<'_, PyAny>,
+    grads_sq: &Bound<'_, PyAny>,
+    lam: f64,
+    sigma: f64,
+    damping: f64,
+    power: f64,
+    max_std: Option<f64>,
+    seed: u64,
+) -> PyResult<f64> {
+    let (p, g) = (as_array(params, "params")?, as_array(grads_sq, "grads_sq")?);
+    check_disjoint(&[(p, "params"), (g, "grads_sq")])?;
+    let (mut p, g) = (writable(p, "params")?, readable(g, "grads_sq")?);
+    let (p, g) = (contiguous(p.as_slice_mut(), "params")?, contiguous(g.as_slice(), "grads_sq")?);
+    let opts = options(lam, sigma, damping, power, max_std);
+    let pool = pool()?;
+    py.detach(|| scrub::scrub(p, g, &opts, seed, Par::Pool(&pool)))
+        .map_err(|e| value_error(&e))
+}
+
+/// Folds a batch of squared gradients into a Fisher buffer in place.
+///
+/// Args:
+///     fisher: float32 running Fisher, written in place.
+///     grads_sq: float32 batch, as long as `fisher`.
+///     count: batches already in `fisher` (0 replaces it).
+///     decay: EMA decay in [0, 1), or None for a running mean.
+///
+/// Returns:
+///     The new Tr(F), in float64.
+#[pyfunction]
+fn accumulate_(
+    py: Python<'_>,
+    fisher: &Bound<'_, PyAny>,
+    grads_sq: &Bound<'_, PyAny>,
+    count: u64,
+    decay: Option<f64>,
+) -> PyResult<f64> {
+    let (f, g) = (as_array(fisher, "fisher")?, as_array(grads_sq, "grads_sq")?);
+    check_disjoint(&[(f, "fisher"), (g, "grads_sq")])?;
+    let (mut f, g) = (writable(f, "fisher")?, readable(g, "grads_sq")?);
+    let (f, g) = (contiguous(f.as_slice_mut(), "fisher")?, contiguous(g.as_slice(), "grads_sq")?);
+    let pool = pool()?;
+    py.detach(|| scrub::accumulate(f, g, average(decay), count, Par::Pool(&pool)))
+        .map_err(|e| value_error(&e))
+}
+
+/// `accumulate_` then `scrub_` from the updated Fisher, in one pass.
+///
+/// Returns:
+///     The new Tr(F), in float64.
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn accumulate_scrub_(
+    py: Python<'_>,
+    params: &Bound<'_, PyAny>,
+    fisher: &Bound<'_, PyAny>,
+    grads_sq: &Bound<'_, PyAny>,
+    count: u64,
+    decay: Option<f64>,
+    lam: f64,
+    sigma: f64,
+    damping: f64,
+    power: f64,
+    max_std: Option<f64>,
+    seed: u64,
+) -> PyResult<f64> {
+    let (p, f, g) = (
+        as_array(params, "params")?,
+        as_array(fisher, "fisher")?,
+        as_array(grads_sq, "grads_sq")?,
+    );
+    check_disjoint(&[(p, "params"), (f, "fisher"), (g, "grads_sq")])?;
+    let (mut p, mut f, g) = (writable(p, "params")?, writable(f, "fisher")?, readable(g, "grads_sq")?);
+    let p = contiguous(p.as_slice_mut(), "params")?;
+    let f = contiguous(f.as_slice_mut(), "fisher")?;
+    let g = contiguous(g.as_slice(), "grads_sq")?;
+    let opts = options(lam, sigma, damping, power, max_std);
+    let pool = pool()?;
+    py.detach(|| scrub::accumulate_scrub(p, f, g, (average(decay), count), &opts, seed, Par::Pool(&pool)))
+        .map_err(|e| value_error(&e))
+}
+
+#[pymodule]
+fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(scrub_, m)?)?;
+    m.add_function(wrap_pyfunction!(accumulate_, m)?)?;
+    m.add_function(wrap_pyfunction!(accumulate_scrub_, m)?)?;
+    m.add_function(wrap_pyfunction!(check_options, m)?)?;
+    m.add_function(wrap_pyfunction!(check_decay, m)?)?;
+    m.add_function(wrap_pyfunction!(manual_seed, m)?)?;
+    m.add_function(wrap_pyfunction!(next_seed, m)?)?;
+    m.add_function(wrap_pyfunction!(get_rng_state, m)?)?;
+    m.add_function(wrap_pyfunction!(set_rng_state, m)?)?;
+    m.add_function(wrap_pyfunction!(set_num_threads, m)?)?;
+    m.add_function(wrap_pyfunction!(get_num_threads, m)?)?;
+    m.add_function(wrap_pyfunction!(simd_backend, m)?)?;
+    m.add("CHUNK", crate::rng::CHUNK)?;
+    Ok(())
+}

@@ -1,0 +1,54 @@
+//! The one error type of the kernels. Every variant names the argument at fault, so the
+//! bindings can pass the message through unchanged.
+
+use std::fmt;
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum KernelError {
+    /// Two buffers that must match element for element do not.
+    LengthMismatch {
+        name: &'static str,
+        len: usize,
+        other: &'static str,
+        other_len: usize,
+    },
+    /// A scalar argument is outside its domain.
+    InvalidScalar {
+        name: &'static str,
+        value: f64,
+        expected: &'static str,
+    },
+    /// A Fisher (squared-gradient) entry is NaN, infinite or negative.
+    InvalidEntry {
+        name: &'static str,
+        index: usize,
+        value: f32,
+    },
+}
+
+impl fmt::Display for KernelError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::LengthMismatch {
+                name,
+                len,
+                other,
+                other_len,
+            } => write!(
+                f,
+                "{name} has {len} elements but {other} has {other_len}; they must match"
+            ),
+            Self::InvalidScalar {
+                name,
+                value,
+                expected,
+            } => write!(f, "{name} must be {expected}, got {value}"),
+            Self::InvalidEntry { name, index, value } => write!(
+                f,
+                "{name} must be finite and non-negative, got {value} at flat index {index}"
+            ),
+        }
+    }
+}
+
+impl std::error::Error for KernelError {}

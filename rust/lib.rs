@@ -1,0 +1,18 @@
+//! fgsf: Fisher-guided selective forgetting for deep reinforcement learning.
+//!
+//! Plain kernels on `f32` slices ([`scrub`], [`accumulate`], [`accumulate_scrub`],
+//! [`check_entries`], [`fisher_trace`]) that never see a Python type, and, behind the `python` feature, the thin
+//! PyO3 module `fgsf._native` that wraps them.
+
+mod chunks;
+mod error;
+mod fastmath;
+pub mod rng;
+mod scrub;
+
+#[cfg(feature = "python")]
+mod bindings;
+
+pub use chunks::{Par, PARALLEL_MIN_LEN};
+pub use error::KernelError;
+pub use scrub::{accumulate, accumulate_scrub, check_entries, fisher_trace, scrub, Average, NoiseScale, ScrubOptions};
