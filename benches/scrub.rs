@@ -10,8 +10,14 @@ use std::time::Duration;
 const SIZES: [usize; 4] = [10_000, 150_000, 1_000_000, 10_000_000];
 
 fn pool() -> rayon::ThreadPool {
-    let threads = std::env::var("FGSF_BENCH_THREADS").ok().and_then(|s| s.parse().ok()).unwrap_or(1);
-    rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("thread pool")
+    let threads = std::env::var("FGSF_BENCH_THREADS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1);
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("thread pool")
 }
 
 /// Squared gradients spread over eight orders of magnitude, like a critic's.
@@ -21,9 +27,15 @@ fn fisher_like(n: usize) -> Vec<f32> {
 
 fn bench_kernels(c: &mut Criterion) {
     let pool = pool();
-    let opts = ScrubOptions { max_std: Some(0.01), ..ScrubOptions::new(5e-7) };
+    let opts = ScrubOptions {
+        max_std: Some(0.01),
+        ..ScrubOptions::new(5e-7)
+    };
     let mut group = c.benchmark_group("diagonal");
-    group.sample_size(20).warm_up_time(Duration::from_millis(300)).measurement_time(Duration::from_secs(2));
+    group
+        .sample_size(20)
+        .warm_up_time(Duration::from_millis(300))
+        .measurement_time(Duration::from_secs(2));
     for n in SIZES {
         let grads_sq = fisher_like(n);
         let mut params = vec![0f32; n];
@@ -38,14 +50,38 @@ fn bench_kernels(c: &mut Criterion) {
             });
         });
         group.bench_with_input(BenchmarkId::new("scrub", n), &n, |b, _| {
-            b.iter(|| scrub(black_box(&mut params), black_box(&grads_sq), &opts, 7, Par::Pool(&pool)));
+            b.iter(|| {
+                scrub(
+                    black_box(&mut params),
+                    black_box(&grads_sq),
+                    &opts,
+                    7,
+                    Par::Pool(&pool),
+                )
+            });
         });
         group.bench_with_input(BenchmarkId::new("accumulate", n), &n, |b, _| {
-            b.iter(|| accumulate(black_box(&mut fisher), black_box(&grads_sq), Average::Mean, 3, Par::Pool(&pool)));
+            b.iter(|| {
+                accumulate(
+                    black_box(&mut fisher),
+                    black_box(&grads_sq),
+                    Average::Mean,
+                    3,
+                    Par::Pool(&pool),
+                )
+            });
         });
         group.bench_with_input(BenchmarkId::new("accumulate_scrub", n), &n, |b, _| {
             b.iter(|| {
-                accumulate_scrub(&mut params, &mut fisher, black_box(&grads_sq), (Average::Mean, 3), &opts, 7, Par::Pool(&pool))
+                accumulate_scrub(
+                    &mut params,
+                    &mut fisher,
+                    black_box(&grads_sq),
+                    (Average::Mean, 3),
+                    &opts,
+                    7,
+                    Par::Pool(&pool),
+                )
             });
         });
     }

@@ -9,7 +9,10 @@ use crate::chunks::Par;
 use crate::error::KernelError;
 use crate::rng::{chunk_key, mix64};
 use crate::scrub::{self, Average, ScrubOptions};
-use numpy::{BorrowError, PyArray1, PyArrayMethods, PyReadonlyArray1, PyReadwriteArray1, PyUntypedArrayMethods};
+use numpy::{
+    BorrowError, PyArray1, PyArrayMethods, PyReadonlyArray1, PyReadwriteArray1,
+    PyUntypedArrayMethods,
+};
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use rayon::{ThreadPool, ThreadPoolBuilder};
@@ -67,7 +70,9 @@ fn build_pool(threads: usize) -> PyResult<Arc<ThreadPool>> {
         .thread_name(|i| format!("fgsf-{i}"))
         .build()
         .map(Arc::new)
-        .map_err(|e| PyValueError::new_err(format!("could not start {threads} kernel threads: {e}")))
+        .map_err(|e| {
+            PyValueError::new_err(format!("could not start {threads} kernel threads: {e}"))
+        })
 }
 
 fn pool() -> PyResult<Arc<ThreadPool>> {
@@ -110,7 +115,10 @@ fn simd_backend() -> &'static str {
 // ---------------------------------------------------------------------------------------------
 // Buffers.
 
-fn as_array<'a, 'py>(obj: &'a Bound<'py, PyAny>, name: &str) -> PyResult<&'a Bound<'py, PyArray1<f32>>> {
+fn as_array<'a, 'py>(
+    obj: &'a Bound<'py, PyAny>,
+    name: &str,
+) -> PyResult<&'a Bound<'py, PyArray1<f32>>> {
     obj.cast::<PyArray1<f32>>()
         .map_err(|_| PyTypeError::new_err(format!("{name} must be a 1-D float32 numpy array")))
 }
@@ -137,14 +145,22 @@ fn check_disjoint(arrays: &[(&Bound<'_, PyArray1<f32>>, &str)]) -> PyResult<()> 
     Ok(())
 }
 
-fn writable<'py>(a: &Bound<'py, PyArray1<f32>>, name: &str) -> PyResult<PyReadwriteArray1<'py, f32>> {
+fn writable<'py>(
+    a: &Bound<'py, PyArray1<f32>>,
+    name: &str,
+) -> PyResult<PyReadwriteArray1<'py, f32>> {
     a.try_readwrite().map_err(|e| match e {
-        BorrowError::NotWriteable => PyValueError::new_err(format!("{name} is read-only; it must be writable")),
+        BorrowError::NotWriteable => {
+            PyValueError::new_err(format!("{name} is read-only; it must be writable"))
+        }
         _ => PyValueError::new_err(format!("{name} is already in use by another call")),
     })
 }
 
-fn readable<'py>(a: &Bound<'py, PyArray1<f32>>, name: &str) -> PyResult<PyReadonlyArray1<'py, f32>> {
+fn readable<'py>(
+    a: &Bound<'py, PyArray1<f32>>,
+    name: &str,
+) -> PyResult<PyReadonlyArray1<'py, f32>> {
     a.try_readonly()
         .map_err(|_| PyValueError::new_err(format!("{name} is being written by another call")))
 }
@@ -175,16 +191,27 @@ fn average(decay: Option<f64>) -> Average {
 /// Raises:
 ///     ValueError: naming the first argument outside its domain.
 #[pyfunction]
-fn check_options(lam: f64, sigma: f64, damping: f64, power: f64, max_std: Option<f64>) -> PyResult<()> {
+fn check_options(
+    lam: f64,
+    sigma: f64,
+    damping: f64,
+    power: f64,
+    max_std: Option<f64>,
+) -> PyResult<()> {
     options(lam, sigma, damping, power, max_std)
-        .noise_scale().map(|_| ()).map_err(|e| value_error(&e))
+        .noise_scale()
+        .map(|_| ())
+        .map_err(|e| value_error(&e))
 }
 
 /// Checks an EMA decay (None for a running mean).
 #[pyfunction]
 #[pyo3(signature = (decay))]
 fn check_decay(decay: Option<f64>) -> PyResult<()> {
-    average(decay).batch_weight(1).map(|_| ()).map_err(|e| value_error(&e))
+    average(decay)
+        .batch_weight(1)
+        .map(|_| ())
+        .map_err(|e| value_error(&e))
 }
 
 /// Adds Fisher-shaped noise to `params` in place.
@@ -213,7 +240,10 @@ fn scrub_(
     let (p, g) = (as_array(params, "params")?, as_array(grads_sq, "grads_sq")?);
     check_disjoint(&[(p, "params"), (g, "grads_sq")])?;
     let (mut p, g) = (writable(p, "params")?, readable(g, "grads_sq")?);
-    let (p, g) = (contiguous(p.as_slice_mut(), "params")?, contiguous(g.as_slice(), "grads_sq")?);
+    let (p, g) = (
+        contiguous(p.as_slice_mut(), "params")?,
+        contiguous(g.as_slice(), "grads_sq")?,
+    );
     let opts = options(lam, sigma, damping, power, max_std);
     let pool = pool()?;
     py.detach(|| scrub::scrub(p, g, &opts, seed, Par::Pool(&pool)))
@@ -241,7 +271,10 @@ fn accumulate_(
     let (f, g) = (as_array(fisher, "fisher")?, as_array(grads_sq, "grads_sq")?);
     check_disjoint(&[(f, "fisher"), (g, "grads_sq")])?;
     let (mut f, g) = (writable(f, "fisher")?, readable(g, "grads_sq")?);
-    let (f, g) = (contiguous(f.as_slice_mut(), "fisher")?, contiguous(g.as_slice(), "grads_sq")?);
+    let (f, g) = (
+        contiguous(f.as_slice_mut(), "fisher")?,
+        contiguous(g.as_slice(), "grads_sq")?,
+    );
     let pool = pool()?;
     py.detach(|| scrub::accumulate(f, g, average(decay), count, Par::Pool(&pool)))
         .map_err(|e| value_error(&e))
@@ -273,14 +306,28 @@ fn accumulate_scrub_(
         as_array(grads_sq, "grads_sq")?,
     );
     check_disjoint(&[(p, "params"), (f, "fisher"), (g, "grads_sq")])?;
-    let (mut p, mut f, g) = (writable(p, "params")?, writable(f, "fisher")?, readable(g, "grads_sq")?);
+    let (mut p, mut f, g) = (
+        writable(p, "params")?,
+        writable(f, "fisher")?,
+        readable(g, "grads_sq")?,
+    );
     let p = contiguous(p.as_slice_mut(), "params")?;
     let f = contiguous(f.as_slice_mut(), "fisher")?;
     let g = contiguous(g.as_slice(), "grads_sq")?;
     let opts = options(lam, sigma, damping, power, max_std);
     let pool = pool()?;
-    py.detach(|| scrub::accumulate_scrub(p, f, g, (average(decay), count), &opts, seed, Par::Pool(&pool)))
-        .map_err(|e| value_error(&e))
+    py.detach(|| {
+        scrub::accumulate_scrub(
+            p,
+            f,
+            g,
+            (average(decay), count),
+            &opts,
+            seed,
+            Par::Pool(&pool),
+        )
+    })
+    .map_err(|e| value_error(&e))
 }
 
 #[pymodule]

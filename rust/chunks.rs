@@ -117,8 +117,18 @@ mod tests {
 
     #[test]
     fn every_element_is_visited_once_with_its_chunk_index() {
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
-        for n in [0, 1, CHUNK - 1, CHUNK, CHUNK + 1, PARALLEL_MIN_LEN + 17 * CHUNK + 3] {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
+        for n in [
+            0,
+            1,
+            CHUNK - 1,
+            CHUNK,
+            CHUNK + 1,
+            PARALLEL_MIN_LEN + 17 * CHUNK + 3,
+        ] {
             let mut seen = vec![0f32; n];
             let total = sum_over_chunks(seen.as_mut_slice(), Par::Pool(&pool), |k, chunk| {
                 for x in chunk.iter_mut() {

@@ -43,10 +43,18 @@ impl fmt::Display for KernelError {
                 value,
                 expected,
             } => write!(f, "{name} must be {expected}, got {value}"),
-            Self::InvalidEntry { name, index, value } => write!(
-                f,
-                "{name} must be finite and non-negative, got {value} at flat index {index}"
-            ),
+            Self::InvalidEntry { name, index, value } => {
+                // Spelled as Python spells it, so both paths give one message.
+                let value = if value.is_nan() {
+                    "nan".to_owned()
+                } else {
+                    value.to_string()
+                };
+                write!(
+                    f,
+                    "{name} must be finite and non-negative, got {value} at flat index {index}"
+                )
+            }
         }
     }
 }

@@ -4,10 +4,7 @@
 //! built with FMA, and the correctly rounded `fmaf` elsewhere, so every build gives the same
 //! bits (the portable build is just slower).
 //!
-//! `sin` and `cos` use the Cephes polynomials (about one ulp), `ln` a shorter fit of its own. The inverse roots start
-//! from the exponent-halving bit trick and take three Newton steps, which lands within a few
-//! ulp: on the CPUs this targets a vector square root or division costs several times a
-//! multiply, and the scrub needs two of them per weight.
+//! `sin` and `cos` use the Cephes polynomials (about one ulp), `ln` a shorter fit of its own.
 
 /// Natural log for finite positive normal `x`, branch-free.
 ///
@@ -45,45 +42,16 @@ pub fn ln(x: f32) -> f32 {
 #[inline(always)]
 pub fn sincos_quarter(phi: f32) -> (f32, f32) {
     let z = phi * phi;
-    let s = (-1.951_529_6e-4f32).mul_add(z, 8.332_161e-3).mul_add(z, -1.666_665_5e-1);
-    let c = 2.443_315_7e-5f32.mul_add(z, -1.388_731_6e-3).mul_add(z, 4.166_664_6e-2);
-    ((s * z).mul_add(phi, phi), (c * z).mul_add(z, (-0.5f32).mul_add(z, 1.0)))
-}
-
-/// The Newton iterate `y`, or the limit where the bit trick does not hold: ∞ below the
-/// smallest normal f32 (zero and subnormals), 0 at ∞.
-#[inline(always)]
-fn edges(x: f32, y: f32) -> f32 {
-    if x < f32::MIN_POSITIVE {
-        f32::INFINITY
-    } else if x == f32::INFINITY {
-        0.0
-    } else {
-        y
-    }
-}
-
-/// `x^(-1/4)` for `x ≥ 0`.
-#[inline(always)]
-pub fn inv_fourth_root(x: f32) -> f32 {
-    // I(y) ≈ K − I(x)/4 in the bit domain; K minimises the start's worst relative error (3.1%).
-    let mut y = f32::from_bits(0x4f58_6059_u32.wrapping_sub(x.to_bits() >> 2));
-    for _ in 0..3 {
-        // Newton on y⁻⁴ = x; x·y²·y² in that order cannot overflow for normal x.
-        let y2 = y * y;
-        y *= (x * y2 * y2).mul_add(-0.25, 1.25);
-    }
-    edges(x, y)
-}
-
-/// `x^(-1/2)` for `x ≥ 0`.
-#[inline(always)]
-pub fn inv_sqrt(x: f32) -> f32 {
-    let mut y = f32::from_bits(0x5f37_5a86_u32.wrapping_sub(x.to_bits() >> 1));
-    for _ in 0..3 {
-        y *= (x * y * y).mul_add(-0.5, 1.5);
-    }
-    edges(x, y)
+    let s = (-1.951_529_6e-4f32)
+        .mul_add(z, 8.332_161e-3)
+        .mul_add(z, -1.666_665_5e-1);
+    let c = 2.443_315_7e-5f32
+        .mul_add(z, -1.388_731_6e-3)
+        .mul_add(z, 4.166_664_6e-2);
+    (
+        (s * z).mul_add(phi, phi),
+        (c * z).mul_add(z, (-0.5f32).mul_add(z, 1.0)),
+    )
 }
 
 #[cfg(test)]
@@ -95,7 +63,10 @@ mod tests {
         for i in 1..=100_000u32 {
             let u = i as f32 / 100_000.0;
             let (got, want) = (ln(u), u.ln());
-            assert!((got - want).abs() <= 2e-7 * want.abs().max(1.0), "ln({u}) = {got}, want {want}");
+            assert!(
+                (got - want).abs() <= 2e-7 * want.abs().max(1.0),
+                "ln({u}) = {got}, want {want}"
+            );
         }
         assert_eq!(ln(1.0), 0.0);
     }
@@ -108,24 +79,5 @@ mod tests {
             assert!((s - phi.sin()).abs() < 2e-7, "sin({phi})");
             assert!((c - phi.cos()).abs() < 2e-7, "cos({phi})");
         }
-    }
-
-    fn check_root(f: fn(f32) -> f32, p: f64) {
-        let mut x = f32::MIN_POSITIVE;
-        while x < 1e38 {
-            let want = f64::from(x).powf(p);
-            let got = f64::from(f(x));
-            assert!((got / want - 1.0).abs() < 1e-6, "x={x}: got {got}, want {want}");
-            x *= 1.0173;
-        }
-        assert_eq!(f(0.0), f32::INFINITY);
-        assert_eq!(f(1e-40), f32::INFINITY);
-        assert_eq!(f(f32::INFINITY), 0.0);
-    }
-
-    #[test]
-    fn inverse_roots_are_accurate_over_the_normal_range() {
-        check_root(inv_fourth_root, -0.25);
-        check_root(inv_sqrt, -0.5);
     }
 }

@@ -15,4 +15,7 @@ mod bindings;
 
 pub use chunks::{Par, PARALLEL_MIN_LEN};
 pub use error::KernelError;
-pub use scrub::{accumulate, accumulate_scrub, check_entries, fisher_trace, scrub, Average, NoiseScale, ScrubOptions};
+pub use scrub::{
+    accumulate, accumulate_scrub, check_entries, fisher_trace, scrub, Average, NoiseScale,
+    ScrubOptions,
+};

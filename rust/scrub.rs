@@ -6,7 +6,6 @@
 
 use crate::chunks::{sum_over_chunks, Par};
 use crate::error::KernelError;
-use crate::fastmath::{inv_fourth_root, inv_sqrt};
 use crate::rng::{chunk_key, fill_normal, CHUNK};
 
 /// The scalar arguments of a scrub, as the user gave them.
@@ -45,8 +44,18 @@ impl ScrubOptions {
     /// finite f32.
     pub fn noise_scale(&self) -> Result<NoiseScale, KernelError> {
         let nonneg = "finite and >= 0";
-        require("lam", self.lam, self.lam.is_finite() && self.lam >= 0.0, nonneg)?;
-        require("sigma", self.sigma, self.sigma.is_finite() && self.sigma >= 0.0, nonneg)?;
+        require(
+            "lam",
+            self.lam,
+            self.lam.is_finite() && self.lam >= 0.0,
+            nonneg,
+        )?;
+        require(
+            "sigma",
+            self.sigma,
+            self.sigma.is_finite() && self.sigma >= 0.0,
+            nonneg,
+        )?;
         let damping_ok = self.damping.is_finite() && self.damping >= 0.0;
         require("damping", self.damping, damping_ok, nonneg)?;
         let power_ok = (-1.0..=0.0).contains(&self.power);
@@ -55,7 +64,9 @@ impl ScrubOptions {
             require("max_std", m, m > 0.0 && !m.is_nan(), "> 0 (or None)")?;
         }
         let c = (self.lam * self.sigma * self.sigma).powf(0.25);
-        let max_std = self.max_std.map_or(f32::INFINITY, |m| m.min(f64::from(f32::MAX)) as f32);
+        let max_std = self
+            .max_std
+            .map_or(f32::INFINITY, |m| m.min(f64::from(f32::MAX)) as f32);
         if self.max_std.is_none() && c > 0.0 {
             // The largest std is the one at F = 0; it must be a finite f32 when nothing caps it.
             let damped = f64::from(self.damping as f32).powf(self.power);
@@ -78,7 +89,12 @@ impl ScrubOptions {
     }
 }
 
-fn require(name: &'static str, value: f64, ok: bool, expected: &'static str) -> Result<(), KernelError> {
+fn require(
+    name: &'static str,
+    value: f64,
+    ok: bool,
+    expected: &'static str,
+) -> Result<(), KernelError> {
     if ok {
         Ok(())
     } else {
@@ -113,30 +129,32 @@ impl NoiseScale {
         self.c == 0.0
     }
 
-    #[inline(always)]
-    fn std_with(&self, f: f32, pow: impl Fn(f32) -> f32) -> f32 {
-        let s = self.c * pow(f + self.damping);
-        if s < self.max_std {
-            s
-        } else {
-            self.max_std
-        }
-    }
-
-    /// `params[i] += std(fisher[i]) · noise[i]` (noise as f32 bits, see [`fill_normal`]), with the power's branch hoisted out of the loop.
+    /// `params[i] += std(fisher[i]) · noise[i]` (noise as f32 bits, see [`fill_normal`]), with
+    /// the power's branch hoisted out of the loop. The roots are the hardware's: correctly
+    /// rounded, so the same bits everywhere, and exact at the edges (`c/0 = ∞`, capped).
     #[inline(always)]
     fn add_noise(&self, params: &mut [f32], fisher: &[f32], noise: &[u32]) {
+        let c = self.c;
         match self.power {
-            Power::InvFourthRoot => self.add_with(params, fisher, noise, inv_fourth_root),
-            Power::InvSqrt => self.add_with(params, fisher, noise, inv_sqrt),
-            Power::Other(p) => self.add_with(params, fisher, noise, |x| x.powf(p)),
+            Power::InvFourthRoot => self.add_with(params, fisher, noise, |x| c / x.sqrt().sqrt()),
+            Power::InvSqrt => self.add_with(params, fisher, noise, |x| c / x.sqrt()),
+            Power::Other(p) => self.add_with(params, fisher, noise, |x| c * x.powf(p)),
         }
     }
 
+    /// The loop itself; `scaled(x)` is `c · x^power`.
     #[inline(always)]
-    fn add_with(&self, params: &mut [f32], fisher: &[f32], noise: &[u32], pow: impl Fn(f32) -> f32 + Copy) {
+    fn add_with(
+        &self,
+        params: &mut [f32],
+        fisher: &[f32],
+        noise: &[u32],
+        scaled: impl Fn(f32) -> f32,
+    ) {
         for ((w, &f), &e) in params.iter_mut().zip(fisher).zip(noise) {
-            *w = self.std_with(f, pow).mul_add(f32::from_bits(e), *w);
+            let s = scaled(f + self.damping);
+            let s = if s < self.max_std { s } else { self.max_std };
+            *w = s.mul_add(f32::from_bits(e), *w);
         }
     }
 }
@@ -158,7 +176,12 @@ impl Average {
     /// [`KernelError::InvalidScalar`] for an EMA `decay` outside [0, 1).
     pub fn batch_weight(self, count: u64) -> Result<f32, KernelError> {
         if let Self::Ema { decay } = self {
-            require("decay", decay, (0.0..1.0).contains(&decay), "in [0, 1) (or None)")?;
+            require(
+                "decay",
+                decay,
+                (0.0..1.0).contains(&decay),
+                "in [0, 1) (or None)",
+            )?;
         }
         Ok(match (self, count) {
             (_, 0) => 1.0,
@@ -214,7 +237,12 @@ fn lane_sum(x: &[f32]) -> f64 {
     acc.iter().sum::<f64>() + tail
 }
 
-fn same_length(name: &'static str, len: usize, other: &'static str, other_len: usize) -> Result<(), KernelError> {
+fn same_length(
+    name: &'static str,
+    len: usize,
+    other: &'static str,
+    other_len: usize,
+) -> Result<(), KernelError> {
     if len == other_len {
         Ok(())
     } else {
@@ -269,7 +297,9 @@ pub fn accumulate(
     same_length("grads_sq", grads_sq.len(), "fisher", fisher.len())?;
     let w = average.batch_weight(count)?;
     check_entries("grads_sq", grads_sq, par)?;
-    Ok(sum_over_chunks((fisher, grads_sq), par, |_, (f, g)| simd::accumulate_chunk(f, g, w)))
+    Ok(sum_over_chunks((fisher, grads_sq), par, |_, (f, g)| {
+        simd::accumulate_chunk(f, g, w)
+    }))
 }
 
 /// [`accumulate`] then [`scrub`] from the updated Fisher, in one pass over the buffers.
@@ -290,13 +320,17 @@ pub fn accumulate_scrub(
     let w = average.batch_weight(count)?;
     let scale = opts.noise_scale()?;
     check_entries("grads_sq", grads_sq, par)?;
-    Ok(sum_over_chunks((params, fisher, grads_sq), par, |k, (p, f, g)| {
-        let trace = simd::accumulate_chunk(f, g, w);
-        if !scale.is_zero() {
-            simd::scrub_chunk(p, f, &scale, chunk_key(seed, k as u64));
-        }
-        trace
-    }))
+    Ok(sum_over_chunks(
+        (params, fisher, grads_sq),
+        par,
+        |k, (p, f, g)| {
+            let trace = simd::accumulate_chunk(f, g, w);
+            if !scale.is_zero() {
+                simd::scrub_chunk(p, f, &scale, chunk_key(seed, k as u64));
+            }
+            trace
+        },
+    ))
 }
 
 /// The chunk kernels, compiled twice: for the baseline target and with AVX2 and FMA, picked at

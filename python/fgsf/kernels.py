@@ -178,7 +178,7 @@ def check_entries_torch(name: str, x: torch.Tensor) -> None:
     bad = ~(torch.isfinite(x) & (x >= 0))
     if bool(bad.any()):
         index = int(bad.view(-1).nonzero()[0, 0])
-        value = float(x.view(-1)[index])
+        value = np.float32(x.view(-1)[index].item())
         raise ValueError(f"{name} must be finite and non-negative, got {value} at flat index {index}")
 
 
