@@ -241,7 +241,7 @@ fn zero_lam_leaves_every_bit_alone() {
 }
 
 #[test]
-fn bad_input_is_refused_and_nothing_changes() {
+fn bad_scalars_are_refused_and_nothing_changes() {
     let fisher = vec![1.0f32; 10];
     let cases: Vec<(ScrubOptions, &str)> = vec![
         (ScrubOptions::new(-1e-7), "lam"),
@@ -328,6 +328,10 @@ fn bad_input_is_refused_and_nothing_changes() {
         assert!(err.to_string().starts_with(name));
         assert_eq!(params, vec![0.25f32; 10]);
     }
+}
+
+#[test]
+fn zero_damping_is_fine_with_a_cap() {
     // damping 0 is fine once a cap bounds the noise at zero Fisher.
     let capped = ScrubOptions {
         damping: 0.0,
@@ -337,7 +341,10 @@ fn bad_input_is_refused_and_nothing_changes() {
     let mut params = vec![0f32; 10];
     scrub(&mut params, &[0.0; 10], &capped, 0, Par::Seq).unwrap();
     assert!(params.iter().all(|p| p.is_finite() && *p != 0.0));
+}
 
+#[test]
+fn bad_entries_are_refused_and_nothing_changes() {
     for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, -1e-30] {
         let mut grads = vec![1.0f32; PARALLEL_MIN_LEN + 3];
         grads[PARALLEL_MIN_LEN + 1] = bad;
@@ -361,7 +368,10 @@ fn bad_input_is_refused_and_nothing_changes() {
         .unwrap_err();
         assert!(params.iter().all(|&p| p == 0.5) && fisher.iter().all(|&f| f == 2.0));
     }
+}
 
+#[test]
+fn bad_lengths_and_decays_are_refused() {
     let mut params = vec![0f32; 3];
     let err = scrub(
         &mut params,
