@@ -1,6 +1,7 @@
 //! Criterion benches of the diagonal kernels, one thread, reported per element.
 //!
-//! `cargo bench --bench scrub`; `FGSF_BENCH_THREADS=2` runs them on a two-thread pool instead.
+//! `cargo bench --bench scrub`; `FGSF_BENCH_THREADS=2` runs them on a two-thread pool instead;
+//! `python benches/criterion_table.py` prints the results as ns per element.
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use fgsf::{accumulate, accumulate_scrub, scrub, Average, Par, ScrubOptions};
@@ -41,14 +42,6 @@ fn bench_kernels(c: &mut Criterion) {
         let mut params = vec![0f32; n];
         let mut fisher = fisher_like(n);
         group.throughput(Throughput::Elements(n as u64));
-        group.bench_with_input(BenchmarkId::new("normals", n), &n, |b, _| {
-            let mut noise = [0u32; fgsf::rng::CHUNK];
-            b.iter(|| {
-                for k in 0..n.div_ceil(fgsf::rng::CHUNK) {
-                    fgsf::rng::fill_normal(black_box(k as u64), &mut noise);
-                }
-            });
-        });
         group.bench_with_input(BenchmarkId::new("scrub", n), &n, |b, _| {
             b.iter(|| {
                 scrub(

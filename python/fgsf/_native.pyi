@@ -3,6 +3,22 @@
 import numpy as np
 import numpy.typing as npt
 
+__all__ = [
+    "CHUNK",
+    "accumulate_",
+    "accumulate_scrub_",
+    "check_decay",
+    "check_options",
+    "get_num_threads",
+    "get_rng_state",
+    "manual_seed",
+    "next_seed",
+    "scrub_",
+    "set_num_threads",
+    "set_rng_state",
+    "simd_backend",
+]
+
 CHUNK: int
 
 def scrub_(
