@@ -1,0 +1,105 @@
+"""Atomic, verifiable checkpoints that load without unpickling arbitrary objects.
+
+A checkpoint is one ``torch.save`` file under ``RUN/checkpoints/``, written to a temporary name,
+fsynced and renamed into place; then ``LATEST.json`` (the newest few files with their SHA-256,
+written the same way) points at it. Loading checks the hash and uses
+``torch.load(weights_only=True)``, which admits tensors and plain containers only, so a run
+directory from someone else cannot run code. A damaged newest checkpoint is an error naming it;
+the previous one is kept on disk, and deleting the damaged file resumes from it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import torch
+
+__all__ = ["CheckpointError", "has_checkpoint", "load_latest", "save"]
+
+KEEP = 2
+_INDEX = "LATEST.json"
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing, truncated, corrupted or not a fgsf checkpoint."""
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write_atomically(path: Path, write) -> None:  # type: ignore[no-untyped-def]
+    tmp = path.with_name(f".{path.name}.tmp")
+    with tmp.open("wb") as f:
+        write(f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def _index(folder: Path) -> list[dict[str, object]]:
+    path = folder / _INDEX
+    if not path.exists():
+        return []
+    try:
+        entries = json.loads(path.read_text())
+        assert isinstance(entries, list) and all({"file", "sha256", "step"} <= set(e) for e in entries)
+    except (ValueError, AssertionError) as e:
+        raise CheckpointError(f"{path} is not a valid checkpoint index: {e}") from e
+    return entries
+
+
+def has_checkpoint(run_dir: Path) -> bool:
+    return bool(_index(run_dir / "checkpoints"))
+
+
+def save(run_dir: Path, step: int, payload: dict[str, object]) -> Path:
+    """Writes ``payload`` as the checkpoint of ``step`` and keeps the newest :data:`KEEP`."""
+    folder = run_dir / "checkpoints"
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"step_{step:09d}.pt"
+    _write_atomically(path, lambda f: torch.save(payload, f))
+    entry = {"file": path.name, "sha256": _sha256(path), "step": step}
+    entries = [entry] + [e for e in _index(folder) if e["file"] != path.name]
+    kept, dropped = entries[:KEEP], entries[KEEP:]
+    _write_atomically(folder / _INDEX, lambda f: f.write(json.dumps(kept, indent=1).encode()))
+    for e in dropped:
+        (folder / str(e["file"])).unlink(missing_ok=True)
+    return path
+
+
+def load_latest(run_dir: Path, map_location: str | torch.device = "cpu") -> dict[str, object]:
+    """The newest checkpoint whose file exists, verified; raises :class:`CheckpointError`."""
+    folder = run_dir / "checkpoints"
+    entries = [e for e in _index(folder) if (folder / str(e["file"])).exists()]
+    if not entries:
+        raise CheckpointError(f"no checkpoint in {folder}")
+    entry, previous = entries[0], entries[1:]
+    path = folder / str(entry["file"])
+    hint = (f"; the previous checkpoint {folder / str(previous[0]['file'])} (step {previous[0]['step']}) "
+            f"is intact: delete {path} to resume from it") if previous else ""
+    if _sha256(path) != entry["sha256"]:
+        raise CheckpointError(f"checkpoint {path} is corrupted or truncated (SHA-256 mismatch){hint}")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any failure to read is reported with the file named
+        raise CheckpointError(f"checkpoint {path} cannot be read: {e}{hint}") from e
+    if not isinstance(payload, dict) or payload.get("format") != "fgsf-train-1":
+        raise CheckpointError(f"{path} is not a fgsf training checkpoint{hint}")
+    return payload

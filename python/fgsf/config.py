@@ -1,0 +1,163 @@
+"""One typed configuration for a training run; every field is a `fgsf train` flag.
+
+Field docstrings live in ``metadata["help"]`` and become the CLI's ``--help``. ``validate``
+refuses bad values before any work starts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+__all__ = ["METHODS", "TrainConfig", "add_arguments", "from_arguments"]
+
+METHODS = ("sac", "reset", "fgsf", "gaussian")
+SCRUB_TARGETS = ("both", "critic", "actor")
+FISHER_KINDS = ("mc", "exact", "empirical")
+
+# Calibrated in the pilot recorded in README.md ("Calibrating damping and max_std").
+DEFAULT_DAMPING = 1e-8
+DEFAULT_MAX_STD = 1e-3
+
+
+def _f(default: object, help: str, **kw: object) -> typing.Any:  # noqa: A002 - argparse's word
+    return field(default=default, metadata={"help": help, **kw})
+
+
+@dataclass
+class TrainConfig:
+    """Everything that defines a run; written to ``config.json`` in the run directory."""
+
+    task: str = _f("cheetah-run", "dm-control suite task as domain-task, e.g. walker-walk")
+    method: str = _f("sac", "intervention: " + ", ".join(METHODS), choices=METHODS)
+    steps: int = _f(1_000_000, "environment steps to train for")
+    seed: int = _f(0, "seeds python, numpy, torch, the environment and the scrub noise")
+    replay_ratio: float = _f(1.0, "SAC updates per environment step (0.5, 1, 2, 4, ...)")
+    lr: float = _f(3e-4, "Adam learning rate of actor, critics and temperature")
+    gamma: float = _f(0.99, "discount factor")
+    tau: float = _f(0.005, "Polyak coefficient of the target critics, per environment step")
+    batch_size: int = _f(256, "minibatch size")
+    hidden: tuple[int, ...] = _f((256, 256), "hidden layer widths of actor and critics")
+    buffer_size: int = _f(1_000_000, "replay buffer capacity in transitions")
+    learning_starts: int = _f(5000, "uniformly random actions before the first update")
+    reset_every: int = _f(200_000, "method reset: environment steps between full agent resets")
+    lam: float = _f(5e-7, "method fgsf: forgetting strength lambda")
+    sigma: float = _f(1.0, "method fgsf: sigma of the scrub, enters as (lam sigma^2)^(1/4)")
+    scrub_every: int = _f(10, "methods fgsf, gaussian: updates between two noise injections")
+    scrub: str = _f("both", "method fgsf: networks to scrub: " + ", ".join(SCRUB_TARGETS),
+                    choices=SCRUB_TARGETS)
+    fisher: str = _f("mc", "critic Fisher: mc (sampled Gaussian targets), exact (Gauss-Newton), "
+                     "empirical (replay TD targets)", choices=FISHER_KINDS)
+    damping: float = _f(DEFAULT_DAMPING, "method fgsf: added to every Fisher entry")
+    max_std: typing.Optional[float] = _f(DEFAULT_MAX_STD,
+                                         "method fgsf: cap on the per-weight noise std (none: no cap)")
+    noise_std: typing.Optional[float] = _f(None, "method gaussian: noise std (none: "
+                                           "sqrt(0.001 |mean of the network's parameters|))")
+    eval_every: int = _f(10_000, "environment steps between evaluations")
+    eval_episodes: int = _f(10, "episodes per evaluation, with the mean action")
+    log_every: int = _f(1000, "environment steps between two metrics.csv rows")
+    checkpoint_every: int = _f(50_000, "environment steps between checkpoints")
+    probe_size: int = _f(1024, "states in the fixed probe batch of the dormant and policy-KL diagnostics")
+    out: str = _f("runs", "root of the run directories (OUT/TASK/METHOD/seedN)")
+    device: str = _f("auto", "torch device: auto (cuda when present), cpu, cuda, cuda:1, ...")
+    torch_threads: int = _f(2, "torch intra-op threads (the scrub kernel uses as many)")
+    tensorboard: bool = _f(True, "also write TensorBoard events")
+
+    def run_dir(self) -> Path:
+        return Path(self.out) / self.task / self.method / f"seed{self.seed}"
+
+    def validate(self) -> None:
+        """Raises ``ValueError`` listing every field whose value is invalid."""
+        problems = []
+
+        def need(ok: bool, name: str, what: str) -> None:
+            if not ok:
+                problems.append(f"--{name.replace('_', '-')} {what}, got {getattr(self, name)!r}")
+
+        from fgsf.envs import task_names  # dm-control loads slowly; only when validating
+
+        need(self.task in task_names(), "task", "must be a dm-control suite task "
+             f"({', '.join(task_names())})")
+        need(self.method in METHODS, "method", f"must be one of {', '.join(METHODS)}")
+        need(self.scrub in SCRUB_TARGETS, "scrub", f"must be one of {', '.join(SCRUB_TARGETS)}")
+        need(self.fisher in FISHER_KINDS, "fisher", f"must be one of {', '.join(FISHER_KINDS)}")
+        for name in ("steps", "batch_size", "buffer_size", "reset_every", "scrub_every",
+                     "eval_every", "eval_episodes", "log_every", "checkpoint_every", "probe_size",
+                     "torch_threads"):
+            need(getattr(self, name) >= 1, name, "must be >= 1")
+        need(self.learning_starts >= 0, "learning_starts", "must be >= 0")
+        need(0 <= self.seed < 2**31, "seed", "must be in [0, 2^31)")
+        need(math.isfinite(self.replay_ratio) and self.replay_ratio > 0, "replay_ratio", "must be > 0")
+        need(math.isfinite(self.lr) and self.lr > 0, "lr", "must be > 0")
+        need(0 <= self.gamma < 1, "gamma", "must be in [0, 1)")
+        need(0 < self.tau <= 1, "tau", "must be in (0, 1]")
+        need(len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden), "hidden",
+             "must be one or more widths >= 1")
+        need(self.batch_size <= self.buffer_size, "batch_size", "must not exceed --buffer-size")
+        need(self.noise_std is None or (math.isfinite(self.noise_std) and self.noise_std > 0),
+             "noise_std", "must be > 0 or none")
+        need(self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda"),
+             "device", "must be auto, cpu or cuda[:N]")
+        try:
+            from fgsf import _native
+
+            _native.check_options(self.lam, self.sigma, self.damping, -0.25, self.max_std)
+        except ValueError as e:
+            problems.append(f"scrub settings: {e}")
+        if problems:
+            raise ValueError("invalid configuration:\n  " + "\n  ".join(problems))
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=2)
+
+    @classmethod
+    def from_json(cls, text: str) -> TrainConfig:
+        data = json.loads(text)
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown config keys {unknown}")
+        data["hidden"] = tuple(data.get("hidden", cls.hidden))
+        return cls(**data)
+
+
+def _optional_float(text: str) -> float | None:
+    return None if text.lower() == "none" else float(text)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """One flag per field, with its type, default and help; defaults print in ``--help``.
+
+    Flags left out do not appear in the parsed namespace (``SUPPRESS``), so an explicit
+    ``--max-std none`` still overrides a base config.
+    """
+    hints = typing.get_type_hints(TrainConfig)
+    for f in dataclasses.fields(TrainConfig):
+        flag = "--" + f.name.replace("_", "-")
+        kind = hints[f.name]
+        help_text = f"{f.metadata['help']} (default: {f.default})"
+        if kind is bool:
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=argparse.SUPPRESS,
+                                help=help_text)
+        elif kind == tuple[int, ...]:
+            parser.add_argument(flag, type=int, nargs="+", default=argparse.SUPPRESS, metavar="N", help=help_text)
+        elif kind == typing.Optional[float]:
+            parser.add_argument(flag, type=_optional_float, default=argparse.SUPPRESS, metavar="X|none",
+                                help=help_text)
+        else:
+            parser.add_argument(flag, type=kind, default=argparse.SUPPRESS,
+                                choices=f.metadata.get("choices"), help=help_text)
+
+
+def from_arguments(args: argparse.Namespace, base: TrainConfig | None = None) -> TrainConfig:
+    """The config from parsed flags: the ones given override ``base`` (or the defaults)."""
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
+             if hasattr(args, f.name)}
+    if "hidden" in given:
+        given["hidden"] = tuple(given["hidden"])
+    return dataclasses.replace(base or TrainConfig(), **given)

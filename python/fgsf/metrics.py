@@ -1,0 +1,195 @@
+"""The thesis's diagnostics and the run's metrics log.
+
+- Tr(F) of critic and actor (see :meth:`fgsf.sac.SAC.fisher`), and after the run its
+  Savitzky–Golay derivative and phase boundary (:func:`phase_analysis`).
+- τ-dormant fraction (Sokar et al. 2023): neuron i of a hidden layer scores
+  E|h_i| / mean_k E|h_k| on a fixed probe batch and is dormant when the score is ≤ τ; the
+  fraction counts dormant neurons over all hidden layers.
+- Local update magnitude: Σ over nn.Linear layers of KL(N(μ₀, σ₀²) ‖ N(μ₁, σ₁²)) between
+  Gaussian fits of the layer's weights and biases at the previous log step and now; and the
+  policy KL, the mean over probe states of KL(π_prev(·|s) ‖ π_now(·|s)) between the pre-tanh
+  Gaussians.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+__all__ = [
+    "COLUMNS",
+    "MetricsLog",
+    "dormant_fraction",
+    "gaussian_kl",
+    "layer_gaussians",
+    "phase_analysis",
+    "policy_kl",
+    "relu_outputs",
+    "weight_kl",
+]
+
+COLUMNS = (
+    "step", "updates", "episode_return", "eval_return",
+    "trace_critic", "trace_actor",
+    "dormant_critic", "dormant_actor", "dormant_critic_0025", "dormant_actor_0025",
+    "kl_critic", "kl_actor", "policy_kl",
+    "alpha", "critic_loss", "actor_loss",
+    "time_env", "time_update", "time_fisher", "time_scrub", "time_eval", "time_diagnostics",
+    "time_total", "resets",
+)
+TIME_COLUMNS = tuple(c for c in COLUMNS if c.startswith("time_"))
+
+
+@torch.no_grad()
+def relu_outputs(module: nn.Module, *inputs: torch.Tensor) -> list[torch.Tensor]:
+    """The output of every ``nn.ReLU`` in ``module`` on one forward pass, in call order."""
+    outputs: list[torch.Tensor] = []
+    handles = [m.register_forward_hook(lambda _m, _i, out: outputs.append(out))
+               for m in module.modules() if isinstance(m, nn.ReLU)]
+    try:
+        module(*inputs)
+    finally:
+        for h in handles:
+            h.remove()
+    return outputs
+
+
+def dormant_fraction(activations: list[torch.Tensor], tau: float) -> float:
+    """Fraction of τ-dormant neurons over the layers given as ``[batch, neurons]`` activations."""
+    dormant = total = 0
+    for h in activations:
+        score = h.abs().mean(0)
+        mean = score.mean()
+        score = score / mean if mean > 0 else torch.zeros_like(score)
+        dormant += int((score <= tau).sum())
+        total += score.numel()
+    return dormant / total if total else math.nan
+
+
+@torch.no_grad()
+def layer_gaussians(module: nn.Module) -> torch.Tensor:
+    """``[layers, 2]``: mean and variance of each nn.Linear's weights and bias, in float64."""
+    rows = []
+    for m in module.modules():
+        if isinstance(m, nn.Linear):
+            w = torch.cat([p.reshape(-1) for p in m.parameters()]).double()
+            rows.append(torch.stack([w.mean(), w.var(unbiased=False)]))
+    return torch.stack(rows)
+
+
+def gaussian_kl(mean0: torch.Tensor, var0: torch.Tensor, mean1: torch.Tensor,
+                var1: torch.Tensor) -> torch.Tensor:
+    """KL(N(mean0, var0) ‖ N(mean1, var1)), elementwise."""
+    return 0.5 * (torch.log(var1 / var0) + (var0 + (mean0 - mean1).square()) / var1 - 1.0)
+
+
+def weight_kl(before: torch.Tensor, after: torch.Tensor) -> float:
+    """Σ over layers of the KL between two :func:`layer_gaussians` snapshots."""
+    return float(gaussian_kl(before[:, 0], before[:, 1], after[:, 0], after[:, 1]).sum())
+
+
+def policy_kl(before: tuple[torch.Tensor, torch.Tensor], after: tuple[torch.Tensor, torch.Tensor]) -> float:
+    """Mean over states of KL(π_before ‖ π_after) for diagonal Gaussians given as (mean, log_std)."""
+    (m0, s0), (m1, s1) = before, after
+    return float(gaussian_kl(m0.double(), (2 * s0.double()).exp(), m1.double(),
+                             (2 * s1.double()).exp()).sum(-1).mean())
+
+
+def phase_analysis(steps: np.ndarray, trace: np.ndarray, *, window: int = 51, order: int = 2,
+                   margin: float = 0.1) -> dict[str, object]:
+    """The primacy-bias signature of one Tr(F) curve (thesis §4.1).
+
+    ``log10 Tr(F)`` is smoothed by a Savitzky–Golay filter (``window`` log points, or the
+    largest odd number of points available, polynomial ``order``), which also gives ΔTr(F), its
+    derivative per step. The peak is the maximum of the smoothed curve; the phase boundary is
+    where the derivative turns from positive to negative at the peak. The primacy bias is
+    *present* when the curve rises into the peak and then falls by at least ``margin`` decades
+    (0.1: a 21% drop) by the end, with the peak not within the last half window.
+    """
+    from scipy.signal import savgol_filter
+
+    ok = np.isfinite(trace) & (trace > 0)
+    steps, log_trace = np.asarray(steps, float)[ok], np.log10(np.asarray(trace, float)[ok])
+    w = min(window, len(log_trace) if len(log_trace) % 2 else len(log_trace) - 1)
+    result: dict[str, object] = {"window": w, "order": order, "margin_decades": margin,
+                                 "points": int(len(log_trace))}
+    if w <= order + 1:
+        return {**result, "present": False, "peak_step": None, "reason": "too few finite points"}
+    spacing = float(np.median(np.diff(steps))) if len(steps) > 1 else 1.0
+    smooth = savgol_filter(log_trace, w, order)
+    slope = savgol_filter(log_trace, w, order, deriv=1, delta=spacing)
+    peak = int(np.argmax(smooth))
+    rise, fall = smooth[peak] - smooth[0], smooth[peak] - smooth[-1]
+    present = bool(rise >= margin and fall >= margin and peak < len(smooth) - w // 2)
+    return {**result, "present": present, "peak_step": float(steps[peak]),
+            "peak_trace": float(10 ** smooth[peak]), "rise_decades": float(rise),
+            "fall_decades": float(fall), "max_slope_per_step": float(slope.max()),
+            "min_slope_per_step": float(slope.min())}
+
+
+class MetricsLog:
+    """``metrics.csv`` (one row per log step, :data:`COLUMNS`) and TensorBoard events.
+
+    ``rows`` is the metrics position a checkpoint records; reopening at a position drops any
+    rows written after it, so a resumed run writes exactly what an uninterrupted one would.
+    """
+
+    def __init__(self, run_dir: Path, *, rows: int = 0, tensorboard: bool = True) -> None:
+        self.path = run_dir / "metrics.csv"
+        kept: list[str] = []
+        if rows and self.path.exists():
+            kept = self.path.read_text().splitlines(keepends=True)[1 : rows + 1]
+            if len(kept) != rows:
+                raise ValueError(f"{self.path} has {len(kept)} rows but the checkpoint expects {rows}")
+        with self.path.open("w", newline="") as f:
+            f.write(",".join(COLUMNS) + "\n")
+            f.writelines(kept)
+        self.rows = rows
+        self._file = self.path.open("a", newline="")
+        self._csv = csv.writer(self._file)
+        self._tb = None
+        if tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            first_step = int(kept[-1].split(",", 1)[0]) + 1 if kept else 0
+            self._tb = SummaryWriter(str(run_dir / "tensorboard"), purge_step=first_step or None)
+
+    def write(self, row: dict[str, float]) -> None:
+        missing = set(COLUMNS) - set(row)
+        if missing:
+            raise KeyError(f"metrics row lacks {sorted(missing)}")
+        self._csv.writerow([_fmt(row[c]) for c in COLUMNS])
+        self._file.flush()
+        self.rows += 1
+        if self._tb is not None:
+            step = int(row["step"])
+            for c in COLUMNS[2:]:
+                if math.isfinite(row[c]):
+                    self._tb.add_scalar(_tb_name(c), row[c], step)
+
+    def close(self) -> None:
+        self._file.close()
+        if self._tb is not None:
+            self._tb.close()
+
+
+def _fmt(value: float) -> str:
+    return repr(float(value)) if isinstance(value, float) else str(value)
+
+
+def _tb_name(column: str) -> str:
+    """Namespaced, stable TensorBoard keys: train/, eval/, fisher/, plasticity/, time/."""
+    if column.startswith("time_"):
+        return f"time/{column[5:]}"
+    if column.startswith(("trace_", "kl_", "policy_kl")):
+        return f"fisher/{column}" if column.startswith("trace_") else f"plasticity/{column}"
+    if column.startswith("dormant"):
+        return f"plasticity/{column}"
+    if column == "eval_return":
+        return "eval/return"
+    return f"train/{column}"

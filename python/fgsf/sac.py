@@ -1,0 +1,179 @@
+"""Soft Actor-Critic (Haarnoja et al. 2018b): twin critics with Polyak targets, automatic
+temperature, and the diagonal Fisher of either network taken from the update's own forward.
+
+Every network is flattened (:func:`fgsf.flatten_parameters`), so a scrub, a Polyak step or a
+Gaussian perturbation is one operation on one buffer.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from fgsf.config import TrainConfig
+from fgsf.fisher import LayerTape
+from fgsf.flat import FlatParameters, flatten_parameters
+from fgsf.networks import Actor, TwinCritic
+from fgsf.replay import Batch
+
+__all__ = ["SAC", "UpdateResult"]
+
+
+@dataclass
+class UpdateResult:
+    critic_loss: float
+    actor_loss: float
+    alpha: float
+    # Diagonal Fisher (mean over the batch) of the networks asked for, else None.
+    critic_fisher: torch.Tensor | None = None
+    actor_fisher: torch.Tensor | None = None
+    fisher_seconds: float = 0.0
+
+
+class SAC:
+    """The agent: networks, optimisers, temperature, and one gradient step at a time."""
+
+    def __init__(self, obs_dim: int, act_dim: int, cfg: TrainConfig, device: torch.device) -> None:
+        self.obs_dim, self.act_dim, self.cfg, self.device = obs_dim, act_dim, cfg, device
+        self.target_entropy = -float(act_dim)
+        self.build()
+
+    def build(self) -> None:
+        """Brand-new networks, targets, temperature and optimiser state (a reset uses this too)."""
+        cfg = self.cfg
+        self.actor = Actor(self.obs_dim, self.act_dim, cfg.hidden).to(self.device)
+        self.critic = TwinCritic(self.obs_dim, self.act_dim, cfg.hidden).to(self.device)
+        self.critic_target = TwinCritic(self.obs_dim, self.act_dim, cfg.hidden).to(self.device)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.critic_target.requires_grad_(False)
+        self.actor_flat: FlatParameters = flatten_parameters(self.actor)
+        self.critic_flat: FlatParameters = flatten_parameters(self.critic)
+        self.target_flat: FlatParameters = flatten_parameters(self.critic_target)
+        self.actor_tape, self.critic_tape = LayerTape(self.actor), LayerTape(self.critic)
+        self.log_alpha = torch.zeros(1, device=self.device, requires_grad=True)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr)
+
+    @property
+    def alpha(self) -> float:
+        return float(self.log_alpha.detach().exp())
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, *, deterministic: bool) -> np.ndarray:
+        o = torch.as_tensor(obs, device=self.device).unsqueeze(0)
+        if deterministic:
+            mean, _ = self.actor(o)
+            return torch.tanh(mean)[0].cpu().numpy()
+        return self.actor.sample(o)[0][0].cpu().numpy()
+
+    # --- the Fisher of each network -----------------------------------------------------------
+
+    def _critic_output_grads(self, q1: torch.Tensor, q2: torch.Tensor, y: torch.Tensor,
+                             kind: str) -> list[torch.Tensor]:
+        """Per-sample ∂ℓ/∂Q for the critic Fisher of ``kind`` (loss ℓ = ½ (Q − target)²)."""
+        if kind == "mc":  # target ~ N(Q, 1): ∂ℓ/∂Q = −ε, ε ~ N(0, 1)
+            return [torch.randn_like(q1), torch.randn_like(q2)]
+        if kind == "exact":  # Gauss-Newton: E[(∂Q/∂θ)²]
+            return [torch.ones_like(q1), torch.ones_like(q2)]
+        return [(q1 - y).detach(), (q2 - y).detach()]  # empirical: the replay TD targets
+
+    def _critic_fisher(self, q1: torch.Tensor, q2: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        grads = self._critic_output_grads(q1, q2, y, self.cfg.fisher)
+        return self.critic_tape.sum_grad_squared([q1, q2], grads).div_(q1.shape[0])
+
+    def _actor_fisher(self, u: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+        """E[(∇φ log π(a|s))²] with a ~ π(·|s): the score of the sampled pre-tanh action."""
+        score = Actor.gaussian_log_prob(u.detach(), mean, log_std)
+        return self.actor_tape.sum_grad_squared([score], [torch.ones_like(score)]).div_(u.shape[0])
+
+    @torch.no_grad()
+    def _td_target(self, batch: Batch) -> torch.Tensor:
+        next_action, next_logp, *_ = self.actor.sample(batch.next_obs)
+        tq1, tq2 = self.critic_target(batch.next_obs, next_action)
+        soft_q = torch.min(tq1, tq2) - self.log_alpha.exp() * next_logp
+        return batch.reward + self.cfg.gamma * (1.0 - batch.terminated) * soft_q
+
+    def fisher(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """The diagonal Fisher of (critic, actor) on ``batch``, without updating anything."""
+        y = self._td_target(batch)
+        with self.critic_tape:
+            q1, q2 = self.critic(batch.obs, batch.action)
+        with self.actor_tape:
+            _, _, u, mean, log_std = self.actor.sample(batch.obs)
+        return self._critic_fisher(q1, q2, y), self._actor_fisher(u, mean, log_std)
+
+    # --- one update ---------------------------------------------------------------------------
+
+    def update(self, batch: Batch, *, update_target: bool, critic_fisher: bool = False,
+               actor_fisher: bool = False) -> UpdateResult:
+        """One SAC gradient step on critics, actor and temperature.
+
+        With ``critic_fisher``/``actor_fisher`` it also returns that network's diagonal Fisher on
+        this batch, from this update's own forward pass, at the weights just before the step.
+        """
+        fisher_seconds = 0.0
+        y = self._td_target(batch)
+        with self.critic_tape if critic_fisher else contextlib.nullcontext():
+            q1, q2 = self.critic(batch.obs, batch.action)
+        critic_loss = 0.5 * ((q1 - y).square().mean() + (q2 - y).square().mean())
+        cf = None
+        if critic_fisher:
+            t0 = time.perf_counter()
+            cf = self._critic_fisher(q1, q2, y)
+            fisher_seconds += time.perf_counter() - t0
+        self.critic_flat.zero_grad()
+        critic_loss.backward()
+        self.critic_opt.step()
+
+        with self.actor_tape if actor_fisher else contextlib.nullcontext():
+            action, logp, u, mean, log_std = self.actor.sample(batch.obs)
+        qa1, qa2 = self.critic(batch.obs, action)
+        alpha = self.log_alpha.detach().exp()
+        actor_loss = (alpha * logp - torch.min(qa1, qa2)).mean()
+        af = None
+        if actor_fisher:
+            t0 = time.perf_counter()
+            af = self._actor_fisher(u, mean, log_std)
+            fisher_seconds += time.perf_counter() - t0
+        self.actor_flat.zero_grad()
+        actor_loss.backward()
+        self.actor_opt.step()
+
+        alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
+        self.alpha_opt.zero_grad(set_to_none=False)
+        alpha_loss.backward()
+        self.alpha_opt.step()
+
+        if update_target:
+            with torch.no_grad():
+                self.target_flat.params.lerp_(self.critic_flat.params, self.cfg.tau)
+        return UpdateResult(critic_loss.item(), actor_loss.item(), alpha.item(), cf, af,
+                            fisher_seconds)
+
+    # --- checkpoints --------------------------------------------------------------------------
+
+    def state_dict(self) -> dict[str, object]:
+        return {
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "critic_target": self.critic_target.state_dict(),
+            "log_alpha": self.log_alpha.detach().clone(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "alpha_opt": self.alpha_opt.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict[str, object]) -> None:
+        self.actor.load_state_dict(state["actor"])  # type: ignore[arg-type]
+        self.critic.load_state_dict(state["critic"])  # type: ignore[arg-type]
+        self.critic_target.load_state_dict(state["critic_target"])  # type: ignore[arg-type]
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])  # type: ignore[arg-type]
+        self.actor_opt.load_state_dict(state["actor_opt"])  # type: ignore[arg-type]
+        self.critic_opt.load_state_dict(state["critic_opt"])  # type: ignore[arg-type]
+        self.alpha_opt.load_state_dict(state["alpha_opt"])  # type: ignore[arg-type]

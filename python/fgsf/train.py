@@ -1,0 +1,353 @@
+"""One training run: environment → replay → SAC update → intervention → metrics → run directory.
+
+The run directory ``OUT/TASK/METHOD/seedN`` holds ``config.json``, ``metrics.csv``,
+``tensorboard/``, ``checkpoints/`` and, at the end, ``summary.json``. A run stopped by SIGINT
+or SIGTERM checkpoints first; one killed outright resumes from its last checkpoint. Either way
+``--resume`` continues it exactly: on the CPU, ``metrics.csv`` comes out as an uninterrupted
+run's, apart from the wall-clock ``time_*`` columns.
+
+Determinism: every random draw comes from a generator seeded from ``--seed`` and saved in each
+checkpoint (python, numpy, torch, the task's random state, the scrub kernel's generator).
+A checkpoint taken mid-episode stores the episode's actions; resuming replays them in a task
+reset from the saved random state, which recreates the physics exactly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import random
+import signal
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import fgsf
+from fgsf import checkpoint
+from fgsf.config import TrainConfig
+from fgsf.envs import DMCEnv
+from fgsf.interventions import make_intervention
+from fgsf.metrics import (
+    COLUMNS,
+    MetricsLog,
+    dormant_fraction,
+    layer_gaussians,
+    phase_analysis,
+    policy_kl,
+    relu_outputs,
+    weight_kl,
+)
+from fgsf.replay import ReplayBuffer
+from fgsf.sac import SAC, UpdateResult
+
+__all__ = ["RunInterrupted", "Trainer", "TrainingDiverged", "resolve_device"]
+
+FORMAT = "fgsf-train-1"
+TIMERS = ("env", "update", "fisher", "scrub", "eval", "diagnostics")
+
+
+class TrainingDiverged(RuntimeError):
+    """A loss or a parameter became NaN or infinite; the last good checkpoint is kept."""
+
+
+class RunInterrupted(Exception):
+    """SIGINT or SIGTERM arrived; a checkpoint of the current step was written."""
+
+    def __init__(self, signum: int, step: int, run_dir: Path) -> None:
+        super().__init__(f"stopped by {signal.Signals(signum).name} at step {step}; "
+                         f"resume with: fgsf train --resume {run_dir}")
+        self.signum = signum
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {name}: CUDA is not available on this machine")
+    return device
+
+
+def _random_state_to_dict(state: tuple) -> dict[str, object]:  # type: ignore[type-arg]
+    name, keys, pos, has_gauss, cached = state
+    return {"name": name, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+            "has_gauss": int(has_gauss), "cached": float(cached)}
+
+
+def _random_state_from_dict(d: dict) -> tuple:  # type: ignore[type-arg]
+    return (d["name"], d["keys"].numpy().astype(np.uint32), d["pos"], d["has_gauss"], d["cached"])
+
+
+class Trainer:
+    """Sets up (or resumes) a run and trains it to ``cfg.steps`` environment steps."""
+
+    def __init__(self, cfg: TrainConfig, *, resume: bool = False, progress: bool | None = None) -> None:
+        cfg.validate()
+        self.cfg, self.run_dir, self.progress = cfg, cfg.run_dir(), progress
+        self.device = resolve_device(cfg.device)
+        torch.set_num_threads(cfg.torch_threads)
+        fgsf.set_num_threads(cfg.torch_threads)
+        random.seed(cfg.seed)
+        torch.manual_seed(cfg.seed)
+        fgsf.manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)  # exploration and replay sampling
+        self.diag_rng = np.random.default_rng([cfg.seed, 1])  # diagnostics only
+        self.env = DMCEnv(cfg.task, cfg.seed)
+        self.eval_env = DMCEnv(cfg.task, cfg.seed + 1)
+        self.buffer = ReplayBuffer(cfg.buffer_size, self.env.obs_dim, self.env.act_dim)
+        self.agent = SAC(self.env.obs_dim, self.env.act_dim, cfg, self.device)
+        self.intervention = make_intervention(cfg)
+        self.target_every = max(1, round(cfg.replay_ratio))
+        self.step = self.updates = self.resets = self.evals = 0
+        self.update_credit = 0.0
+        self.episode_return, self.last_return, self.last_eval = 0.0, math.nan, math.nan
+        self.timers = dict.fromkeys(TIMERS, 0.0)
+        self.loss_sums = {"critic_loss": 0.0, "actor_loss": 0.0, "n": 0.0}
+        self.probe: dict[str, torch.Tensor] | None = None
+        self.previous: dict[str, object] = {}
+        self._stop_signal: int | None = None
+        if resume:
+            self._restore()
+        else:
+            self._start()
+
+    # --- setup ----------------------------------------------------------------------------
+
+    def _start(self) -> None:
+        if (self.run_dir / "config.json").exists():
+            raise FileExistsError(f"{self.run_dir} already holds a run; resume it with "
+                                  f"fgsf train --resume {self.run_dir}, or choose another --out")
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        (self.run_dir / "config.json").write_text(self.cfg.to_json())
+        self.log = MetricsLog(self.run_dir, tensorboard=self.cfg.tensorboard)
+        self._new_episode()
+
+    def _new_episode(self) -> None:
+        self.episode_start_state = self.env.random.get_state()
+        self.episode_actions: list[np.ndarray] = []
+        self.obs = self.env.reset()
+
+    def _restore(self) -> None:
+        state = checkpoint.load_latest(self.run_dir, map_location=self.device)
+        self.agent.load_state_dict(state["agent"])  # type: ignore[arg-type]
+        self.buffer.load_state_dict(state["replay"])  # type: ignore[arg-type]
+        for name in ("step", "updates", "resets", "evals", "update_credit", "episode_return",
+                     "last_return", "last_eval", "timers", "loss_sums", "probe", "previous"):
+            setattr(self, name, state[name])
+        rngs = state["rng"]
+        random.setstate((rngs["python"][0], tuple(rngs["python"][1]), rngs["python"][2]))
+        self.rng.bit_generator.state = rngs["numpy"]
+        self.diag_rng.bit_generator.state = rngs["diag"]
+        torch.set_rng_state(rngs["torch"])
+        fgsf.set_rng_state(tuple(rngs["fgsf"]))
+        # Recreate the episode in progress: reset from its saved random state, replay its actions.
+        self.env.random.set_state(_random_state_from_dict(state["episode_start_state"]))
+        self._new_episode()
+        for action in state["episode_actions"].numpy():
+            self.obs = self.env.step(action).obs
+            self.episode_actions.append(action)
+        if not np.array_equal(self.obs, state["obs"].numpy()):
+            raise checkpoint.CheckpointError(f"{self.run_dir}: replaying the episode in progress did not "
+                                             "reproduce the saved observation (different MuJoCo build?)")
+        self.log = MetricsLog(self.run_dir, rows=int(state["metrics_rows"]), tensorboard=self.cfg.tensorboard)
+
+    def _payload(self) -> dict[str, object]:
+        py = random.getstate()
+        return {
+            "format": FORMAT,
+            "config": dataclasses.asdict(self.cfg),
+            "agent": self.agent.state_dict(),
+            "replay": self.buffer.state_dict(),
+            "step": self.step, "updates": self.updates, "resets": self.resets, "evals": self.evals,
+            "update_credit": self.update_credit, "episode_return": self.episode_return,
+            "last_return": self.last_return, "last_eval": self.last_eval,
+            "timers": dict(self.timers), "loss_sums": dict(self.loss_sums),
+            "probe": self.probe, "previous": self.previous,
+            "metrics_rows": self.log.rows,
+            "obs": torch.from_numpy(self.obs.copy()),
+            "episode_actions": torch.from_numpy(
+                np.array(self.episode_actions, dtype=np.float32).reshape(-1, self.env.act_dim)),
+            "episode_start_state": _random_state_to_dict(self.episode_start_state),
+            "rng": {"python": [py[0], list(py[1]), py[2]], "numpy": self.rng.bit_generator.state,
+                    "diag": self.diag_rng.bit_generator.state, "torch": torch.get_rng_state(),
+                    "fgsf": list(fgsf.get_rng_state())},
+        }
+
+    # --- the loop -------------------------------------------------------------------------
+
+    @contextmanager
+    def _timed(self, name: str):  # type: ignore[no-untyped-def]
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timers[name] += time.perf_counter() - t0
+
+    def _env_step(self) -> None:
+        cfg = self.cfg
+        with self._timed("env"):
+            if self.step < cfg.learning_starts:
+                action = self.rng.uniform(-1.0, 1.0, self.env.act_dim).astype(np.float32)
+            else:
+                action = self.agent.act(self.obs, deterministic=False)
+            result = self.env.step(action)
+            self.buffer.add(self.obs, action, result.reward, result.obs, result.terminated)
+            self.episode_actions.append(action)
+            self.episode_return += result.reward
+            self.obs = result.obs
+            self.step += 1
+            if result.terminated or result.truncated:
+                self.last_return, self.episode_return = self.episode_return, 0.0
+                self._new_episode()
+
+    def _check_finite(self, what: str, value: float | torch.Tensor, network: str) -> None:
+        ok = math.isfinite(value) if isinstance(value, float) else bool(torch.isfinite(value).all())
+        if not ok:
+            raise TrainingDiverged(f"step {self.step}: {what} of the {network} is not finite; "
+                                   f"the last good checkpoint in {self.run_dir / 'checkpoints'} is kept")
+
+    def _update(self) -> None:
+        self.updates += 1
+        want_critic, want_actor = self.intervention.wants_fisher(self.updates)
+        t0 = time.perf_counter()
+        batch = self.buffer.sample(self.cfg.batch_size, self.rng, self.device)
+        result: UpdateResult = self.agent.update(
+            batch, update_target=self.updates % self.target_every == 0,
+            critic_fisher=want_critic, actor_fisher=want_actor)
+        self.timers["update"] += time.perf_counter() - t0 - result.fisher_seconds
+        self.timers["fisher"] += result.fisher_seconds
+        self._check_finite("loss", result.critic_loss, "critic")
+        self._check_finite("loss", result.actor_loss, "actor")
+        with self._timed("scrub"):
+            changed = self.intervention.after_update(self.agent, result, self.updates)
+        for name in changed:
+            flat = self.agent.critic_flat if name == "critic" else self.agent.actor_flat
+            self._check_finite("a parameter", flat.params, name)
+        self.loss_sums["critic_loss"] += result.critic_loss
+        self.loss_sums["actor_loss"] += result.actor_loss
+        self.loss_sums["n"] += 1
+
+    def _evaluate(self) -> float:
+        with self._timed("eval"):
+            # A fresh, fixed random state per evaluation: nothing to checkpoint, nothing perturbed.
+            self.eval_env.random.seed(self.cfg.seed * 100_003 + self.evals)
+            self.evals += 1
+            returns = []
+            for _ in range(self.cfg.eval_episodes):
+                obs, total, done = self.eval_env.reset(), 0.0, False
+                while not done:
+                    r = self.eval_env.step(self.agent.act(obs, deterministic=True))
+                    obs, total, done = r.obs, total + r.reward, r.terminated or r.truncated
+                returns.append(total)
+            return float(np.mean(returns))
+
+    @torch.no_grad()
+    def _plasticity(self) -> dict[str, float]:
+        agent = self.agent
+        assert self.probe is not None
+        obs, act = self.probe["obs"], self.probe["action"]
+        critic_h, actor_h = relu_outputs(agent.critic, obs, act), relu_outputs(agent.actor, obs)
+        now = {"critic": layer_gaussians(agent.critic), "actor": layer_gaussians(agent.actor),
+               "policy": agent.actor(obs)}
+        prev = self.previous
+        row = {
+            "dormant_critic": dormant_fraction(critic_h, 0.1),
+            "dormant_actor": dormant_fraction(actor_h, 0.1),
+            "dormant_critic_0025": dormant_fraction(critic_h, 0.025),
+            "dormant_actor_0025": dormant_fraction(actor_h, 0.025),
+            "kl_critic": weight_kl(prev["critic"], now["critic"]) if prev else math.nan,
+            "kl_actor": weight_kl(prev["actor"], now["actor"]) if prev else math.nan,
+            "policy_kl": policy_kl(prev["policy"], now["policy"]) if prev else math.nan,
+        }
+        self.previous = now
+        return row
+
+    def _diagnostics(self) -> dict[str, float]:
+        with self._timed("diagnostics"), torch.random.fork_rng(devices=[]):
+            # fork_rng: the diagnostics draw torch noise but leave training's stream untouched.
+            if self.probe is None:  # drawn once, at the first log step, then fixed for the run
+                probe = self.buffer.sample(self.cfg.probe_size, self.diag_rng, self.device)
+                self.probe = {"obs": probe.obs, "action": probe.action}
+            batch = self.buffer.sample(self.cfg.batch_size, self.diag_rng, self.device)
+            critic_f, actor_f = self.agent.fisher(batch)
+            row = {"trace_critic": float(critic_f.sum(dtype=torch.float64)),
+                   "trace_actor": float(actor_f.sum(dtype=torch.float64)), **self._plasticity()}
+        return row
+
+    def _log(self, bar) -> None:  # type: ignore[no-untyped-def]
+        n = self.loss_sums["n"]
+        row = {
+            "step": self.step, "updates": self.updates, "episode_return": self.last_return,
+            "eval_return": self.last_eval, **self._diagnostics(), "alpha": self.agent.alpha,
+            "critic_loss": self.loss_sums["critic_loss"] / n if n else math.nan,
+            "actor_loss": self.loss_sums["actor_loss"] / n if n else math.nan,
+            **{f"time_{k}": v for k, v in self.timers.items()},
+            "time_total": sum(self.timers.values()), "resets": self.resets,
+        }
+        self.loss_sums = {"critic_loss": 0.0, "actor_loss": 0.0, "n": 0.0}
+        self.log.write(row)
+        bar.set_postfix(ret=f"{row['episode_return']:.1f}", eval=f"{row['eval_return']:.1f}",
+                        trF=f"{row['trace_critic']:.3g}", refresh=False)
+
+    def _on_signal(self, signum: int, _frame: object) -> None:
+        self._stop_signal = signum
+
+    def run(self) -> dict[str, object]:
+        """Trains to ``cfg.steps``; returns (and writes) the run's summary."""
+        from tqdm import tqdm
+
+        cfg = self.cfg
+        handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        # progress None: a bar on a terminal only (tqdm's own rule).
+        bar = tqdm(total=cfg.steps, initial=self.step, unit="step",
+                   disable=None if self.progress is None else not self.progress, desc=f"{cfg.task} {cfg.method} seed{cfg.seed}", dynamic_ncols=True)
+        try:
+            while self.step < cfg.steps:
+                self._env_step()
+                if self.step > cfg.learning_starts:
+                    self.update_credit += cfg.replay_ratio
+                    while self.update_credit >= 1.0:
+                        self.update_credit -= 1.0
+                        self._update()
+                with self._timed("scrub"):
+                    if self.intervention.after_env_step(self.agent, self.step):
+                        self.resets += 1
+                if self.step % cfg.eval_every == 0:
+                    self.last_eval = self._evaluate()
+                if self.step % cfg.log_every == 0:
+                    self._log(bar)
+                bar.update(1)
+                if self.step % cfg.checkpoint_every == 0 or self._stop_signal is not None:
+                    checkpoint.save(self.run_dir, self.step, self._payload())
+                    if self._stop_signal is not None:
+                        raise RunInterrupted(self._stop_signal, self.step, self.run_dir)
+            if not checkpoint.has_checkpoint(self.run_dir) or self.step % cfg.checkpoint_every:
+                checkpoint.save(self.run_dir, self.step, self._payload())
+            summary = self.summary()
+            (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+            return summary
+        finally:
+            bar.close()
+            self.log.close()
+            for s, h in handlers.items():
+                signal.signal(s, h)
+
+    def summary(self) -> dict[str, object]:
+        """Final evaluation, the primacy-bias phase analysis of both traces, overhead fractions."""
+        data = np.genfromtxt(self.log.path, delimiter=",", names=True)
+        data = np.atleast_1d(data)
+        total = sum(self.timers.values())
+        return {
+            "task": self.cfg.task, "method": self.cfg.method, "seed": self.cfg.seed,
+            "steps": self.step, "updates": self.updates, "resets": self.resets,
+            "final_eval_return": self.last_eval,
+            "phases": {net: phase_analysis(data["step"], data[f"trace_{net}"])
+                       for net in ("critic", "actor")},
+            "time_seconds": dict(self.timers, total=total),
+            "overhead_fraction": {k: (v / total if total else math.nan) for k, v in self.timers.items()},
+            "columns": list(COLUMNS),
+        }
