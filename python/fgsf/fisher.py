@@ -5,7 +5,7 @@ gradient is ``δ_i a_iᵀ``, so the sum of their squares is ``(δ²)ᵀ(a²)`` (
 the bias's is ``Σ_i δ_i²``. ``nn.LayerNorm`` is the same with the normalised input ``x̂_i``:
 ``Σ_i (δ_i x̂_i)²``. Both need only the layer inputs of one forward pass and the gradients with
 respect to the layer outputs, which one ``torch.autograd.grad`` call gives for every layer at
-once. Any other parameterised module falls back to ``torch.func`` per-sample gradients.
+once. Any other parameterised module falls back to ``torch.func.jacrev``.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from collections.abc import Callable, Sequence
 
 import torch
 from torch import nn
-from torch.func import functional_call, grad, vmap
+from torch.func import functional_call, jacrev
 
 __all__ = ["LayerTape", "sum_grad_squared"]
 
@@ -104,15 +104,14 @@ class LayerTape:
 
 def _sum_grad_squared_func(model: nn.Module, inputs: tuple[torch.Tensor, ...],
                            per_sample_loss: Callable[[object], torch.Tensor]) -> torch.Tensor:
-    names = [name for name, _ in model.named_parameters()]
+    """Row i of the Jacobian of the loss vector is ∂ℓ_i/∂θ: one vectorised reverse pass."""
     params = {name: p.detach() for name, p in model.named_parameters()}
 
-    def loss_one(p: dict[str, torch.Tensor], *row: torch.Tensor) -> torch.Tensor:
-        out = functional_call(model, p, tuple(x.unsqueeze(0) for x in row))
-        return per_sample_loss(out).reshape(())
+    def losses(p: dict[str, torch.Tensor]) -> torch.Tensor:
+        return per_sample_loss(functional_call(model, p, inputs))
 
-    grads = vmap(grad(loss_one), in_dims=(None, *([0] * len(inputs))))(params, *inputs)
-    return torch.cat([grads[name].square().sum(0).reshape(-1) for name in names])
+    jac = jacrev(losses)(params)
+    return torch.cat([jac[name].square().sum(0).reshape(-1) for name in params])
 
 
 def sum_grad_squared(model: nn.Module, inputs: torch.Tensor | tuple[torch.Tensor, ...],
@@ -126,7 +125,7 @@ def sum_grad_squared(model: nn.Module, inputs: torch.Tensor | tuple[torch.Tensor
 
     Exact and cheap (one forward, one backward to the layer outputs, one matrix product per
     layer) when every parameter is in ``nn.Linear`` or ``nn.LayerNorm`` applied once to 2-D
-    input; otherwise per-sample gradients from ``torch.func``. Divide by B for the Fisher.
+    input; otherwise the Jacobian of the losses from ``torch.func.jacrev`` (memory B × #params). Divide by B for the Fisher.
     """
     inputs = inputs if isinstance(inputs, tuple) else (inputs,)
     if _has_rule_for_every_parameter(model):

@@ -1,0 +1,53 @@
+"""Shared helpers for the harness tests: tiny, fast configurations of real runs."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from fgsf.config import TrainConfig
+
+# Every test process trains on one core, like each worker of a study.
+torch.set_num_threads(1)
+
+TINY = {
+    "task": "cartpole-balance", "steps": 900, "learning_starts": 300, "eval_every": 300,
+    "eval_episodes": 1, "log_every": 150, "checkpoint_every": 300, "hidden": (32, 32),
+    "batch_size": 32, "buffer_size": 10_000, "probe_size": 64, "torch_threads": 1,
+    "reset_every": 500, "tensorboard": False,
+}
+
+
+@pytest.fixture
+def tiny_config(tmp_path: Path):
+    """A factory of small real configs writing under the test's own directory."""
+
+    def make(**overrides: object) -> TrainConfig:
+        return TrainConfig(**{**TINY, "out": str(tmp_path / "runs"), **overrides})
+
+    return make
+
+
+def tiny_flags(cfg: TrainConfig) -> list[str]:
+    """The ``fgsf train`` flags that recreate ``cfg``."""
+    flags = []
+    for name, value in vars(cfg).items():
+        flag = "--" + name.replace("_", "-")
+        if isinstance(value, bool):
+            flags.append(flag if value else "--no-" + flag[2:])
+        elif isinstance(value, tuple):
+            flags += [flag, *map(str, value)]
+        else:
+            flags += [flag, "none" if value is None else str(value)]
+    return flags
+
+
+def run_cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "RAYON_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, "-m", "fgsf.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, env=env)

@@ -1,0 +1,98 @@
+"""Reset, FGSF and Gaussian noise act on the right networks at the right times."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from fgsf.config import TrainConfig
+from fgsf.interventions import make_intervention
+from fgsf.replay import Batch
+from fgsf.sac import SAC
+
+CPU = torch.device("cpu")
+
+
+def setup(**cfg: object) -> tuple[SAC, object, TrainConfig]:
+    torch.manual_seed(0)
+    config = TrainConfig(hidden=(32, 32), **cfg)
+    return SAC(6, 2, config, CPU), make_intervention(config), config
+
+
+def batch(seed: int) -> Batch:
+    g = torch.Generator().manual_seed(seed)
+    return Batch(torch.randn(64, 6, generator=g), torch.rand(64, 2, generator=g) * 2 - 1,
+                 torch.randn(64, generator=g), torch.randn(64, 6, generator=g), torch.zeros(64))
+
+
+def run_updates(agent: SAC, intervention, n: int) -> list[list[str]]:
+    changed = []
+    for i in range(1, n + 1):
+        want_c, want_a = intervention.wants_fisher(i)
+        result = agent.update(batch(i), update_target=True, critic_fisher=want_c, actor_fisher=want_a)
+        changed.append(intervention.after_update(agent, result, i))
+    return changed
+
+
+def test_sac_does_nothing():
+    agent, intervention, _ = setup(method="sac")
+    assert all(c == [] for c in run_updates(agent, intervention, 12))
+    assert not intervention.after_env_step(agent, 200_000)
+
+
+def test_reset_builds_a_brand_new_agent_on_schedule():
+    agent, intervention, _ = setup(method="reset", reset_every=100)
+    run_updates(agent, intervention, 3)
+    old = (agent.actor_flat.params.clone(), agent.critic_flat.params.clone(), agent.alpha)
+    assert not intervention.after_env_step(agent, 99)
+    assert intervention.after_env_step(agent, 100)
+    assert not torch.equal(agent.actor_flat.params, old[0])
+    assert not torch.equal(agent.critic_flat.params, old[1])
+    assert torch.equal(agent.critic_flat.params, agent.target_flat.params)
+    assert agent.alpha == 1.0 and old[2] != 1.0
+    assert agent.critic_opt.state_dict()["state"] == {}  # optimiser state is gone too
+
+
+def test_fgsf_scrubs_every_n_updates_only_the_chosen_networks():
+    for scrub, networks in (("both", ["critic", "actor"]), ("critic", ["critic"]), ("actor", ["actor"])):
+        agent, intervention, _ = setup(method="fgsf", scrub=scrub, scrub_every=5, max_std=0.01)
+        changed = run_updates(agent, intervention, 10)
+        assert [i + 1 for i, c in enumerate(changed) if c] == [5, 10]
+        assert changed[4] == networks
+        assert intervention.wants_fisher(5) == ("critic" in networks, "actor" in networks)
+        assert intervention.wants_fisher(4) == (False, False)
+
+
+def test_fgsf_noise_is_the_fisher_shaped_scrub():
+    agent, intervention, cfg = setup(method="fgsf", scrub="critic", scrub_every=1, max_std=0.05, lam=1e-3)
+    import fgsf
+
+    result = agent.update(batch(0), update_target=True, critic_fisher=True)
+    before = agent.critic_flat.params.clone()
+    fgsf.manual_seed(9)
+    intervention.after_update(agent, result, 1)
+    delta = agent.critic_flat.params - before
+    twin = before.clone()
+    fgsf.manual_seed(9)
+    fgsf.scrub_(twin, result.critic_fisher, cfg.lam, damping=cfg.damping, max_std=cfg.max_std)
+    assert torch.equal(agent.critic_flat.params, twin)
+    assert float(delta.abs().max()) <= 0.05 * 6  # capped std: no draw beyond 6 sigma here
+
+
+def test_gaussian_variance_follows_the_parameter_mean():
+    agent, intervention, _ = setup(method="gaussian", scrub="critic", scrub_every=1)
+    result = agent.update(batch(0), update_target=True)
+    before = agent.critic_flat.params.clone()
+    intervention.after_update(agent, result, 1)
+    delta = agent.critic_flat.params - before
+    want_std = math.sqrt(0.001 * abs(float(before.mean(dtype=torch.float64))))
+    n = delta.numel()
+    # The sample std of n normal draws is within 5 standard errors (std / sqrt(2n)).
+    assert abs(float(delta.std()) - want_std) < 5 * want_std / math.sqrt(2 * n)
+
+    agent, intervention, _ = setup(method="gaussian", noise_std=0.02, scrub="actor", scrub_every=1)
+    before = agent.actor_flat.params.clone()
+    intervention.after_update(agent, agent.update(batch(0), update_target=True), 1)
+    delta = agent.actor_flat.params - before
+    assert abs(float(delta.std()) - 0.02) < 5 * 0.02 / math.sqrt(2 * delta.numel()) + 1e-3

@@ -1,0 +1,119 @@
+"""Each diagnostic against a direct computation."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from fgsf.metrics import (
+    COLUMNS,
+    MetricsLog,
+    dormant_fraction,
+    layer_gaussians,
+    phase_analysis,
+    policy_kl,
+    relu_outputs,
+    weight_kl,
+)
+
+
+def test_dormant_fraction_by_hand():
+    # Layer 1: mean |h| per neuron = [1, 1, 1, 0.05] → scores [1.29, 1.29, 1.29, 0.065]: one dormant.
+    h1 = torch.tensor([[1.0, -1.0, 1.0, 0.05], [1.0, 1.0, -1.0, -0.05]])
+    # Layer 2: all equal → none dormant.
+    h2 = torch.ones(2, 6)
+    assert dormant_fraction([h1, h2], 0.1) == pytest.approx(1 / 10)
+    assert dormant_fraction([h1, h2], 0.025) == 0.0
+    assert dormant_fraction([torch.zeros(3, 4)], 0.1) == 1.0  # a dead layer is all dormant
+
+
+def test_relu_outputs_are_the_hidden_activations():
+    torch.manual_seed(0)
+    net = nn.Sequential(nn.Linear(3, 5), nn.ReLU(), nn.Linear(5, 4), nn.ReLU(), nn.Linear(4, 1))
+    x = torch.randn(7, 3)
+    h = relu_outputs(net, x)
+    assert [t.shape for t in h] == [(7, 5), (7, 4)]
+    torch.testing.assert_close(h[0], torch.relu(net[0](x)))
+
+
+def test_weight_kl_against_the_closed_form():
+    torch.manual_seed(1)
+    net = nn.Sequential(nn.Linear(4, 8), nn.ReLU(), nn.Linear(8, 2))
+    before = layer_gaussians(net)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.mul_(1.3).add_(0.1)
+    after = layer_gaussians(net)
+    want = 0.0
+    for i, m in enumerate(m for m in net if isinstance(m, nn.Linear)):
+        w1 = torch.cat([m.weight.reshape(-1), m.bias]).detach().double()
+        w0 = (w1 - 0.1) / 1.3
+        m0, v0, m1, v1 = w0.mean(), w0.var(unbiased=False), w1.mean(), w1.var(unbiased=False)
+        want += float(0.5 * (math.log(v1 / v0) + (v0 + (m0 - m1) ** 2) / v1 - 1))
+        assert torch.allclose(before[i], torch.stack([m0, v0]))
+    assert weight_kl(before, after) == pytest.approx(want, rel=1e-6)  # w0 rebuilt from float32 w1
+    assert weight_kl(after, after) == 0.0
+
+
+def test_policy_kl_against_the_closed_form():
+    m0, s0 = torch.tensor([[0.0, 1.0]]), torch.tensor([[0.0, math.log(2.0)]])
+    m1, s1 = torch.tensor([[1.0, 1.0]]), torch.tensor([[0.0, 0.0]])
+    # dim 1: KL(N(0,1)||N(1,1)) = 0.5; dim 2: KL(N(1,4)||N(1,1)) = 0.5 (ln 1/4 + 4 - 1) = 0.8069
+    want = 0.5 + 0.5 * (math.log(0.25) + 4 - 1)
+    assert policy_kl((m0, s0), (m1, s1)) == pytest.approx(want)
+
+
+def synthetic(kind: str) -> tuple[np.ndarray, np.ndarray]:
+    steps = np.arange(1, 201) * 1000.0
+    x = steps / steps[-1]
+    rng = np.random.default_rng(0)
+    noise = 10 ** rng.normal(0, 0.03, len(x))
+    if kind == "rise-fall":  # memorisation to a peak at 30% of training, then reorganisation
+        log_tr = 5 + 1.5 * np.exp(-((x - 0.3) / 0.12) ** 2) - 0.5 * x
+    elif kind == "rising":
+        log_tr = 5 + 1.5 * x
+    else:  # flat
+        log_tr = np.full_like(x, 5.0)
+    return steps, 10**log_tr * noise
+
+
+def test_phase_analysis_finds_the_primacy_bias_peak():
+    steps, trace = synthetic("rise-fall")
+    result = phase_analysis(steps, trace)
+    assert result["present"] is True
+    assert abs(result["peak_step"] - 0.3 * 200_000) < 10_000
+    assert result["window"] == 51 and result["order"] == 2
+    assert result["max_slope_per_step"] > 0 > result["min_slope_per_step"]
+    for kind in ("rising", "flat"):
+        assert phase_analysis(*synthetic(kind))["present"] is False, kind
+
+
+def test_phase_analysis_with_few_points():
+    result = phase_analysis(np.array([1.0, 2.0, 3.0]), np.array([1.0, 2.0, np.nan]))
+    assert result["present"] is False and result["points"] == 2
+
+
+def row(step: int) -> dict[str, float]:
+    return {**{c: float(step) for c in COLUMNS}, "step": step, "updates": step, "resets": 0}
+
+
+def test_metrics_log_truncates_to_the_checkpointed_position(tmp_path):
+    log = MetricsLog(tmp_path, tensorboard=False)
+    for s in (1, 2, 3, 4):
+        log.write(row(s))
+    log.close()
+    again = MetricsLog(tmp_path, rows=2, tensorboard=False)
+    again.write(row(30))
+    again.close()
+    lines = (tmp_path / "metrics.csv").read_text().splitlines()
+    assert lines[0] == ",".join(COLUMNS) and [ln.split(",")[0] for ln in lines[1:]] == ["1", "2", "30"]
+    with pytest.raises(ValueError, match="has 3 rows but the checkpoint expects 5"):
+        MetricsLog(tmp_path, rows=5, tensorboard=False)
+    log = MetricsLog(tmp_path, tensorboard=False)
+    with pytest.raises(KeyError, match="lacks"):
+        log.write({"step": 1})
+    log.close()

@@ -1,0 +1,167 @@
+"""`fgsf train` end to end on real dm-control tasks, with tiny budgets."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import run_cli, tiny_flags
+from fgsf.metrics import COLUMNS, TIME_COLUMNS
+from fgsf.train import Trainer
+
+
+def read_metrics(run_dir: Path) -> np.ndarray:
+    return np.atleast_1d(np.genfromtxt(run_dir / "metrics.csv", delimiter=",", names=True))
+
+
+def assert_same_metrics(a: Path, b: Path) -> None:
+    """Equal row for row in every column but the wall-clock ones."""
+    ma, mb = read_metrics(a), read_metrics(b)
+    assert len(ma) == len(mb)
+    for c in COLUMNS:
+        if c not in TIME_COLUMNS:
+            assert np.array_equal(ma[c], mb[c], equal_nan=True), c
+
+
+@pytest.mark.parametrize("method", ["sac", "reset", "fgsf", "gaussian"])
+def test_each_method_runs_end_to_end(tiny_config, method):
+    cfg = tiny_config(method=method, tensorboard=True)
+    result = run_cli("train", *tiny_flags(cfg))
+    assert result.returncode == 0, result.stderr
+    run_dir = cfg.run_dir()
+    assert run_dir == Path(cfg.out) / "cartpole-balance" / method / "seed0"
+    assert json.loads((run_dir / "config.json").read_text())["method"] == method
+    m = read_metrics(run_dir)
+    assert list(m.dtype.names) == list(COLUMNS)
+    assert m["step"].tolist() == [150, 300, 450, 600, 750, 900]
+    assert np.all(np.isfinite(m["trace_critic"])) and np.all(m["trace_critic"] > 0)
+    assert np.all(np.isfinite(m["eval_return"][1:]))
+    assert m["resets"][-1] == (1 if method == "reset" else 0)
+    if method in ("fgsf", "gaussian"):
+        assert m["time_scrub"][-1] > 0
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["final_eval_return"] == pytest.approx(m["eval_return"][-1])
+    assert set(summary["phases"]) == {"critic", "actor"} and "window" in summary["phases"]["critic"]
+    assert list((run_dir / "tensorboard").glob("events.out.tfevents.*"))
+    assert f"{run_dir}: 900 steps" in result.stdout
+
+
+def test_help_lists_every_flag():
+    out = run_cli("train", "--help").stdout
+    for flag in ("--task", "--method", "--replay-ratio", "--lam", "--scrub-every", "--scrub",
+                 "--fisher", "--reset-every", "--checkpoint-every", "--device", "--torch-threads",
+                 "--max-std", "--damping", "--resume"):
+        assert flag in out
+
+
+@pytest.mark.parametrize("flags,message", [
+    (["--task", "cheetah-fly"], "--task must be a dm-control suite task"),
+    (["--steps", "0"], "--steps must be >= 1"),
+    (["--replay-ratio", "-1"], "--replay-ratio must be > 0"),
+    (["--lam", "-1"], "lam must be finite and >= 0"),
+    (["--max-std", "0"], "max_std must be > 0"),
+    (["--gamma", "1.5"], "--gamma must be in [0, 1)"),
+    (["--hidden", "0"], "--hidden must be one or more widths"),
+])
+def test_invalid_values_are_refused_before_any_work(tmp_path, flags, message):
+    result = run_cli("train", "--out", str(tmp_path / "runs"), *flags)
+    assert result.returncode == 2
+    assert message in result.stderr
+    assert not (tmp_path / "runs").exists()
+
+
+def test_existing_run_is_not_overwritten(tiny_config):
+    cfg = tiny_config(steps=150)
+    assert run_cli("train", *tiny_flags(cfg)).returncode == 0
+    again = run_cli("train", *tiny_flags(cfg))
+    assert again.returncode == 2 and "already holds a run" in again.stderr
+
+
+def test_sigkill_at_any_moment_then_resume_equals_an_uninterrupted_run(tiny_config, tmp_path):
+    straight = tiny_config(method="fgsf", steps=1200, checkpoint_every=200, log_every=100)
+    assert run_cli("train", *tiny_flags(straight)).returncode == 0
+    killed = tiny_config(method="fgsf", steps=1200, checkpoint_every=200, log_every=100,
+                         out=str(tmp_path / "killed"))
+    env = {**os.environ, "RAYON_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "fgsf.cli", "train", *tiny_flags(killed)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    index = killed.run_dir() / "checkpoints" / "LATEST.json"
+    deadline = time.monotonic() + 120
+    while not index.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(random.Random(7).uniform(0.0, 1.5))  # a fixed but arbitrary moment after it
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert read_metrics(killed.run_dir()).size < read_metrics(straight.run_dir()).size
+    resumed = run_cli("train", "--resume", str(killed.run_dir()))
+    assert resumed.returncode == 0, resumed.stderr
+    assert_same_metrics(straight.run_dir(), killed.run_dir())
+
+
+def test_sigterm_checkpoints_the_current_step(tiny_config):
+    cfg = tiny_config(steps=100_000, checkpoint_every=100_000)
+    env = {**os.environ, "RAYON_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "fgsf.cli", "train", *tiny_flags(cfg)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    metrics = cfg.run_dir() / "metrics.csv"
+    deadline = time.monotonic() + 120
+    while (not metrics.exists() or len(metrics.read_text().splitlines()) < 3) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + signal.SIGTERM
+    assert "stopped by SIGTERM at step" in err and f"fgsf train --resume {cfg.run_dir()}" in err
+    step = int(err.split("at step ")[1].split(";")[0])
+    index = json.loads((cfg.run_dir() / "checkpoints" / "LATEST.json").read_text())
+    assert index[0]["step"] == step  # the step it stopped at, not the last periodic one
+
+
+def test_resume_extends_a_finished_run_and_refuses_other_flags(tiny_config):
+    cfg = tiny_config(steps=300)
+    assert run_cli("train", *tiny_flags(cfg)).returncode == 0
+    refused = run_cli("train", "--resume", str(cfg.run_dir()), "--lam", "1e-3")
+    assert refused.returncode == 2 and "only --steps may be given, not --lam" in refused.stderr
+    extended = run_cli("train", "--resume", str(cfg.run_dir()), "--steps", "450")
+    assert extended.returncode == 0, extended.stderr
+    assert read_metrics(cfg.run_dir())["step"].tolist() == [150, 300, 450]
+
+
+def test_corrupted_checkpoint_is_a_clear_error_on_resume(tiny_config):
+    cfg = tiny_config(steps=600, checkpoint_every=300)
+    assert run_cli("train", *tiny_flags(cfg)).returncode == 0
+    newest = cfg.run_dir() / "checkpoints" / "step_000000600.pt"
+    newest.write_bytes(newest.read_bytes()[:1000])
+    result = run_cli("train", "--resume", str(cfg.run_dir()), "--steps", "900")
+    assert result.returncode == 2
+    assert f"checkpoint {newest} is corrupted" in result.stderr
+    assert "step_000000300.pt (step 300) is intact" in result.stderr
+
+
+def test_divergence_stops_with_the_step_and_network(tiny_config):
+    # Noise of std 1e30 from the first injection (update 10, step 310) makes the next critic
+    # loss infinite; the run stops there, keeping the step-300 checkpoint.
+    cfg = tiny_config(method="gaussian", noise_std=1e30, scrub="critic", steps=600)
+    result = run_cli("train", *tiny_flags(cfg))
+    assert result.returncode == 1
+    assert "step 311: loss of the critic is not finite" in result.stderr
+    assert "the last good checkpoint" in result.stderr
+    index = json.loads((cfg.run_dir() / "checkpoints" / "LATEST.json").read_text())
+    assert index[0]["step"] == 300
+
+
+def test_trainer_in_process_matches_the_cli(tiny_config, tmp_path):
+    """The library entry point and the CLI produce the same run."""
+    cfg = tiny_config(steps=450)
+    Trainer(cfg, progress=False).run()
+    other = tiny_config(steps=450, out=str(tmp_path / "cli"))
+    assert run_cli("train", *tiny_flags(other)).returncode == 0
+    assert_same_metrics(cfg.run_dir(), other.run_dir())
