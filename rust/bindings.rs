@@ -169,6 +169,16 @@ fn contiguous<T>(r: Result<T, numpy::AsSliceError>, name: &str) -> PyResult<T> {
     r.map_err(|_| PyValueError::new_err(format!("{name} must be contiguous")))
 }
 
+/// Runs a kernel on the package's pool with the GIL released.
+fn on_pool<T: Send>(
+    py: Python<'_>,
+    kernel: impl FnOnce(Par<'_>) -> Result<T, KernelError> + Send,
+) -> PyResult<T> {
+    let pool = pool()?;
+    py.detach(|| kernel(Par::Pool(&pool)))
+        .map_err(|e| value_error(&e))
+}
+
 fn options(lam: f64, sigma: f64, damping: f64, power: f64, max_std: Option<f64>) -> ScrubOptions {
     ScrubOptions {
         lam,
@@ -245,9 +255,7 @@ fn scrub_(
         contiguous(g.as_slice(), "grads_sq")?,
     );
     let opts = options(lam, sigma, damping, power, max_std);
-    let pool = pool()?;
-    py.detach(|| scrub::scrub(p, g, &opts, seed, Par::Pool(&pool)))
-        .map_err(|e| value_error(&e))
+    on_pool(py, |par| scrub::scrub(p, g, &opts, seed, par))
 }
 
 /// Folds a batch of squared gradients into a Fisher buffer in place.
@@ -275,9 +283,9 @@ fn accumulate_(
         contiguous(f.as_slice_mut(), "fisher")?,
         contiguous(g.as_slice(), "grads_sq")?,
     );
-    let pool = pool()?;
-    py.detach(|| scrub::accumulate(f, g, average(decay), count, Par::Pool(&pool)))
-        .map_err(|e| value_error(&e))
+    on_pool(py, |par| {
+        scrub::accumulate(f, g, average(decay), count, par)
+    })
 }
 
 /// `accumulate_` then `scrub_` from the updated Fisher, in one pass.
@@ -315,19 +323,9 @@ fn accumulate_scrub_(
     let f = contiguous(f.as_slice_mut(), "fisher")?;
     let g = contiguous(g.as_slice(), "grads_sq")?;
     let opts = options(lam, sigma, damping, power, max_std);
-    let pool = pool()?;
-    py.detach(|| {
-        scrub::accumulate_scrub(
-            p,
-            f,
-            g,
-            (average(decay), count),
-            &opts,
-            seed,
-            Par::Pool(&pool),
-        )
+    on_pool(py, |par| {
+        scrub::accumulate_scrub(p, f, g, (average(decay), count), &opts, seed, par)
     })
-    .map_err(|e| value_error(&e))
 }
 
 #[pymodule]

@@ -1,0 +1,116 @@
+"""Training throughput, side by side in one process: fgsf's SAC, its overheads, and SB3's SAC.
+
+For each task and thread count, every contender trains the same number of environment steps
+from the same seed with the same networks, batch and learning start:
+
+- ``sac``: fgsf's SAC, diagnostics at the default interval (``--log-every 1000``);
+- ``sac-nodiag``: the same with diagnostics off (one log row at the end), for their overhead;
+- ``fgsf``: FGSF (λ = 5e-7, every 10 updates, both networks), for its overhead over ``sac``;
+- ``sb3``: Stable-Baselines3's SAC on the same dm-control task through a gymnasium wrapper.
+
+Contenders alternate round by round; each figure is the median over rounds.
+
+    python benches/bench_train.py [--tasks walker-walk humanoid-run] [--threads 1 2]
+                                  [--steps 1500] [--learning-starts 500] [--rounds 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import fgsf
+from fgsf.config import TrainConfig
+from fgsf.envs import DMCEnv
+from fgsf.train import Trainer
+
+
+def run_fgsf(task: str, method: str, threads: int, steps: int, learning_starts: int,
+             log_every: int, out: Path) -> tuple[float, float]:
+    """(wall seconds of the whole loop, seconds spent in updates) for one fgsf run."""
+    cfg = TrainConfig(task=task, method=method, steps=steps, learning_starts=learning_starts,
+                      log_every=log_every, eval_every=10**9, checkpoint_every=10**9,
+                      torch_threads=threads, tensorboard=False, out=str(out))
+    trainer = Trainer(cfg, progress=False)
+    t0 = time.perf_counter()
+    trainer.run()
+    wall = time.perf_counter() - t0
+    return wall, trainer.timers["update"] + trainer.timers["fisher"] + trainer.timers["scrub"]
+
+
+def run_sb3(task: str, threads: int, steps: int, learning_starts: int) -> tuple[float, float]:
+    import gymnasium as gym
+    from stable_baselines3 import SAC
+
+    class DMCGym(gym.Env):
+        def __init__(self) -> None:
+            self.env = DMCEnv(task, 0)
+            self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.env.obs_dim,), np.float32)
+            self.action_space = gym.spaces.Box(-1.0, 1.0, (self.env.act_dim,), np.float32)
+
+        def reset(self, *, seed=None, options=None):  # type: ignore[no-untyped-def]
+            return self.env.reset(), {}
+
+        def step(self, action):  # type: ignore[no-untyped-def]
+            s = self.env.step(action)
+            return s.obs, s.reward, s.terminated, s.truncated, {}
+
+    torch.set_num_threads(threads)
+    model = SAC("MlpPolicy", DMCGym(), learning_rate=3e-4, buffer_size=1_000_000,
+                learning_starts=learning_starts, batch_size=256, tau=0.005, gamma=0.99,
+                train_freq=1, gradient_steps=1, policy_kwargs={"net_arch": [256, 256]},
+                seed=0, device="cpu", verbose=0)
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=steps)
+    wall = time.perf_counter() - t0
+    return wall, float("nan")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--tasks", nargs="+", default=["walker-walk", "humanoid-run"])
+    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--steps", type=int, default=1500)
+    parser.add_argument("--learning-starts", type=int, default=500)
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--no-sb3", action="store_true", help="skip Stable-Baselines3")
+    args = parser.parse_args()
+    updates = args.steps - args.learning_starts
+    print(f"# {args.steps} env steps, {updates} updates after {args.learning_starts} random steps, "
+          f"median of {args.rounds} rounds; fgsf kernel {fgsf._native.simd_backend()}")
+    print("| task | threads | contender | env steps/s | updates/s | wall s | vs sac |")
+    print("|---|---|---|---|---|---|---|")
+    for task in args.tasks:
+        for threads in args.threads:
+            walls: dict[str, list[float]] = {}
+            update_s: dict[str, list[float]] = {}
+            contenders = ["sac", "sac-nodiag", "fgsf"] + ([] if args.no_sb3 else ["sb3"])
+            for _ in range(args.rounds):
+                for name in contenders:
+                    with tempfile.TemporaryDirectory() as tmp:
+                        if name == "sb3":
+                            wall, upd = run_sb3(task, threads, args.steps, args.learning_starts)
+                        else:
+                            method = "fgsf" if name == "fgsf" else "sac"
+                            log_every = args.steps if name == "sac-nodiag" else 1000
+                            wall, upd = run_fgsf(task, method, threads, args.steps,
+                                                 args.learning_starts, log_every, Path(tmp))
+                    walls.setdefault(name, []).append(wall)
+                    update_s.setdefault(name, []).append(upd)
+            base = statistics.median(walls["sac"])
+            for name in contenders:
+                wall = statistics.median(walls[name])
+                upd = statistics.median(update_s[name])
+                ups = f"{updates / upd:.1f}" if np.isfinite(upd) else "–"
+                print(f"| {task} | {threads} | {name} | {args.steps / wall:.1f} | {ups} | "
+                      f"{wall:.1f} | {wall / base:.3f}× |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
