@@ -16,7 +16,7 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import numpy as np
+from fgsf.metrics import read_metrics
 
 
 def command(task: str, method: str, cap: str | None, args: argparse.Namespace) -> list[str]:
@@ -32,8 +32,8 @@ def last_row(run_dir: Path) -> dict[str, float] | None:
     path = run_dir / "metrics.csv"
     if not path.exists():
         return None
-    data = np.atleast_1d(np.genfromtxt(path, delimiter=",", names=True))
-    return {name: float(data[name][-1]) for name in data.dtype.names}
+    data = read_metrics(path)
+    return {name: float(column[-1]) for name, column in data.items()} if len(data["step"]) else None
 
 
 def main() -> None:

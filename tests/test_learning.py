@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from fgsf.config import TrainConfig
+from fgsf.metrics import read_metrics
 from fgsf.train import Trainer
 
 THRESHOLD = 700.0
@@ -23,6 +24,5 @@ def test_sac_learns_cartpole_balance(tmp_path):
                       log_every=2500, checkpoint_every=100_000, torch_threads=1,
                       tensorboard=False, out=str(tmp_path))
     Trainer(cfg, progress=False).run()
-    data = np.genfromtxt(cfg.run_dir() / "metrics.csv", delimiter=",", names=True)
-    evals = data["eval_return"]
+    evals = read_metrics(cfg.run_dir() / "metrics.csv")["eval_return"]
     assert np.nanmax(evals) >= THRESHOLD, evals

@@ -15,18 +15,18 @@ import numpy as np
 import pytest
 
 from conftest import run_cli, tiny_flags
-from fgsf.metrics import COLUMNS, TIME_COLUMNS
+from fgsf.metrics import COLUMNS, TIME_COLUMNS, read_metrics
 from fgsf.train import Trainer
 
 
-def read_metrics(run_dir: Path) -> np.ndarray:
-    return np.atleast_1d(np.genfromtxt(run_dir / "metrics.csv", delimiter=",", names=True))
+def metrics_of(run_dir: Path) -> dict[str, np.ndarray]:
+    return read_metrics(run_dir / "metrics.csv")
 
 
 def assert_same_metrics(a: Path, b: Path) -> None:
     """Equal row for row in every column but the wall-clock ones."""
-    ma, mb = read_metrics(a), read_metrics(b)
-    assert len(ma) == len(mb)
+    ma, mb = metrics_of(a), metrics_of(b)
+    assert len(ma["step"]) == len(mb["step"]) > 0
     for c in COLUMNS:
         if c not in TIME_COLUMNS:
             assert np.array_equal(ma[c], mb[c], equal_nan=True), c
@@ -40,8 +40,8 @@ def test_each_method_runs_end_to_end(tiny_config, method):
     run_dir = cfg.run_dir()
     assert run_dir == Path(cfg.out) / "cartpole-balance" / method / "seed0"
     assert json.loads((run_dir / "config.json").read_text())["method"] == method
-    m = read_metrics(run_dir)
-    assert list(m.dtype.names) == list(COLUMNS)
+    m = metrics_of(run_dir)
+    assert list(m) == list(COLUMNS)
     assert m["step"].tolist() == [150, 300, 450, 600, 750, 900]
     assert np.all(np.isfinite(m["trace_critic"])) and np.all(m["trace_critic"] > 0)
     assert np.all(np.isfinite(m["eval_return"][1:]))
@@ -101,7 +101,7 @@ def test_sigkill_at_any_moment_then_resume_equals_an_uninterrupted_run(tiny_conf
     time.sleep(random.Random(7).uniform(0.0, 1.5))  # a fixed but arbitrary moment after it
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    assert read_metrics(killed.run_dir()).size < read_metrics(straight.run_dir()).size
+    assert metrics_of(killed.run_dir())["step"].size < metrics_of(straight.run_dir())["step"].size
     resumed = run_cli("train", "--resume", str(killed.run_dir()))
     assert resumed.returncode == 0, resumed.stderr
     assert_same_metrics(straight.run_dir(), killed.run_dir())
@@ -132,7 +132,7 @@ def test_resume_extends_a_finished_run_and_refuses_other_flags(tiny_config):
     assert refused.returncode == 2 and "only --steps may be given, not --lam" in refused.stderr
     extended = run_cli("train", "--resume", str(cfg.run_dir()), "--steps", "450")
     assert extended.returncode == 0, extended.stderr
-    assert read_metrics(cfg.run_dir())["step"].tolist() == [150, 300, 450]
+    assert metrics_of(cfg.run_dir())["step"].tolist() == [150, 300, 450]
 
 
 def test_corrupted_checkpoint_is_a_clear_error_on_resume(tiny_config):
@@ -165,3 +165,10 @@ def test_trainer_in_process_matches_the_cli(tiny_config, tmp_path):
     other = tiny_config(steps=450, out=str(tmp_path / "cli"))
     assert run_cli("train", *tiny_flags(other)).returncode == 0
     assert_same_metrics(cfg.run_dir(), other.run_dir())
+
+
+def test_a_run_shorter_than_one_log_interval_still_summarises(tiny_config):
+    cfg = tiny_config(steps=100)
+    summary = Trainer(cfg, progress=False).run()
+    assert summary["steps"] == 100 and summary["phases"]["critic"]["present"] is False
+    assert read_metrics(cfg.run_dir() / "metrics.csv")["step"].size == 0

@@ -29,6 +29,7 @@ __all__ = [
     "layer_gaussians",
     "phase_analysis",
     "policy_kl",
+    "read_metrics",
     "relu_outputs",
     "weight_kl",
 ]
@@ -130,6 +131,14 @@ def phase_analysis(steps: np.ndarray, trace: np.ndarray, *, window: int = 51, or
             "peak_trace": float(10 ** smooth[peak]), "rise_decades": float(rise),
             "fall_decades": float(fall), "max_slope_per_step": float(slope.max()),
             "min_slope_per_step": float(slope.min())}
+
+
+def read_metrics(path: Path) -> dict[str, np.ndarray]:
+    """``metrics.csv`` as one float array per column (empty arrays before the first row)."""
+    with path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    header = path.read_text().split("\n", 1)[0].split(",")
+    return {c: np.array([float(r[c]) for r in rows]) for c in header}
 
 
 class MetricsLog:

@@ -38,6 +38,7 @@ from fgsf.metrics import (
     layer_gaussians,
     phase_analysis,
     policy_kl,
+    read_metrics,
     relu_outputs,
     weight_kl,
 )
@@ -267,7 +268,8 @@ class Trainer:
         return row
 
     def _diagnostics(self) -> dict[str, float]:
-        with self._timed("diagnostics"), torch.random.fork_rng(devices=[]):
+        cuda = [self.device.index or 0] if self.device.type == "cuda" else []
+        with self._timed("diagnostics"), torch.random.fork_rng(devices=cuda):
             # fork_rng: the diagnostics draw torch noise but leave training's stream untouched.
             if self.probe is None:  # drawn once, at the first log step, then fixed for the run
                 probe = self.buffer.sample(self.cfg.probe_size, self.diag_rng, self.device)
@@ -338,8 +340,7 @@ class Trainer:
 
     def summary(self) -> dict[str, object]:
         """Final evaluation, the primacy-bias phase analysis of both traces, overhead fractions."""
-        data = np.genfromtxt(self.log.path, delimiter=",", names=True)
-        data = np.atleast_1d(data)
+        data = read_metrics(self.log.path)
         total = sum(self.timers.values())
         return {
             "task": self.cfg.task, "method": self.cfg.method, "seed": self.cfg.seed,
