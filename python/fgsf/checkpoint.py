@@ -14,6 +14,7 @@ import hashlib
 import json
 import os
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -84,7 +85,7 @@ def save(run_dir: Path, step: int, payload: dict[str, object]) -> Path:
     return path
 
 
-def load_latest(run_dir: Path, map_location: str | torch.device = "cpu") -> dict[str, object]:
+def load_latest(run_dir: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     """The newest checkpoint whose file exists, verified; raises :class:`CheckpointError`."""
     folder = run_dir / "checkpoints"
     entries = [e for e in _index(folder) if (folder / str(e["file"])).exists()]

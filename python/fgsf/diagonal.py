@@ -69,7 +69,8 @@ class DiagonalFisher:
         if self._fisher.device.type == "cpu":
             trace = _native.accumulate_(as_numpy(self._fisher), as_numpy(grads_sq),
                                         self._count, self._decay)
-        else:
+        else:  # numpy arrays are always on the CPU: a tensor
+            assert isinstance(grads_sq, torch.Tensor)
             check_entries_torch("grads_sq", grads_sq)
             w = self._batch_weight()
             self._fisher.mul_(1.0 - w).add_(grads_sq.reshape(-1), alpha=w)
@@ -106,6 +107,7 @@ class DiagonalFisher:
                 self._decay, lam, sigma, damping, power, max_std, stream)
             self._count += 1
             return trace
+        assert isinstance(params, torch.Tensor)  # not on the CPU, so not numpy
         _native.check_options(lam, sigma, damping, power, max_std)
         self.update_(grads_sq)
         scrub_torch_(params, self._fisher, lam, sigma=sigma, damping=damping, power=power,

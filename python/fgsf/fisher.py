@@ -39,16 +39,17 @@ class LayerTape:
             raise ValueError("LayerTape covers models whose parameters all sit in nn.Linear or "
                              "nn.LayerNorm; use sum_grad_squared for others")
         self.model = model
-        self._records: dict[nn.Module, tuple[torch.Tensor, torch.Tensor]] = {}
-        self._calls: dict[nn.Module, int] = {}
+        self._records: dict[nn.Linear | nn.LayerNorm, tuple[torch.Tensor, torch.Tensor]] = {}
+        self._calls: dict[nn.Linear | nn.LayerNorm, int] = {}
         self._handles: list[torch.utils.hooks.RemovableHandle] = []
-        offsets, offset = {}, 0
+        offsets: dict[torch.Tensor, int] = {}
+        offset = 0
         for p in model.parameters():
             offsets[p] = offset
             offset += p.numel()
         self._offsets, self.numel = offsets, offset
 
-    def _hook(self, module: nn.Module, inputs: tuple[torch.Tensor, ...], output: torch.Tensor) -> None:
+    def _hook(self, module: nn.Linear | nn.LayerNorm, inputs: tuple[torch.Tensor, ...], output: torch.Tensor) -> None:
         self._records[module] = (inputs[0], output)
         self._calls[module] = self._calls.get(module, 0) + 1
 

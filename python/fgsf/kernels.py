@@ -166,7 +166,8 @@ def scrub_(
     """
     device = check_buffers({"params": params, "grads_sq": grads_sq}, written=("params",))
     stream = resolve_seed(seed)
-    if device.type != "cpu":
+    if device.type != "cpu":  # numpy arrays are always on the CPU: these are tensors
+        assert isinstance(params, torch.Tensor) and isinstance(grads_sq, torch.Tensor)
         return scrub_torch_(params, grads_sq, lam, sigma=sigma, damping=damping, power=power,
                             max_std=max_std, seed=stream)
     return _native.scrub_(as_numpy(params), as_numpy(grads_sq), lam, sigma, damping, power,

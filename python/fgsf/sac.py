@@ -132,7 +132,11 @@ class SAC:
 
         with self.actor_tape if actor_fisher else contextlib.nullcontext():
             action, logp, u, mean, log_std = self.actor.sample(batch.obs)
+        # The actor's loss needs only ∂Q/∂a: with the critic's weights frozen, autograd skips
+        # their gradients, half of the backward pass through the critic, which nothing uses.
+        self.critic.requires_grad_(False)
         qa1, qa2 = self.critic(batch.obs, action)
+        self.critic.requires_grad_(True)
         alpha = self.log_alpha.detach().exp()
         actor_loss = (alpha * logp - torch.min(qa1, qa2)).mean()
         af = None

@@ -22,6 +22,7 @@ import signal
 import time
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -73,13 +74,13 @@ def resolve_device(name: str) -> torch.device:
     return device
 
 
-def _random_state_to_dict(state: tuple) -> dict[str, object]:  # type: ignore[type-arg]
+def _random_state_to_dict(state: Any) -> dict[str, object]:
     name, keys, pos, has_gauss, cached = state
     return {"name": name, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
             "has_gauss": int(has_gauss), "cached": float(cached)}
 
 
-def _random_state_from_dict(d: dict) -> tuple:  # type: ignore[type-arg]
+def _random_state_from_dict(d: dict[str, Any]) -> tuple[Any, ...]:
     return (d["name"], d["keys"].numpy().astype(np.uint32), d["pos"], d["has_gauss"], d["cached"])
 
 
@@ -109,7 +110,7 @@ class Trainer:
         self.timers = dict.fromkeys(TIMERS, 0.0)
         self.loss_sums = {"critic_loss": 0.0, "actor_loss": 0.0, "n": 0.0}
         self.probe: dict[str, torch.Tensor] | None = None
-        self.previous: dict[str, object] = {}
+        self.previous: dict[str, Any] = {}
         self._stop_signal: int | None = None
         if resume:
             self._restore()
