@@ -18,9 +18,10 @@ from typing import Any
 
 import torch
 
-__all__ = ["CheckpointError", "has_checkpoint", "load_latest", "save"]
+__all__ = ["FORMAT", "CheckpointError", "has_checkpoint", "load_latest", "save"]
 
 KEEP = 2
+FORMAT = "fgsf-train-1"  # the payload's "format" field; a different one is not ours
 _INDEX = "LATEST.json"
 
 
@@ -101,6 +102,6 @@ def load_latest(run_dir: Path, map_location: str | torch.device = "cpu") -> dict
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # noqa: BLE001 - any failure to read is reported with the file named
         raise CheckpointError(f"checkpoint {path} cannot be read: {e}{hint}") from e
-    if not isinstance(payload, dict) or payload.get("format") != "fgsf-train-1":
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not a fgsf training checkpoint{hint}")
     return payload

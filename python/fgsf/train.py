@@ -14,6 +14,7 @@ reset from the saved random state, which recreates the physics exactly.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import math
@@ -48,8 +49,10 @@ from fgsf.sac import SAC, UpdateResult
 
 __all__ = ["RunInterrupted", "Trainer", "TrainingDiverged", "resolve_device"]
 
-FORMAT = "fgsf-train-1"
 TIMERS = ("env", "update", "fisher", "scrub", "eval", "diagnostics")
+# Loop state saved and restored as is (plain values, dicts of floats, tensors).
+RESUMED = ("step", "updates", "resets", "evals", "update_credit", "episode_return", "last_return",
+           "last_eval", "timers", "loss_sums", "probe", "previous")
 
 
 class TrainingDiverged(RuntimeError):
@@ -137,8 +140,7 @@ class Trainer:
         state = checkpoint.load_latest(self.run_dir, map_location=self.device)
         self.agent.load_state_dict(state["agent"])  # type: ignore[arg-type]
         self.buffer.load_state_dict(state["replay"])  # type: ignore[arg-type]
-        for name in ("step", "updates", "resets", "evals", "update_credit", "episode_return",
-                     "last_return", "last_eval", "timers", "loss_sums", "probe", "previous"):
+        for name in RESUMED:
             setattr(self, name, state[name])
         rngs = state["rng"]
         random.setstate((rngs["python"][0], tuple(rngs["python"][1]), rngs["python"][2]))
@@ -160,15 +162,11 @@ class Trainer:
     def _payload(self) -> dict[str, object]:
         py = random.getstate()
         return {
-            "format": FORMAT,
+            "format": checkpoint.FORMAT,
             "config": dataclasses.asdict(self.cfg),
             "agent": self.agent.state_dict(),
             "replay": self.buffer.state_dict(),
-            "step": self.step, "updates": self.updates, "resets": self.resets, "evals": self.evals,
-            "update_credit": self.update_credit, "episode_return": self.episode_return,
-            "last_return": self.last_return, "last_eval": self.last_eval,
-            "timers": dict(self.timers), "loss_sums": dict(self.loss_sums),
-            "probe": self.probe, "previous": self.previous,
+            **{name: copy.copy(getattr(self, name)) for name in RESUMED},
             "metrics_rows": self.log.rows,
             "obs": torch.from_numpy(self.obs.copy()),
             "episode_actions": torch.from_numpy(
