@@ -33,19 +33,6 @@ def tiny_config(tmp_path: Path):
     return make
 
 
-def tiny_flags(cfg: TrainConfig) -> list[str]:
-    """The ``fgsf train`` flags that recreate ``cfg``."""
-    flags = []
-    for name, value in vars(cfg).items():
-        flag = "--" + name.replace("_", "-")
-        if isinstance(value, bool):
-            flags.append(flag if value else "--no-" + flag[2:])
-        elif isinstance(value, tuple):
-            flags += [flag, *map(str, value)]
-        else:
-            flags += [flag, "none" if value is None else str(value)]
-    return flags
-
 
 def run_cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "RAYON_NUM_THREADS": "1"}

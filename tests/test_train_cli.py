@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import run_cli, tiny_flags
+from conftest import run_cli
+from fgsf.config import to_flags
 from fgsf.metrics import COLUMNS, TIME_COLUMNS, read_metrics
 from fgsf.train import Trainer
 
@@ -35,7 +36,7 @@ def assert_same_metrics(a: Path, b: Path) -> None:
 @pytest.mark.parametrize("method", ["sac", "reset", "fgsf", "gaussian"])
 def test_each_method_runs_end_to_end(tiny_config, method):
     cfg = tiny_config(method=method, tensorboard=True)
-    result = run_cli("train", *tiny_flags(cfg))
+    result = run_cli("train", *to_flags(cfg))
     assert result.returncode == 0, result.stderr
     run_dir = cfg.run_dir()
     assert run_dir == Path(cfg.out) / "cartpole-balance" / method / "seed0"
@@ -81,18 +82,18 @@ def test_invalid_values_are_refused_before_any_work(tmp_path, flags, message):
 
 def test_existing_run_is_not_overwritten(tiny_config):
     cfg = tiny_config(steps=150)
-    assert run_cli("train", *tiny_flags(cfg)).returncode == 0
-    again = run_cli("train", *tiny_flags(cfg))
+    assert run_cli("train", *to_flags(cfg)).returncode == 0
+    again = run_cli("train", *to_flags(cfg))
     assert again.returncode == 2 and "already holds a run" in again.stderr
 
 
 def test_sigkill_at_any_moment_then_resume_equals_an_uninterrupted_run(tiny_config, tmp_path):
     straight = tiny_config(method="fgsf", steps=1200, checkpoint_every=200, log_every=100)
-    assert run_cli("train", *tiny_flags(straight)).returncode == 0
+    assert run_cli("train", *to_flags(straight)).returncode == 0
     killed = tiny_config(method="fgsf", steps=1200, checkpoint_every=200, log_every=100,
                          out=str(tmp_path / "killed"))
     env = {**os.environ, "RAYON_NUM_THREADS": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "fgsf.cli", "train", *tiny_flags(killed)],
+    proc = subprocess.Popen([sys.executable, "-m", "fgsf.cli", "train", *to_flags(killed)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
     index = killed.run_dir() / "checkpoints" / "LATEST.json"
     deadline = time.monotonic() + 120
@@ -110,7 +111,7 @@ def test_sigkill_at_any_moment_then_resume_equals_an_uninterrupted_run(tiny_conf
 def test_sigterm_checkpoints_the_current_step(tiny_config):
     cfg = tiny_config(steps=100_000, checkpoint_every=100_000)
     env = {**os.environ, "RAYON_NUM_THREADS": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "fgsf.cli", "train", *tiny_flags(cfg)],
+    proc = subprocess.Popen([sys.executable, "-m", "fgsf.cli", "train", *to_flags(cfg)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     metrics = cfg.run_dir() / "metrics.csv"
     deadline = time.monotonic() + 120
@@ -127,7 +128,7 @@ def test_sigterm_checkpoints_the_current_step(tiny_config):
 
 def test_resume_extends_a_finished_run_and_refuses_other_flags(tiny_config):
     cfg = tiny_config(steps=300)
-    assert run_cli("train", *tiny_flags(cfg)).returncode == 0
+    assert run_cli("train", *to_flags(cfg)).returncode == 0
     refused = run_cli("train", "--resume", str(cfg.run_dir()), "--lam", "1e-3")
     assert refused.returncode == 2 and "only --steps may be given, not --lam" in refused.stderr
     extended = run_cli("train", "--resume", str(cfg.run_dir()), "--steps", "450")
@@ -137,7 +138,7 @@ def test_resume_extends_a_finished_run_and_refuses_other_flags(tiny_config):
 
 def test_corrupted_checkpoint_is_a_clear_error_on_resume(tiny_config):
     cfg = tiny_config(steps=600, checkpoint_every=300)
-    assert run_cli("train", *tiny_flags(cfg)).returncode == 0
+    assert run_cli("train", *to_flags(cfg)).returncode == 0
     newest = cfg.run_dir() / "checkpoints" / "step_000000600.pt"
     newest.write_bytes(newest.read_bytes()[:1000])
     result = run_cli("train", "--resume", str(cfg.run_dir()), "--steps", "900")
@@ -150,7 +151,7 @@ def test_divergence_stops_with_the_step_and_network(tiny_config):
     # Noise of std 1e30 from the first injection (update 10, step 310) makes the next critic
     # loss infinite; the run stops there, keeping the step-300 checkpoint.
     cfg = tiny_config(method="gaussian", noise_std=1e30, scrub="critic", steps=600)
-    result = run_cli("train", *tiny_flags(cfg))
+    result = run_cli("train", *to_flags(cfg))
     assert result.returncode == 1
     assert "step 311: loss of the critic is not finite" in result.stderr
     assert "the last good checkpoint" in result.stderr
@@ -163,7 +164,7 @@ def test_trainer_in_process_matches_the_cli(tiny_config, tmp_path):
     cfg = tiny_config(steps=450)
     Trainer(cfg, progress=False).run()
     other = tiny_config(steps=450, out=str(tmp_path / "cli"))
-    assert run_cli("train", *tiny_flags(other)).returncode == 0
+    assert run_cli("train", *to_flags(other)).returncode == 0
     assert_same_metrics(cfg.run_dir(), other.run_dir())
 
 

@@ -18,7 +18,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["FORMAT", "CheckpointError", "has_checkpoint", "load_latest", "save"]
+__all__ = ["FORMAT", "CheckpointError", "has_checkpoint", "latest_step", "load_latest", "save"]
 
 KEEP = 2
 FORMAT = "fgsf-train-1"  # the payload's "format" field; a different one is not ours
@@ -69,6 +69,12 @@ def _index(folder: Path) -> list[dict[str, object]]:
 
 def has_checkpoint(run_dir: Path) -> bool:
     return bool(_index(run_dir / "checkpoints"))
+
+
+def latest_step(run_dir: Path) -> int:
+    """The step of the newest indexed checkpoint (0 when there is none)."""
+    entries = _index(run_dir / "checkpoints")
+    return int(entries[0]["step"]) if entries else 0  # type: ignore[call-overload]
 
 
 def save(run_dir: Path, step: int, payload: dict[str, object]) -> Path:

@@ -1,4 +1,9 @@
-"""The ``fgsf`` command: ``fgsf train`` runs (or resumes) one training run."""
+"""The ``fgsf`` command.
+
+- ``fgsf train`` runs (or resumes) one training run;
+- ``fgsf study`` runs a grid of them (:mod:`fgsf.studies`, :mod:`fgsf.runner`);
+- ``fgsf report`` and ``fgsf plot`` turn a study directory into tables and figures.
+"""
 
 from __future__ import annotations
 
@@ -65,11 +70,137 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _study_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    from fgsf.studies import BUILTIN, RUN_AXES
+
+    p = sub.add_parser("study", help="run a grid of training runs (resumable), locally or on Ray",
+                       description="Run one of the thesis's studies (" + ", ".join(BUILTIN) + ") or "
+                       "a TOML study file. Rerunning skips finished runs and resumes the others. "
+                       "Any fgsf train flag below overrides that setting in every run.")
+    p.add_argument("study", metavar="NAME|FILE.toml", help="built-in study name or a TOML file")
+    p.add_argument("--out", type=Path, required=True, help="study directory")
+    p.add_argument("--tasks", nargs="+", metavar="TASK", help="replace the study's tasks")
+    p.add_argument("--methods", nargs="+", metavar="METHOD", help="replace the study's methods")
+    p.add_argument("--seeds", type=int, metavar="N", help="seeds 0..N-1 (default: the study's, 5)")
+    p.add_argument("--steps", type=int, metavar="N", help="environment steps per run (default 1e6)")
+    p.add_argument("--dry-run", action="store_true",
+                   help="list the runs with their state, estimated time and memory; run nothing")
+    p.add_argument("--backend", choices=("local", "ray"), default="local",
+                   help="local worker processes, or one Ray task per run (default: local)")
+    p.add_argument("--workers", type=int, help="local: concurrent runs (default: the core count)")
+    p.add_argument("--address", help="ray: address of an existing cluster (default: start a "
+                   "private instance on this machine, on loopback only)")
+    p.add_argument("--cpus-per-run", type=float, default=1.0, help="ray: CPUs per run (default 1)")
+    p.add_argument("--gpus-per-run", type=float, default=0.0, help="ray: GPUs per run (default 0)")
+    p.add_argument("--retries", type=int, default=1,
+                   help="times a failed run is retried, resuming from its checkpoint (default 1)")
+    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                   help="show the progress display (default: when stderr is a terminal)")
+    add_arguments(p.add_argument_group("fgsf train settings for every run"), skip=RUN_AXES)
+    p.set_defaults(run=_study)
+
+
+def _study(args: argparse.Namespace) -> int:
+    from fgsf import runner
+
+    try:
+        study, runs, threads = _study_runs(args)
+        if args.dry_run:
+            _dry_run(runs, args)
+            return 0
+        backend = _backend(args, threads)
+    except ValueError as e:
+        print(f"fgsf study: error: {e}", file=sys.stderr)
+        return 2
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "study.json").write_text(study.to_json())
+    try:
+        failed = runner.run_study(runs, args.out, backend, retries=args.retries, progress=args.progress)
+    except runner.StudyInterrupted as e:
+        print(f"fgsf study: {e}", file=sys.stderr)
+        return 130
+    for name, outcome in failed.items():
+        print(f"fgsf study: {name} failed: {outcome.error}", file=sys.stderr)
+    print(f"{args.out}: {len(runs) - len(failed)}/{len(runs)} runs done; "
+          f"tables: fgsf report {args.out}; figures: fgsf plot {args.out}")
+    return 1 if failed else 0
+
+
+def _study_runs(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    from fgsf import runner
+    from fgsf.studies import RUN_AXES, load_study
+
+    study = load_study(args.study)
+    if args.tasks:
+        study.tasks = tuple(args.tasks)
+    if args.methods:
+        study.methods = tuple(args.methods)
+    if args.seeds is not None:
+        study.seeds = tuple(range(args.seeds))
+    if args.steps is not None:
+        study.steps = args.steps
+    given = {f.name for f in dataclasses.fields(TrainConfig)
+             if hasattr(args, f.name) and f.name not in RUN_AXES}
+    study.overrides.update({k: getattr(args, k) for k in given})
+    for k in given & set(study.grid):
+        del study.grid[k]  # a flag on the command line fixes a grid axis
+    if args.backend == "local":
+        workers = args.workers or runner.usable_cpus()
+        if workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {workers}")
+        threads = max(1, runner.usable_cpus() // workers)
+    else:
+        if args.cpus_per_run <= 0 or args.gpus_per_run < 0:
+            raise ValueError("--cpus-per-run must be > 0 and --gpus-per-run >= 0")
+        threads = max(1, int(args.cpus_per_run))
+    if args.retries < 0:
+        raise ValueError(f"--retries must be >= 0, got {args.retries}")
+    runs = study.runs(args.out)
+    if "torch_threads" not in given:
+        runs = [dataclasses.replace(r, config=dataclasses.replace(r.config, torch_threads=threads))
+                for r in runs]
+    return study, runs, threads
+
+
+def _backend(args: argparse.Namespace, threads: int):  # type: ignore[no-untyped-def]
+    from fgsf import runner
+
+    if args.backend == "ray":
+        return runner.RayBackend(args.address, args.cpus_per_run, args.gpus_per_run, threads)
+    return runner.LocalBackend(args.workers or runner.usable_cpus(), threads)
+
+
+def _dry_run(runs, args: argparse.Namespace) -> None:  # type: ignore[no-untyped-def]
+    from fgsf import runner
+    from fgsf.estimate import estimate
+
+    states = {r.name: runner.inspect(r) for r in runs}
+    costs = estimate([r for r in runs if states[r.name].status != "done"],
+                     {name: s.step for name, s in states.items()})
+    width = max(len(r.name) for r in runs)
+    print(f"{'run':<{width}}  {'state':<16}  {'time left':>9}  {'memory':>8}")
+    for r in runs:
+        s, c = states[r.name], costs.get(r.name)
+        state = s.status if s.status != "resumable" else f"resume @ {s.step}"
+        print(f"{r.name:<{width}}  {state:<16}  {_hours(c.seconds) if c else '-':>9}  "
+              f"{f'{c.bytes / 2**30:.2f} GB' if c else '-':>8}")
+    total = sum(c.seconds for c in costs.values())
+    slots = args.workers or runner.usable_cpus() if args.backend == "local" else None
+    print(f"{len(runs)} runs, {len(costs)} to do: {_hours(total)} of run time"
+          + (f", about {_hours(total / min(slots, max(1, len(costs))))} on {slots} workers" if slots else "")
+          + " (measured here on the CPU; see fgsf.estimate)")
+
+
+def _hours(seconds: float) -> str:
+    return f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="fgsf", description="Fisher-guided selective forgetting "
                                      "against the primacy bias in deep RL.")
     sub = parser.add_subparsers(required=True, metavar="COMMAND")
     _train_parser(sub)
+    _study_parser(sub)
     args = parser.parse_args(argv)
     return int(args.run(args))
 

@@ -14,7 +14,7 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["METHODS", "TrainConfig", "add_arguments", "from_arguments"]
+__all__ = ["METHODS", "TrainConfig", "add_arguments", "from_arguments", "to_flags"]
 
 METHODS = ("sac", "reset", "fgsf", "gaussian")
 SCRUB_TARGETS = ("both", "critic", "actor")
@@ -130,7 +130,7 @@ def _optional_float(text: str) -> float | None:
     return None if text.lower() == "none" else float(text)
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
+def add_arguments(parser: argparse.ArgumentParser, *, skip: tuple[str, ...] = ()) -> None:
     """One flag per field, with its type, default and help; defaults print in ``--help``.
 
     Flags left out do not appear in the parsed namespace (``SUPPRESS``), so an explicit
@@ -138,6 +138,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """
     hints = typing.get_type_hints(TrainConfig)
     for f in dataclasses.fields(TrainConfig):
+        if f.name in skip:
+            continue
         flag = "--" + f.name.replace("_", "-")
         kind = hints[f.name]
         help_text = f"{f.metadata['help']} (default: {f.default})"
@@ -161,3 +163,17 @@ def from_arguments(args: argparse.Namespace, base: TrainConfig | None = None) ->
     if "hidden" in given:
         given["hidden"] = tuple(given["hidden"])
     return dataclasses.replace(base or TrainConfig(), **given)
+
+
+def to_flags(cfg: TrainConfig) -> list[str]:
+    """The ``fgsf train`` flags that recreate ``cfg`` exactly."""
+    flags = []
+    for name, value in dataclasses.asdict(cfg).items():
+        flag = "--" + name.replace("_", "-")
+        if isinstance(value, bool):
+            flags.append(flag if value else "--no-" + flag[2:])
+        elif isinstance(value, (tuple, list)):
+            flags += [flag, *map(str, value)]
+        else:
+            flags += [flag, "none" if value is None else repr(value) if isinstance(value, float) else str(value)]
+    return flags

@@ -1,0 +1,213 @@
+"""A study is a grid of training runs: tasks × methods × seeds × settings.
+
+The five built-in studies follow the thesis §4.3.1–4.3.5; a custom one is a TOML file with the
+same axes::
+
+    name = "my-study"
+    methods = ["sac", "fgsf"]
+    tasks = ["cheetah-run", "walker-walk"]
+    seeds = 3                 # or a list: [0, 1, 2]
+    steps = 100000
+
+    [overrides]               # any `fgsf train` setting, for every run
+    learning_starts = 2000
+
+    [grid]                    # every combination is its own variant
+    lam = [5e-6, 5e-7]
+
+Runs of one variant live under ``STUDY/runs/VARIANT/TASK/METHOD/seedN`` (the ``fgsf train``
+layout below ``runs/VARIANT``); VARIANT is ``default`` without a grid, else ``lam=5e-07`` and
+so on. Each run directory is the only record of its run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from fgsf.config import METHODS, TrainConfig
+
+__all__ = ["BUILTIN", "ELEVEN_TASKS", "RUN_AXES", "Run", "Study", "load_study"]
+
+# One standard task per domain of the thesis's Table 4.1, as in Nikishin et al. (2022)'s DMC
+# set where the domain is there (acrobot, cheetah, finger, fish, hopper, humanoid, pendulum,
+# quadruped, reacher, swimmer, walker).
+ELEVEN_TASKS = (
+    "humanoid-run", "quadruped-run", "fish-swim", "walker-run", "cheetah-run", "swimmer-swimmer6",
+    "hopper-hop", "finger-turn_hard", "reacher-hard", "acrobot-swingup", "pendulum-swingup",
+)
+STRONG_PB_TASKS = ("humanoid-run", "quadruped-run")  # §4.3.2–4.3.4: "the strongest PB"
+
+# The run's identity comes from the study's axes, not from overrides.
+RUN_AXES = ("task", "method", "seed", "steps", "out")
+# Settings that change how a run executes, not what it computes; they may differ on a rerun.
+EXECUTION = ("torch_threads", "device")
+
+
+@dataclass(frozen=True)
+class Run:
+    """One training run of a study: its variant label and its full configuration."""
+
+    variant: str
+    config: TrainConfig
+
+    @property
+    def name(self) -> str:
+        c = self.config
+        return f"{self.variant}/{c.task}/{c.method}/seed{c.seed}"
+
+    @property
+    def dir(self) -> Path:
+        return self.config.run_dir()
+
+
+@dataclass
+class Study:
+    """The axes of a grid; :meth:`runs` expands it under a study directory."""
+
+    name: str
+    methods: tuple[str, ...]
+    tasks: tuple[str, ...]
+    seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
+    steps: int = 1_000_000
+    overrides: dict[str, Any] = field(default_factory=dict)
+    grid: dict[str, tuple[Any, ...]] = field(default_factory=dict)
+    description: str = ""
+
+    def validate(self) -> None:
+        """Raises ``ValueError`` naming every bad axis (values are checked per run later)."""
+        known = {f.name for f in dataclasses.fields(TrainConfig)}
+        problems = []
+        if not self.methods or any(m not in METHODS for m in self.methods):
+            problems.append(f"methods must be among {', '.join(METHODS)}, got {list(self.methods)}")
+        if not self.tasks:
+            problems.append("tasks must name at least one task")
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+            problems.append(f"seeds must be distinct and at least one, got {list(self.seeds)}")
+        for where, keys in (("overrides", self.overrides), ("grid", self.grid)):
+            for k in keys:
+                if k not in known:
+                    problems.append(f"{where}: {k!r} is not a fgsf train setting")
+                elif k in RUN_AXES:
+                    problems.append(f"{where}: {k!r} is a study axis; set it as the study's "
+                                    f"{'seeds/steps' if k in ('seed', 'steps') else k + 's'}")
+        for k, values in self.grid.items():
+            if not values:
+                problems.append(f"grid: {k!r} has no values")
+        if set(self.overrides) & set(self.grid):
+            problems.append(f"{sorted(set(self.overrides) & set(self.grid))} both overridden and "
+                            "in the grid")
+        if problems:
+            raise ValueError(f"study {self.name!r}:\n  " + "\n  ".join(problems))
+
+    def variants(self) -> list[tuple[str, dict[str, Any]]]:
+        """``(label, settings)`` for every combination of the grid, in grid order."""
+        if not self.grid:
+            return [("default", {})]
+        keys = list(self.grid)
+        combos = itertools.product(*(self.grid[k] for k in keys))
+        return [(",".join(f"{k}={_label(v)}" for k, v in zip(keys, values)), dict(zip(keys, values)))
+                for values in combos]
+
+    def runs(self, root: Path) -> list[Run]:
+        """Every run, variant-major then task, method, seed; each config validated."""
+        self.validate()
+        runs, problems = [], []
+        for label, settings in self.variants():
+            for task, method, seed in itertools.product(self.tasks, self.methods, self.seeds):
+                values = {**self.overrides, **settings, "task": task, "method": method,
+                          "seed": seed, "steps": self.steps, "out": str(root / "runs" / label)}
+                cfg = _config(values)
+                try:
+                    cfg.validate()
+                except ValueError as e:
+                    problems.append(f"{label}/{task}/{method}/seed{seed}: {e}")
+                    continue
+                runs.append(Run(label, cfg))
+        if problems:
+            raise ValueError(f"study {self.name!r} has invalid runs:\n" + "\n".join(problems))
+        return runs
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=2)
+
+
+def _label(value: object) -> str:
+    if isinstance(value, (list, tuple)):
+        return "x".join(map(str, value))
+    return "none" if value is None else str(value)
+
+
+def _config(values: dict[str, Any]) -> TrainConfig:
+    hints = typing.get_type_hints(TrainConfig)
+    coerced = {}
+    for k, v in values.items():
+        kind = hints[k]
+        if kind == tuple[int, ...]:
+            v = tuple(int(x) for x in (v if isinstance(v, (list, tuple)) else [v]))
+        elif kind is float or (kind == typing.Optional[float] and v is not None):
+            v = float(v)
+        coerced[k] = v
+    return TrainConfig(**coerced)
+
+
+def identity(cfg: TrainConfig) -> dict[str, Any]:
+    """What must match for an existing run directory to be this run (steps may grow)."""
+    d = dataclasses.asdict(cfg)
+    for k in (*EXECUTION, "steps", "out"):
+        d.pop(k)
+    d["hidden"] = list(d["hidden"])
+    return d
+
+
+BUILTIN: dict[str, Study] = {
+    "baseline": Study("baseline", ("sac", "reset", "fgsf"), ELEVEN_TASKS,
+                      description="§4.3.1: SAC, periodic resets and FGSF on the eleven domains"),
+    "components": Study("components", ("fgsf",), STRONG_PB_TASKS, grid={"scrub": ("critic", "both")},
+                        description="§4.3.2: FGSF on the critic only vs on actor and critic"),
+    "lambda": Study("lambda", ("fgsf",), STRONG_PB_TASKS, grid={"lam": (5e-6, 5e-7, 5e-8, 5e-9)},
+                    description="§4.3.3: sensitivity to the scrubbing coefficient λ"),
+    "replay-ratio": Study("replay-ratio", ("sac", "reset", "fgsf"), STRONG_PB_TASKS,
+                          grid={"replay_ratio": (2.0, 4.0)},
+                          description="§4.3.4: the methods at replay ratios 2 and 4 (the target "
+                          "network is updated once per environment step, i.e. every RR updates)"),
+    "noise": Study("noise", ("fgsf", "gaussian"), ELEVEN_TASKS,
+                   description="§4.3.5: Fisher-shaped vs isotropic Gaussian noise"),
+}
+
+
+def load_study(name_or_path: str) -> Study:
+    """A built-in study by name, or a custom one from a TOML file."""
+    if name_or_path in BUILTIN:
+        return dataclasses.replace(BUILTIN[name_or_path])
+    path = Path(name_or_path)
+    if not path.is_file():
+        raise ValueError(f"{name_or_path!r} is neither a built-in study ({', '.join(BUILTIN)}) "
+                         "nor a TOML file")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"{path}: not valid TOML: {e}") from None
+    allowed = {"name", "methods", "tasks", "seeds", "steps", "overrides", "grid", "description"}
+    unknown = sorted(set(data) - allowed)
+    if unknown:
+        raise ValueError(f"{path}: unknown keys {unknown}; a study has {sorted(allowed)}")
+    missing = sorted({"methods", "tasks"} - set(data))
+    if missing:
+        raise ValueError(f"{path}: missing {missing}")
+    seeds = data.get("seeds", 5)
+    grid = data.get("grid", {})
+    if not isinstance(grid, dict) or not all(isinstance(v, list) for v in grid.values()):
+        raise ValueError(f"{path}: [grid] maps each setting to a list of values")
+    return Study(name=str(data.get("name", path.stem)), methods=tuple(data["methods"]),
+                 tasks=tuple(data["tasks"]),
+                 seeds=tuple(range(seeds)) if isinstance(seeds, int) else tuple(seeds),
+                 steps=int(data.get("steps", 1_000_000)), overrides=dict(data.get("overrides", {})),
+                 grid={k: tuple(v) for k, v in grid.items()},
+                 description=str(data.get("description", "")))
