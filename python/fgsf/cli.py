@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
+import signal
 import sys
 from pathlib import Path
 
@@ -47,10 +49,30 @@ def _resumed_config(args: argparse.Namespace) -> TrainConfig:
     return cfg
 
 
+PARENT_ENV = "FGSF_PARENT_PID"
+
+
+def _die_with_parent() -> None:
+    """Under ``fgsf study``, SIGTERM on the study's death: it checkpoints and exits, no orphan.
+
+    The study sets ``FGSF_PARENT_PID``; Linux's PR_SET_PDEATHSIG delivers the signal when
+    that parent goes, even by SIGKILL. Elsewhere (or outside a study) this does nothing.
+    """
+    parent = os.environ.get(PARENT_ENV)
+    if not parent or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
+    if os.getppid() != int(parent):  # it died before prctl took effect
+        raise SystemExit(f"fgsf train: the study process {parent} is gone; not starting")
+
+
 def _train(args: argparse.Namespace) -> int:
     from fgsf.checkpoint import CheckpointError
     from fgsf.train import RunInterrupted, Trainer, TrainingDiverged
 
+    _die_with_parent()
     try:
         cfg = _resumed_config(args) if args.resume else from_arguments(args)
         trainer = Trainer(cfg, resume=args.resume is not None, progress=args.progress)
@@ -105,6 +127,8 @@ def _study(args: argparse.Namespace) -> int:
 
     try:
         study, runs, threads = _study_runs(args)
+        for run in runs:
+            runner.inspect(run)  # a directory holding another run is refused before any start
         if args.dry_run:
             _dry_run(runs, args)
             return 0
@@ -155,7 +179,7 @@ def _study_runs(args: argparse.Namespace):  # type: ignore[no-untyped-def]
         threads = max(1, int(args.cpus_per_run))
     if args.retries < 0:
         raise ValueError(f"--retries must be >= 0, got {args.retries}")
-    runs = study.runs(args.out)
+    runs = study.runs(args.out.resolve())  # absolute: Ray workers run elsewhere
     if "torch_threads" not in given:
         runs = [dataclasses.replace(r, config=dataclasses.replace(r.config, torch_threads=threads))
                 for r in runs]
@@ -195,12 +219,50 @@ def _hours(seconds: float) -> str:
     return f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min"
 
 
+def _results_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("report", help="write a study's tables (report.md, report.json)",
+                       description="Tables of final return, steps to 90%%, the primacy-bias "
+                       "characterisation and the time overhead, from the study's run directories.")
+    p.add_argument("study_dir", type=Path, metavar="STUDY_DIR")
+    p.set_defaults(run=_report)
+    p = sub.add_parser("plot", help="write a study's figures (PNG and PDF)",
+                       description="The thesis's figures from the study's run directories, into "
+                       "STUDY_DIR/figures (or --out).")
+    p.add_argument("study_dir", type=Path, metavar="STUDY_DIR")
+    p.add_argument("--out", type=Path, help="folder for the figures (default: STUDY_DIR/figures)")
+    p.set_defaults(run=_plot)
+
+
+def _report(args: argparse.Namespace) -> int:
+    from fgsf.report import write_report
+
+    try:
+        print(write_report(args.study_dir))
+    except ValueError as e:
+        print(f"fgsf report: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from fgsf.plots import write_figures
+
+    try:
+        for path in write_figures(args.study_dir, args.out or args.study_dir / "figures"):
+            print(path)
+    except ValueError as e:
+        print(f"fgsf plot: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="fgsf", description="Fisher-guided selective forgetting "
                                      "against the primacy bias in deep RL.")
     sub = parser.add_subparsers(required=True, metavar="COMMAND")
     _train_parser(sub)
     _study_parser(sub)
+    _results_parser(sub)
     args = parser.parse_args(argv)
     return int(args.run(args))
 

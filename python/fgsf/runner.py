@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Protocol
 
 from fgsf import checkpoint
+from fgsf.cli import PARENT_ENV
 from fgsf.config import TrainConfig, to_flags
 from fgsf.studies import Run, identity
 
@@ -127,12 +128,13 @@ def execute(run: Run, log: Path, threads: int, stop: threading.Event | None = No
 
     The child gets its own session so that a terminal's Ctrl-C reaches it only through us,
     once: on ``stop`` (local workers) or ``KeyboardInterrupt`` (``ray.cancel``) it is sent
-    SIGINT and waited for while it checkpoints.
+    SIGINT and waited for while it checkpoints. Should this process die outright, the child
+    gets SIGTERM from the kernel (``FGSF_PARENT_PID``, see ``fgsf.cli``) and checkpoints too.
     """
     t0 = time.monotonic()
     log.parent.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads),
-           "RAYON_NUM_THREADS": str(threads)}
+           "RAYON_NUM_THREADS": str(threads), PARENT_ENV: str(os.getpid())}
     with log.open("ab") as out:
         start = out.tell()
         argv = _command(run)
@@ -207,14 +209,23 @@ class RayBackend:
     """
 
     def __init__(self, address: str | None, cpus: float, gpus: float, threads: int) -> None:
+        if not address:
+            # Ray's switch for a single-machine instance: every server binds to 127.0.0.1 (read
+            # when ray is first imported; checked below in case it was imported before).
+            os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
         import ray
 
         self.ray, self.started = ray, not ray.is_initialized()
         if address:
             ray.init(address=address, log_to_driver=False)
         elif self.started:
-            ray.init(num_cpus=usable_cpus(), include_dashboard=False, log_to_driver=False,
-                     _node_ip_address="127.0.0.1")
+            ray.init(num_cpus=usable_cpus(), include_dashboard=False, log_to_driver=False)
+            exposed = {n["NodeManagerAddress"] for n in ray.nodes()} - {"127.0.0.1"}
+            if exposed:
+                ray.shutdown()
+                raise RuntimeError(f"the private Ray instance would listen on {sorted(exposed)}, not "
+                                   "loopback only; set RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 before "
+                                   "importing ray")
         total = ray.cluster_resources()
         room = [total.get("CPU", 0) / cpus if cpus else float("inf"),
                 total.get("GPU", 0) / gpus if gpus else float("inf")]

@@ -95,8 +95,8 @@ class Study:
                 if k not in known:
                     problems.append(f"{where}: {k!r} is not a fgsf train setting")
                 elif k in RUN_AXES:
-                    problems.append(f"{where}: {k!r} is a study axis; set it as the study's "
-                                    f"{'seeds/steps' if k in ('seed', 'steps') else k + 's'}")
+                    axis = {"out": "directory (--out)", "steps": "steps"}.get(k, k + "s")
+                    problems.append(f"{where}: {k!r} is a study axis; set the study's {axis}")
         for k, values in self.grid.items():
             if not values:
                 problems.append(f"grid: {k!r} has no values")

@@ -1,0 +1,106 @@
+"""A study's results, read from its run directories only (``STUDY/runs/VARIANT/TASK/METHOD/seedN``).
+
+A run is *finished* when its ``summary.json`` records its configured steps; anything else is
+in progress and kept apart, so a table or a curve never mixes partial runs with finished ones.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fgsf.config import METHODS, TrainConfig
+from fgsf.metrics import read_metrics
+
+__all__ = ["Group", "RunRecord", "eval_curve", "final_return", "group_runs", "load_study_dir",
+           "steps_to_fraction", "variant_key"]
+
+
+@dataclass
+class RunRecord:
+    variant: str
+    config: TrainConfig
+    metrics: dict[str, np.ndarray]
+    finished: bool
+
+    @property
+    def last_step(self) -> int:
+        return int(self.metrics["step"][-1]) if len(self.metrics.get("step", ())) else 0
+
+
+@dataclass(frozen=True, order=True)
+class Group:
+    """Runs that differ only by seed."""
+
+    variant: str
+    task: str
+    method: str
+
+    def label(self, variants: int) -> str:
+        return self.method if variants <= 1 else f"{self.method}, {self.variant}"
+
+
+def load_study_dir(root: Path) -> list[RunRecord]:
+    """Every run directory under ``root/runs``; ``ValueError`` when there is none."""
+    runs_dir = root / "runs"
+    paths = sorted(runs_dir.glob("*/*/*/seed*/config.json"))
+    if not paths:
+        raise ValueError(f"{root}: no run directories under {runs_dir} (is this a study directory?)")
+    records = []
+    for path in paths:
+        run_dir = path.parent
+        cfg = TrainConfig.from_json(path.read_text())
+        metrics_path = run_dir / "metrics.csv"
+        metrics = read_metrics(metrics_path) if metrics_path.exists() else {}
+        summary = run_dir / "summary.json"
+        finished = summary.exists() and json.loads(summary.read_text())["steps"] >= cfg.steps
+        records.append(RunRecord(run_dir.parents[2].name, cfg, metrics, finished))
+    return records
+
+
+def group_runs(records: list[RunRecord]) -> dict[Group, list[RunRecord]]:
+    """Finished runs by (variant, task, method), methods in the thesis's order."""
+    groups: dict[Group, list[RunRecord]] = {}
+    for r in records:
+        if r.finished:
+            groups.setdefault(Group(r.variant, r.config.task, r.config.method), []).append(r)
+    order = {m: i for i, m in enumerate(METHODS)}
+    return dict(sorted(groups.items(), key=lambda kv: (variant_key(kv[0].variant), kv[0].task,
+                                                        order[kv[0].method])))
+
+
+def variant_key(label: str) -> tuple[object, ...]:
+    """Sorts ``lam=5e-09`` before ``lam=5e-06``: numeric values as numbers."""
+    parts: list[object] = []
+    for item in label.split(","):
+        value = item.split("=", 1)[-1]
+        try:
+            parts.append((0, float(value), ""))
+        except ValueError:
+            parts.append((1, 0.0, value))
+    return tuple(parts)
+
+
+def eval_curve(r: RunRecord) -> tuple[np.ndarray, np.ndarray]:
+    """(steps, return) at the run's evaluations: the rows at multiples of ``eval_every``."""
+    steps, returns = r.metrics["step"], r.metrics["eval_return"]
+    at = (steps % r.config.eval_every == 0) & np.isfinite(returns)
+    return steps[at], returns[at]
+
+
+def final_return(r: RunRecord) -> float:
+    _, returns = eval_curve(r)
+    return float(returns[-1]) if len(returns) else math.nan
+
+
+def steps_to_fraction(r: RunRecord, fraction: float = 0.9) -> float:
+    """First evaluation step whose return reaches ``fraction`` of the run's final return."""
+    steps, returns = eval_curve(r)
+    final = final_return(r)
+    if not final > 0:
+        return math.nan
+    return float(steps[np.argmax(returns >= fraction * final)])

@@ -1,0 +1,92 @@
+"""Study specifications: the built-in grids, TOML files, and what is refused."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+
+from fgsf.estimate import estimate
+from fgsf.studies import BUILTIN, ELEVEN_TASKS, RUN_AXES, Study, identity, load_study
+
+from conftest import TINY
+
+SETTINGS = {k: v for k, v in TINY.items() if k not in RUN_AXES}
+
+
+def test_builtin_studies_expand_to_the_thesis_grids(tmp_path: Path) -> None:
+    sizes = {name: len(study.runs(tmp_path)) for name, study in BUILTIN.items()}
+    # 11 tasks × 3 methods × 5 seeds; 2 tasks × 2 targets × 5; 2 × 4 λ × 5; 2 × 2 RR × 3 × 5; 11 × 2 × 5
+    assert sizes == {"baseline": 165, "components": 20, "lambda": 40, "replay-ratio": 60, "noise": 110}
+    assert len(set(ELEVEN_TASKS)) == 11 and len({t.split("-")[0] for t in ELEVEN_TASKS}) == 11
+    lam = BUILTIN["lambda"].runs(tmp_path)
+    assert sorted({r.config.lam for r in lam}) == [5e-9, 5e-8, 5e-7, 5e-6]
+    assert {r.variant for r in lam} == {"lam=5e-06", "lam=5e-07", "lam=5e-08", "lam=5e-09"}
+    first = lam[0]
+    assert first.dir == tmp_path / "runs" / first.variant / first.config.task / "fgsf" / "seed0"
+    rr = BUILTIN["replay-ratio"].runs(tmp_path)
+    assert {r.config.replay_ratio for r in rr} == {2.0, 4.0}
+
+
+def test_toml_study_with_a_grid(tmp_path: Path) -> None:
+    path = tmp_path / "s.toml"
+    path.write_text('methods = ["fgsf"]\ntasks = ["cartpole-balance"]\nseeds = [3, 7]\nsteps = 500\n'
+                    '[overrides]\nhidden = [16, 16]\nmax_std = 0.01\n[grid]\nlam = [1e-6, 1e-7]\n'
+                    'scrub = ["critic", "both"]\n')
+    study = load_study(str(path))
+    runs = study.runs(tmp_path / "out")
+    assert study.name == "s" and len(runs) == 2 * 2 * 2
+    assert {r.config.seed for r in runs} == {3, 7}
+    assert {r.config.hidden for r in runs} == {(16, 16)} and {r.config.max_std for r in runs} == {0.01}
+    assert "lam=1e-06,scrub=critic" in {r.variant for r in runs}
+
+
+@pytest.mark.parametrize("text, message", [
+    ('methods = ["fgsf"]\ntasks = ["cartpole-balance"]\ncolour = 1\n', "unknown keys ['colour']"),
+    ('tasks = ["cartpole-balance"]\n', "missing ['methods']"),
+    ('methods = ["fgsf"\n', "not valid TOML"),
+    ('methods = ["dqn"]\ntasks = ["cartpole-balance"]\n', "methods must be among"),
+    ('methods = ["sac"]\ntasks = ["cartpole-balance"]\n[overrides]\nlearning_rate = 1\n',
+     "'learning_rate' is not a fgsf train setting"),
+    ('methods = ["sac"]\ntasks = ["cartpole-balance"]\n[overrides]\nseed = 1\n', "'seed' is a study axis"),
+    ('methods = ["sac"]\ntasks = ["cartpole-balance"]\n[grid]\nlam = 1e-6\n', "maps each setting to a list"),
+    ('methods = ["sac"]\ntasks = ["cartpole-spin"]\n', "cartpole-spin/sac/seed0"),
+    ('methods = ["sac"]\ntasks = ["cartpole-balance"]\n[overrides]\nlr = -1\n', "--lr must be > 0"),
+])
+def test_bad_study_files_are_refused_by_name(tmp_path: Path, text: str, message: str) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=message.replace("[", r"\[").replace("(", r"\(")):
+        load_study(str(path)).runs(tmp_path)
+
+
+def test_unknown_study_name() -> None:
+    with pytest.raises(ValueError, match="neither a built-in study"):
+        load_study("baselin")
+
+
+def test_identity_ignores_execution_settings_and_steps() -> None:
+    study = Study("t", ("sac",), ("cartpole-balance",), seeds=(0,), steps=100, overrides=SETTINGS)
+    cfg = study.runs(Path("/x"))[0].config
+    same = dataclasses.replace(cfg, torch_threads=7, device="cpu", steps=5, out="/elsewhere")
+    assert identity(same) == identity(cfg)
+    assert identity(dataclasses.replace(cfg, lam=1e-9)) != identity(cfg)
+
+
+def test_estimate_scales_with_the_remaining_steps(tmp_path: Path) -> None:
+    study = Study("t", ("sac",), ("cartpole-balance",), seeds=(0, 1), steps=20_000,
+                  overrides={**SETTINGS, "eval_every": 10_000, "learning_starts": 1000})
+    fresh, halfway = study.runs(tmp_path)
+    costs = estimate([fresh, halfway], {halfway.name: 10_000})  # one measurement for both
+    full, half = costs[fresh.name], costs[halfway.name]
+    assert full.seconds > 0 and 0.45 < half.seconds / full.seconds < 0.55
+    assert full.bytes > 10_000 * 4 * (2 * 5 + 1 + 2)  # the process plus the filled buffer
+
+
+def test_the_readme_study_file_is_valid(tmp_path: Path) -> None:
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    block = readme.split("```toml\n", 1)[1].split("```", 1)[0]
+    (tmp_path / "readme.toml").write_text(block)
+    runs = load_study(str(tmp_path / "readme.toml")).runs(tmp_path)
+    assert len(runs) == 1 * 2 * 3 * 2 and {r.config.learning_starts for r in runs} == {2000}

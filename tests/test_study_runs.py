@@ -1,0 +1,233 @@
+"""Studies end to end through `fgsf study/report/plot`: real runs, local workers and Ray."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fgsf.plots import FIGURES
+
+from conftest import TINY
+
+SETTINGS = {k: v for k, v in TINY.items() if k not in ("task", "steps")}
+TASKS = ("cartpole-balance", "pendulum-swingup")
+METHODS = ("sac", "reset", "fgsf")
+
+
+def _toml(path: Path, *, tasks: tuple[str, ...] = TASKS, methods: tuple[str, ...] = METHODS,
+          seeds: int = 2, steps: int = 600) -> Path:
+    def value(v: object) -> str:
+        if isinstance(v, bool):
+            return str(v).lower()
+        if isinstance(v, tuple):
+            return "[" + ", ".join(map(str, v)) + "]"
+        return repr(v)
+
+    overrides = "\n".join(f"{k} = {value(v)}" for k, v in SETTINGS.items() if k != "torch_threads")
+    path.write_text(f'name = "tiny"\nmethods = {list(methods)!r}\ntasks = {list(tasks)!r}\n'
+                    f"seeds = {seeds}\nsteps = {steps}\n[overrides]\n{overrides}\n".replace("'", '"'))
+    return path
+
+
+def _study(*args: str, timeout: float = 600) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "fgsf.cli", "study", *args], capture_output=True,
+                          text=True, timeout=timeout, env={**os.environ, "RAYON_NUM_THREADS": "1"})
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "fgsf.cli", *args], capture_output=True, text=True,
+                          timeout=300)
+
+
+def _summaries(root: Path) -> list[Path]:
+    return sorted((root / "runs").glob("*/*/*/seed*/summary.json"))
+
+
+def _attempts(root: Path) -> dict[str, int]:
+    return {p.name: p.read_text().count("\n== ") + p.read_text().startswith("== ")
+            for p in (root / "logs").glob("*.log")}
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def finished_study(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The issue's tiny study, 2 tasks × 3 methods × 2 seeds, on two local workers."""
+    root = tmp_path_factory.mktemp("study")
+    result = _study(str(_toml(root / "tiny.toml")), "--out", str(root / "out"), "--workers", "2")
+    assert result.returncode == 0, result.stderr
+    assert "12/12 runs done" in result.stdout
+    return root
+
+
+def test_local_study_runs_every_run_once_and_a_rerun_skips_them(finished_study: Path) -> None:
+    out = finished_study / "out"
+    assert len(_summaries(out)) == 12
+    before = {p: p.stat().st_mtime_ns for p in _summaries(out)}
+    again = _study(str(finished_study / "tiny.toml"), "--out", str(out), "--workers", "2")
+    assert again.returncode == 0 and "12/12 runs done" in again.stdout
+    assert {p: p.stat().st_mtime_ns for p in _summaries(out)} == before
+    assert set(_attempts(out).values()) == {1}
+    cfg = json.loads((out / "runs/default/pendulum-swingup/reset/seed1/config.json").read_text())
+    assert cfg["torch_threads"] == max(1, len(os.sched_getaffinity(0)) // 2)
+
+
+def test_report_numbers_match_the_csvs(finished_study: Path) -> None:
+    out = finished_study / "out"
+    result = _cli("report", str(out))
+    assert result.returncode == 0, result.stderr
+    report = json.loads((out / "report.json").read_text())
+    text = (out / "report.md").read_text()
+    assert report["finished_runs"] == 12 and report["in_progress"] == []
+    assert len(report["groups"]) == len(TASKS) * len(METHODS)
+    for g in report["groups"]:
+        finals, totals = [], []
+        for seed in (0, 1):
+            rows = _rows(out / "runs" / g["variant"] / g["task"] / g["method"] / f"seed{seed}" / "metrics.csv")
+            evals = [float(r["eval_return"]) for r in rows if int(r["step"]) % TINY["eval_every"] == 0]
+            finals.append(evals[-1])
+            totals.append(float(rows[-1]["time_total"]))
+        assert g["final_return"]["mean"] == pytest.approx(np.mean(finals), rel=1e-12)
+        assert g["final_return"]["std"] == pytest.approx(np.std(finals, ddof=1), rel=1e-12, abs=1e-12)
+        assert (g["final_return"]["min"], g["final_return"]["max"]) == (min(finals), max(finals))
+        assert g["time_total"]["mean"] == pytest.approx(np.mean(totals), rel=1e-12)
+        shown = f"{np.mean(finals):.1f} ± {np.std(finals, ddof=1):.1f} ({min(finals):.1f}–{max(finals):.1f})"
+        assert f"| {g['task']} | {g['method']} | 2 | {shown}" in text.replace("**", "")
+        assert g["primacy"]["critic"]["of"] == 2
+    sac = {g["task"]: g["time_total"]["mean"] for g in report["groups"] if g["method"] == "sac"}
+    for g in report["groups"]:
+        assert g["time_vs_sac"] == pytest.approx(g["time_total"]["mean"] / sac[g["task"]])
+
+
+def test_every_figure_is_a_valid_image(finished_study: Path) -> None:
+    import matplotlib.image
+
+    out = finished_study / "out"
+    result = _cli("plot", str(out))
+    assert result.returncode == 0, result.stderr
+    for fig in FIGURES:
+        png, pdf = out / "figures" / f"{fig.name}.png", out / "figures" / f"{fig.name}.pdf"
+        image = matplotlib.image.imread(png)
+        assert image.shape[0] > 200 and image.shape[1] > 400
+        assert image[..., :3].std() > 0.01  # not a blank canvas
+        data = pdf.read_bytes()
+        assert data.startswith(b"%PDF") and b"%%EOF" in data[-64:] and len(data) > 2000
+
+
+def test_same_study_on_a_local_ray_instance_gives_the_same_runs(finished_study: Path, tmp_path: Path) -> None:
+    result = _study(str(finished_study / "tiny.toml"), "--out", str(tmp_path / "ray"), "--backend", "ray",
+                    "--cpus-per-run", "1")
+    assert result.returncode == 0, result.stderr
+    assert len(_summaries(tmp_path / "ray")) == 12
+    local = finished_study / "out" / "runs"
+    for path in (tmp_path / "ray" / "runs").glob("*/*/*/seed*/metrics.csv"):
+        rows, expected = _rows(path), _rows(local / path.relative_to(tmp_path / "ray" / "runs"))
+        drop = [c for c in rows[0] if c.startswith("time_")]
+        strip = lambda rs: [{k: v for k, v in r.items() if k not in drop} for r in rs]  # noqa: E731
+        assert strip(rows) == strip(expected), path
+
+
+def test_a_private_ray_instance_listens_on_loopback_only() -> None:
+    from fgsf.runner import RayBackend
+
+    backend = RayBackend(None, cpus=1, gpus=0, threads=1)
+    import ray  # after the backend: it sets Ray's loopback switch before the first import
+
+    try:
+        assert ray.get_runtime_context().gcs_address.startswith("127.0.0.1:")
+        assert {n["NodeManagerAddress"] for n in ray.nodes()} == {"127.0.0.1"}
+        assert backend.slots == len(os.sched_getaffinity(0))
+    finally:
+        backend.close()
+    with pytest.raises(ValueError, match="cannot fit one run"):
+        RayBackend(None, cpus=1, gpus=1, threads=1)
+    assert not ray.is_initialized()
+
+
+def _wait_for(predicate, timeout: float = 240) -> None:  # type: ignore[no-untyped-def]
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.5)
+
+
+def test_interrupted_and_killed_study_completes_without_redoing_finished_runs(tmp_path: Path) -> None:
+    toml = _toml(tmp_path / "t.toml", tasks=("cartpole-balance",), steps=1500)
+    out = tmp_path / "out"
+    argv = [sys.executable, "-m", "fgsf.cli", "study", str(toml), "--out", str(out), "--workers", "2"]
+
+    # Ctrl-C: running runs checkpoint, the study exits 130 and says how to continue.
+    def logging_unfinished() -> bool:  # a run past its first metrics row, not yet done
+        return any(len(p.read_text().splitlines()) > 1 and not (p.parent / "summary.json").exists()
+                   for p in (out / "runs").glob("*/*/*/seed*/metrics.csv"))
+
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    _wait_for(lambda: len(_summaries(out)) >= 2 and logging_unfinished())
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and "rerun the same command" in err
+    finished = {p: p.stat().st_mtime_ns for p in _summaries(out)}
+    report = _cli("report", str(out))
+    assert report.returncode == 0, report.stderr
+    data = json.loads((out / "report.json").read_text())
+    assert data["finished_runs"] == len(finished) and len(data["in_progress"]) >= 1
+
+    # SIGKILL of the study itself: its runs get SIGTERM from the kernel and checkpoint too.
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    _wait_for(lambda: len(_summaries(out)) >= len(finished) + 1 and logging_unfinished())
+    proc.kill()
+    proc.wait()
+    children = lambda: subprocess.run(["pgrep", "-f", f"{out}/runs"], capture_output=True).stdout  # noqa: E731
+    _wait_for(lambda: not children(), timeout=60)
+
+    done = _study(str(toml), "--out", str(out), "--workers", "2")
+    assert done.returncode == 0, done.stderr
+    assert len(_summaries(out)) == 6
+    for path, mtime in finished.items():
+        assert path.stat().st_mtime_ns == mtime, f"{path} was redone"
+    attempts = _attempts(out)
+    assert max(attempts.values()) >= 2  # some run was resumed ...
+    logs = "".join(p.read_text() for p in (out / "logs").glob("*.log"))
+    assert "--resume" in logs  # ... from its checkpoint
+
+
+def test_a_failing_run_is_retried_reported_and_does_not_stop_the_others(tmp_path: Path) -> None:
+    toml = _toml(tmp_path / "t.toml", tasks=("cartpole-balance",), methods=("sac",), steps=600)
+    out = tmp_path / "out"
+    assert _study(str(toml), "--out", str(out), "--workers", "2").returncode == 0
+    # Extending the study resumes both runs; seed1's checkpoint is damaged, so it cannot.
+    ckpts = sorted((out / "runs/default/cartpole-balance/sac/seed1/checkpoints").glob("*.pt"))
+    ckpts[-1].write_bytes(ckpts[-1].read_bytes()[:1000])
+    result = _study(str(toml), "--out", str(out), "--workers", "2", "--steps", "900", "--retries", "1")
+    assert result.returncode == 1
+    assert "seed1 failed" in result.stderr and "corrupted or truncated" in result.stderr
+    assert json.loads((out / "runs/default/cartpole-balance/sac/seed0/summary.json").read_text())["steps"] == 900
+    failures = [json.loads(line) for line in (out / "failures.jsonl").read_text().splitlines()]
+    assert [f["attempt"] for f in failures] == [1, 2] and {f["returncode"] for f in failures} == {2}
+
+    # A rerun with a different setting is refused before anything starts.
+    attempts = _attempts(out)
+    clash = _study(str(toml), "--out", str(out), "--lam", "1e-6")
+    assert clash.returncode == 2 and "holds a different run (lam: on disk 5e-07, study 1e-06)" in clash.stderr
+    assert _attempts(out) == attempts
+
+
+def test_dry_run_lists_every_run_with_its_state(finished_study: Path) -> None:
+    result = _study(str(finished_study / "tiny.toml"), "--out", str(finished_study / "out"), "--dry-run",
+                    "--tasks", "cartpole-balance", "--seeds", "3")
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.splitlines()
+    assert sum(" done " in ln for ln in lines) == 6 and sum(" new " in ln for ln in lines) == 3
+    assert "9 runs, 3 to do" in result.stdout
