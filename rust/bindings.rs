@@ -7,11 +7,12 @@
 
 use crate::chunks::Par;
 use crate::error::KernelError;
+use crate::kfac::{self, LinearSlice};
 use crate::rng::{chunk_key, mix64};
 use crate::scrub::{self, Average, ScrubOptions};
 use numpy::{
-    BorrowError, PyArray1, PyArrayMethods, PyReadonlyArray1, PyReadwriteArray1,
-    PyUntypedArrayMethods,
+    BorrowError, PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2,
+    PyReadwriteArray1, PyUntypedArrayMethods,
 };
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
@@ -328,11 +329,89 @@ fn accumulate_scrub_(
     })
 }
 
+/// `(factor + damping·I)^(-1/4)` of a symmetric PSD float64 matrix (faer eigendecomposition),
+/// each eigenvalue's root capped at `cap`.
+///
+/// Raises:
+///     ValueError: when the factor is not square, finite, symmetric or PSD, or is singular
+///         with no damping and no cap.
+#[pyfunction]
+#[pyo3(signature = (factor, damping, cap=None))]
+#[allow(clippy::needless_pass_by_value)] // PyO3 hands extracted arrays over by value
+fn kfac_root<'py>(
+    py: Python<'py>,
+    factor: PyReadonlyArray2<'py, f64>,
+    damping: f64,
+    cap: Option<f64>,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let (n, m) = (factor.shape()[0], factor.shape()[1]);
+    if n != m {
+        return Err(PyValueError::new_err(format!(
+            "factor must be square, got {n} × {m}"
+        )));
+    }
+    let values = contiguous(factor.as_slice(), "factor")?;
+    let root = py
+        .detach(|| kfac::inverse_fourth_root("factor", values, n, damping, cap))
+        .map_err(|e| value_error(&e))?;
+    PyArray1::from_vec(py, root).reshape([n, n])
+}
+
+/// Adds `scale · root_g · E · root_a` to one nn.Linear's weight and bias in `params`.
+///
+/// Args:
+///     params: the float32 flat buffer, written in place.
+///     weight, bias: offsets of the `[rows, cols]` weight and the bias (None: no bias).
+///     root_g, root_a: float32 roots, flattened `rows × rows` and `(cols+1) × (cols+1)`.
+///     scale: `c = (λσ²)^(1/4)`.
+///     seed: the noise stream.
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn kfac_scrub_(
+    py: Python<'_>,
+    params: &Bound<'_, PyAny>,
+    weight: usize,
+    bias: Option<usize>,
+    rows: usize,
+    cols: usize,
+    root_g: &Bound<'_, PyAny>,
+    root_a: &Bound<'_, PyAny>,
+    scale: f64,
+    seed: u64,
+) -> PyResult<()> {
+    let (p, g, a) = (
+        as_array(params, "params")?,
+        as_array(root_g, "root_g")?,
+        as_array(root_a, "root_a")?,
+    );
+    check_disjoint(&[(p, "params"), (g, "root_g"), (a, "root_a")])?;
+    let (mut p, g, a) = (
+        writable(p, "params")?,
+        readable(g, "root_g")?,
+        readable(a, "root_a")?,
+    );
+    let p = contiguous(p.as_slice_mut(), "params")?;
+    let (g, a) = (
+        contiguous(g.as_slice(), "root_g")?,
+        contiguous(a.as_slice(), "root_a")?,
+    );
+    let layer = LinearSlice {
+        weight,
+        bias,
+        rows,
+        cols,
+    };
+    py.detach(|| kfac::kron_scrub(p, layer, g, a, scale as f32, seed))
+        .map_err(|e| value_error(&e))
+}
+
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(scrub_, m)?)?;
     m.add_function(wrap_pyfunction!(accumulate_, m)?)?;
     m.add_function(wrap_pyfunction!(accumulate_scrub_, m)?)?;
+    m.add_function(wrap_pyfunction!(kfac_root, m)?)?;
+    m.add_function(wrap_pyfunction!(kfac_scrub_, m)?)?;
     m.add_function(wrap_pyfunction!(check_options, m)?)?;
     m.add_function(wrap_pyfunction!(check_decay, m)?)?;
     m.add_function(wrap_pyfunction!(manual_seed, m)?)?;

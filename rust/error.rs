@@ -18,6 +18,8 @@ pub enum KernelError {
         value: f64,
         expected: &'static str,
     },
+    /// A Kronecker factor, its root, or a layer's place in the buffer is unusable.
+    InvalidFactor { name: &'static str, reason: String },
     /// A Fisher (squared-gradient) entry is NaN, infinite or negative.
     InvalidEntry {
         name: &'static str,
@@ -43,6 +45,7 @@ impl fmt::Display for KernelError {
                 value,
                 expected,
             } => write!(f, "{name} must be {expected}, got {value}"),
+            Self::InvalidFactor { name, reason } => write!(f, "{name} {reason}"),
             Self::InvalidEntry { name, index, value } => {
                 // Spelled as Python spells it, so both paths give one message.
                 let value = if value.is_nan() {

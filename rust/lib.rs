@@ -1,12 +1,14 @@
 //! fgsf: Fisher-guided selective forgetting for deep reinforcement learning.
 //!
 //! Plain kernels on `f32` slices ([`scrub`], [`accumulate`], [`accumulate_scrub`],
-//! [`check_entries`], [`fisher_trace`]) that never see a Python type, and, behind the `python` feature, the thin
+//! [`check_entries`], [`fisher_trace`]), the Kronecker-factored [`inverse_fourth_root`] and
+//! [`kron_scrub`], that never see a Python type, and, behind the `python` feature, the thin
 //! PyO3 module `fgsf._native` that wraps them.
 
 mod chunks;
 mod error;
 mod fastmath;
+mod kfac;
 pub mod rng;
 mod scrub;
 
@@ -15,6 +17,7 @@ mod bindings;
 
 pub use chunks::{Par, PARALLEL_MIN_LEN};
 pub use error::KernelError;
+pub use kfac::{inverse_fourth_root, kron_scrub, LinearSlice};
 pub use scrub::{
     accumulate, accumulate_scrub, check_entries, fisher_trace, scrub, Average, NoiseScale,
     ScrubOptions,

@@ -11,14 +11,26 @@ once. Any other parameterised module falls back to ``torch.func.jacrev``.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import torch
 from torch import nn
 from torch.func import functional_call, jacrev
 
-__all__ = ["LayerTape", "sum_grad_squared"]
+__all__ = ["LayerGrad", "LayerTape", "sum_grad_squared"]
 
 _RULES = (nn.Linear, nn.LayerNorm)
+
+
+class LayerGrad(NamedTuple):
+    """One layer of a taped forward: its input rows ``a`` and per-sample output gradients ``delta``.
+
+    For an ``nn.Linear`` these are exactly what K-FAC's factors E[a aᵀ] and E[δ δᵀ] are made of.
+    """
+
+    module: nn.Module
+    inputs: torch.Tensor
+    delta: torch.Tensor
 
 
 def _has_rule_for_every_parameter(model: nn.Module) -> bool:
@@ -70,12 +82,10 @@ class LayerTape:
         return all(n == 1 for n in self._calls.values()) and all(
             a.dim() == 2 for a, _ in self._records.values())
 
-    def sum_grad_squared(self, outputs: Sequence[torch.Tensor], grad_outputs: Sequence[torch.Tensor],
-                         *, retain_graph: bool = True) -> torch.Tensor:
-        """Σ_i (∂(Σ_j g_j·y_j)_i/∂θ)², where sample i's output gradient is row i of ``grad_outputs``.
-
-        With ``outputs = [losses]`` and ones as ``grad_outputs`` this is Σ_i (∂ℓ_i/∂θ)².
-        Parameters that the outputs do not reach get zeros.
+    def layer_grads(self, outputs: Sequence[torch.Tensor], grad_outputs: Sequence[torch.Tensor],
+                    *, retain_graph: bool = True) -> list[LayerGrad]:
+        """Each recorded layer's input rows and per-sample output gradients, where sample i's
+        output gradient is row i of ``grad_outputs``; layers the outputs do not reach are left out.
         """
         if not self.exact():
             raise ValueError("a layer ran more than once or on input that is not [batch, features]; "
@@ -83,13 +93,15 @@ class LayerTape:
         modules = list(self._records)
         deltas = torch.autograd.grad(list(outputs), [self._records[m][1] for m in modules],
                                      list(grad_outputs), retain_graph=retain_graph, allow_unused=True)
+        return [LayerGrad(m, self._records[m][0].detach(), d) for m, d in zip(modules, deltas, strict=True)
+                if d is not None]
+
+    def squares(self, layers: Sequence[LayerGrad]) -> torch.Tensor:
+        """The flat Σ_i (per-sample parameter gradient)² of :meth:`layer_grads` (zeros elsewhere)."""
         ref = next(iter(self._offsets))
         flat = torch.zeros(self.numel, dtype=ref.dtype, device=ref.device)
         with torch.no_grad():
-            for m, d in zip(modules, deltas, strict=True):
-                if d is None:
-                    continue
-                a = self._records[m][0]
+            for m, a, d in layers:
                 d2 = d.square()
                 if isinstance(m, nn.Linear):
                     weight_sq = d2.T @ a.square()
@@ -101,6 +113,15 @@ class LayerTape:
                         o = self._offsets[p]
                         flat[o : o + p.numel()] = value.reshape(-1)
         return flat
+
+    def sum_grad_squared(self, outputs: Sequence[torch.Tensor], grad_outputs: Sequence[torch.Tensor],
+                         *, retain_graph: bool = True) -> torch.Tensor:
+        """Σ_i (∂(Σ_j g_j·y_j)_i/∂θ)², where sample i's output gradient is row i of ``grad_outputs``.
+
+        With ``outputs = [losses]`` and ones as ``grad_outputs`` this is Σ_i (∂ℓ_i/∂θ)².
+        Parameters that the outputs do not reach get zeros.
+        """
+        return self.squares(self.layer_grads(outputs, grad_outputs, retain_graph=retain_graph))
 
 
 def _sum_grad_squared_func(model: nn.Module, inputs: tuple[torch.Tensor, ...],

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from fgsf.config import TrainConfig
-from fgsf.fisher import LayerTape
+from fgsf.fisher import LayerGrad, LayerTape
 from fgsf.flat import FlatParameters, flatten_parameters
 from fgsf.networks import Actor, TwinCritic
 from fgsf.replay import Batch
@@ -32,6 +32,9 @@ class UpdateResult:
     critic_fisher: torch.Tensor | None = None
     actor_fisher: torch.Tensor | None = None
     fisher_seconds: float = 0.0
+    # The layers' inputs and per-sample output gradients behind those Fishers (for K-FAC).
+    critic_layers: list[LayerGrad] | None = None
+    actor_layers: list[LayerGrad] | None = None
 
 
 class SAC:
@@ -82,14 +85,17 @@ class SAC:
             return [torch.ones_like(q1), torch.ones_like(q2)]
         return [(q1 - y).detach(), (q2 - y).detach()]  # empirical: the replay TD targets
 
-    def _critic_fisher(self, q1: torch.Tensor, q2: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        grads = self._critic_output_grads(q1, q2, y, self.cfg.fisher)
-        return self.critic_tape.sum_grad_squared([q1, q2], grads).div_(q1.shape[0])
+    def _critic_fisher(self, q1: torch.Tensor, q2: torch.Tensor,
+                       y: torch.Tensor) -> tuple[torch.Tensor, list[LayerGrad]]:
+        layers = self.critic_tape.layer_grads([q1, q2], self._critic_output_grads(q1, q2, y, self.cfg.fisher))
+        return self.critic_tape.squares(layers).div_(q1.shape[0]), layers
 
-    def _actor_fisher(self, u: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+    def _actor_fisher(self, u: torch.Tensor, mean: torch.Tensor,
+                      log_std: torch.Tensor) -> tuple[torch.Tensor, list[LayerGrad]]:
         """E[(∇φ log π(a|s))²] with a ~ π(·|s): the score of the sampled pre-tanh action."""
         score = Actor.gaussian_log_prob(u.detach(), mean, log_std)
-        return self.actor_tape.sum_grad_squared([score], [torch.ones_like(score)]).div_(u.shape[0])
+        layers = self.actor_tape.layer_grads([score], [torch.ones_like(score)])
+        return self.actor_tape.squares(layers).div_(u.shape[0]), layers
 
     @torch.no_grad()
     def _td_target(self, batch: Batch) -> torch.Tensor:
@@ -105,7 +111,7 @@ class SAC:
             q1, q2 = self.critic(batch.obs, batch.action)
         with self.actor_tape:
             _, _, u, mean, log_std = self.actor.sample(batch.obs)
-        return self._critic_fisher(q1, q2, y), self._actor_fisher(u, mean, log_std)
+        return self._critic_fisher(q1, q2, y)[0], self._actor_fisher(u, mean, log_std)[0]
 
     # --- one update ---------------------------------------------------------------------------
 
@@ -121,10 +127,10 @@ class SAC:
         with self.critic_tape if critic_fisher else contextlib.nullcontext():
             q1, q2 = self.critic(batch.obs, batch.action)
         critic_loss = 0.5 * ((q1 - y).square().mean() + (q2 - y).square().mean())
-        cf = None
+        cf = cl = None
         if critic_fisher:
             t0 = time.perf_counter()
-            cf = self._critic_fisher(q1, q2, y)
+            cf, cl = self._critic_fisher(q1, q2, y)
             fisher_seconds += time.perf_counter() - t0
         self.critic_flat.zero_grad()
         critic_loss.backward()
@@ -139,10 +145,10 @@ class SAC:
         self.critic.requires_grad_(True)
         alpha = self.log_alpha.detach().exp()
         actor_loss = (alpha * logp - torch.min(qa1, qa2)).mean()
-        af = None
+        af = al = None
         if actor_fisher:
             t0 = time.perf_counter()
-            af = self._actor_fisher(u, mean, log_std)
+            af, al = self._actor_fisher(u, mean, log_std)
             fisher_seconds += time.perf_counter() - t0
         self.actor_flat.zero_grad()
         actor_loss.backward()
@@ -157,7 +163,7 @@ class SAC:
             with torch.no_grad():
                 self.target_flat.params.lerp_(self.critic_flat.params, self.cfg.tau)
         return UpdateResult(critic_loss.item(), actor_loss.item(), alpha.item(), cf, af,
-                            fisher_seconds)
+                            fisher_seconds, cl, al)
 
     # --- checkpoints --------------------------------------------------------------------------
 
