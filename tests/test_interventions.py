@@ -80,6 +80,28 @@ def test_fgsf_noise_is_the_fisher_shaped_scrub():
     assert float(delta.abs().max()) <= 0.05 * 6  # capped std: no draw beyond 6 sigma here
 
 
+def test_kfac_scrub_is_the_kronecker_fisher_scrub_at_the_scheduled_lambda():
+    import fgsf
+    from fgsf.kronecker import KroneckerFisher
+
+    agent, intervention, cfg = setup(method="fgsf", scrub="critic", scrub_every=1, fisher_structure="kfac",
+                                     lam=1e-4, lam_schedule="adaptive", kfac_every=1)
+    twin_kf = KroneckerFisher(agent.critic, decay=cfg.kfac_decay)
+    for i in (1, 2):
+        result = agent.update(batch(i), update_target=True, critic_fisher=True)
+        before = agent.critic_flat.params.clone()
+        fgsf.manual_seed(i)
+        assert intervention.after_update(agent, result, i) == ["critic"]
+        twin = before.clone()
+        twin_kf.update_(result.critic_layers)
+        fgsf.manual_seed(i)
+        trace = twin_kf.scrub_(twin, intervention.lam, damping=cfg.damping, max_std=cfg.max_std)
+        assert torch.equal(agent.critic_flat.params, twin)
+    assert intervention.schedule.seen == 2 and intervention.schedule.history[-1] == math.log10(trace)
+    state = intervention.state_dict()
+    assert set(state) == {"schedule", "kfac"} and set(state["kfac"]) == {"critic"}
+
+
 def test_gaussian_variance_follows_the_parameter_mean():
     agent, intervention, _ = setup(method="gaussian", scrub="critic", scrub_every=1)
     result = agent.update(batch(0), update_target=True)

@@ -87,11 +87,13 @@ def test_existing_run_is_not_overwritten(tiny_config):
     assert again.returncode == 2 and "already holds a run" in again.stderr
 
 
-def test_sigkill_at_any_moment_then_resume_equals_an_uninterrupted_run(tiny_config, tmp_path):
-    straight = tiny_config(method="fgsf", steps=1200, checkpoint_every=200, log_every=100)
+@pytest.mark.parametrize("extra", [{}, {"fisher_structure": "kfac", "kfac_every": 3, "lam_schedule": "adaptive",
+                                    "scrub_every": 2}], ids=["diag", "kfac-adaptive"])
+def test_sigkill_at_any_moment_then_resume_equals_an_uninterrupted_run(tiny_config, tmp_path, extra):
+    straight = tiny_config(method="fgsf", steps=1200, checkpoint_every=200, log_every=100, **extra)
     assert run_cli("train", *to_flags(straight)).returncode == 0
     killed = tiny_config(method="fgsf", steps=1200, checkpoint_every=200, log_every=100,
-                         out=str(tmp_path / "killed"))
+                         out=str(tmp_path / "killed"), **extra)
     env = {**os.environ, "RAYON_NUM_THREADS": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "fgsf.cli", "train", *to_flags(killed)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)

@@ -19,6 +19,8 @@ __all__ = ["METHODS", "TrainConfig", "add_arguments", "from_arguments", "to_flag
 METHODS = ("sac", "reset", "fgsf", "gaussian")
 SCRUB_TARGETS = ("both", "critic", "actor")
 FISHER_KINDS = ("mc", "exact", "empirical")
+FISHER_STRUCTURES = ("diag", "kfac")
+LAM_SCHEDULES = ("constant", "adaptive")
 
 # Calibrated in the pilot recorded in README.md ("Calibrating damping and max_std").
 DEFAULT_DAMPING = 1e-8
@@ -53,7 +55,17 @@ class TrainConfig:
                     choices=SCRUB_TARGETS)
     fisher: str = _f("mc", "critic Fisher: mc (sampled Gaussian targets), exact (Gauss-Newton), "
                      "empirical (replay TD targets)", choices=FISHER_KINDS)
-    damping: float = _f(DEFAULT_DAMPING, "method fgsf: added to every Fisher entry")
+    fisher_structure: str = _f("diag", "method fgsf: the Fisher that shapes the noise: diag (per "
+                               "weight) or kfac (Kronecker-factored per nn.Linear)",
+                               choices=FISHER_STRUCTURES)
+    kfac_every: int = _f(10, "fisher structure kfac: scrubs between two recomputations of the "
+                         "factors' inverse fourth roots")
+    kfac_decay: typing.Optional[float] = _f(0.9, "fisher structure kfac: EMA decay of the factors "
+                                            "over scrubs (none: running mean)")
+    lam_schedule: str = _f("constant", "method fgsf: constant lambda, or adaptive (follows the "
+                           "Fisher-trace phases, see fgsf.schedule)", choices=LAM_SCHEDULES)
+    damping: float = _f(DEFAULT_DAMPING, "method fgsf: added to every Fisher entry (kfac: split "
+                        "between the two factors)")
     max_std: typing.Optional[float] = _f(DEFAULT_MAX_STD,
                                          "method fgsf: cap on the per-weight noise std (none: no cap)")
     noise_std: typing.Optional[float] = _f(None, "method gaussian: noise std (none: "
@@ -86,7 +98,11 @@ class TrainConfig:
         need(self.method in METHODS, "method", f"must be one of {', '.join(METHODS)}")
         need(self.scrub in SCRUB_TARGETS, "scrub", f"must be one of {', '.join(SCRUB_TARGETS)}")
         need(self.fisher in FISHER_KINDS, "fisher", f"must be one of {', '.join(FISHER_KINDS)}")
-        for name in ("steps", "batch_size", "buffer_size", "reset_every", "scrub_every",
+        need(self.fisher_structure in FISHER_STRUCTURES, "fisher_structure",
+             f"must be one of {', '.join(FISHER_STRUCTURES)}")
+        need(self.lam_schedule in LAM_SCHEDULES, "lam_schedule", f"must be one of {', '.join(LAM_SCHEDULES)}")
+        need(self.kfac_decay is None or 0 <= self.kfac_decay < 1, "kfac_decay", "must be in [0, 1) or none")
+        for name in ("steps", "batch_size", "buffer_size", "reset_every", "scrub_every", "kfac_every",
                      "eval_every", "eval_episodes", "log_every", "checkpoint_every", "probe_size",
                      "torch_threads"):
             need(getattr(self, name) >= 1, name, "must be >= 1")

@@ -7,7 +7,10 @@
   batch, ``(λσ²)^(1/4) (F + damping)^(-1/4)`` capped at ``max_std``, on the critic, the actor
   or both. The target critics are not scrubbed: they trail the online critic by Polyak
   averaging (τ = 0.005), which passes the scrub on slowly instead of injecting it into the
-  bootstrap targets at once.
+  bootstrap targets at once. With ``--fisher-structure kfac`` the noise comes from
+  Kronecker factors accumulated (EMA) over the scrub updates' batches instead
+  (:mod:`fgsf.kronecker`); with ``--lam-schedule adaptive`` λ follows the trace of the Fisher
+  each scrub used (:mod:`fgsf.schedule`).
 - ``gaussian`` (the thesis's ablation): isotropic noise at the same frequency on the same
   networks, with variance 0.001·|mean of the network's parameters| (§5.4's N(0, 0.001 μ)),
   or the std given by ``noise_std``.
@@ -22,7 +25,9 @@ import torch
 import fgsf
 from fgsf.config import TrainConfig
 from fgsf.flat import FlatParameters
+from fgsf.kronecker import KroneckerFisher
 from fgsf.sac import SAC, UpdateResult
+from fgsf.schedule import make_schedule
 
 __all__ = ["Intervention", "make_intervention"]
 
@@ -45,6 +50,18 @@ class Intervention:
         """Acts after environment step ``step`` (1-based); True when it reset the agent."""
         return False
 
+    @property
+    def lam(self) -> float:
+        """The forgetting strength in force (NaN for methods without one)."""
+        return math.nan
+
+    def state_dict(self) -> dict[str, object]:
+        """What a checkpoint must keep for an exact resume (nothing, for most methods)."""
+        return {}
+
+    def load_state_dict(self, state: dict[str, object]) -> None:
+        pass
+
 
 class Reset(Intervention):
     def after_env_step(self, agent: SAC, step: int) -> bool:
@@ -66,20 +83,59 @@ class _Periodic(Intervention):
 
 
 class FisherScrub(_Periodic):
+    def __init__(self, cfg: TrainConfig) -> None:
+        super().__init__(cfg)
+        self.schedule = make_schedule(cfg.lam_schedule, cfg.lam)
+        self.kfac: dict[str, KroneckerFisher] = {}
+        self._kfac_state: dict[str, object] = {}  # restored before the networks are seen
+
+    @property
+    def lam(self) -> float:
+        return self.schedule.lam
+
     def wants_fisher(self, update_index: int) -> tuple[bool, bool]:
         due = self._due(update_index)
         return due and self.cfg.scrub != "actor", due and self.cfg.scrub != "critic"
 
+    def _kronecker(self, agent: SAC, name: str) -> KroneckerFisher:
+        if name not in self.kfac:
+            kf = KroneckerFisher(agent.critic if name == "critic" else agent.actor,
+                                 decay=self.cfg.kfac_decay, refresh_every=self.cfg.kfac_every)
+            if name in self._kfac_state:
+                kf.load_state_dict(self._kfac_state.pop(name))  # type: ignore[arg-type]
+            self.kfac[name] = kf
+        return self.kfac[name]
+
     def after_update(self, agent: SAC, result: UpdateResult, update_index: int) -> list[str]:
         if not self._due(update_index):
             return []
-        fishers = {"critic": result.critic_fisher, "actor": result.actor_fisher}
+        cfg, lam = self.cfg, self.schedule.lam
+        fishers = {"critic": (result.critic_fisher, result.critic_layers),
+                   "actor": (result.actor_fisher, result.actor_layers)}
+        traces = {}
         for name, flat in self._networks(agent).items():
-            fisher = fishers[name]
-            assert fisher is not None, f"update {update_index} did not return the {name} Fisher"
-            fgsf.scrub_(flat.params, fisher, self.cfg.lam, sigma=self.cfg.sigma,
-                        damping=self.cfg.damping, max_std=self.cfg.max_std)
+            fisher, layers = fishers[name]
+            assert fisher is not None and layers is not None, \
+                f"update {update_index} did not return the {name} Fisher"
+            if cfg.fisher_structure == "kfac":
+                kf = self._kronecker(agent, name)
+                kf.update_(layers)
+                traces[name] = kf.scrub_(flat.params, lam, sigma=cfg.sigma, damping=cfg.damping,
+                                         max_std=cfg.max_std)
+            else:
+                traces[name] = fgsf.scrub_(flat.params, fisher, lam, sigma=cfg.sigma,
+                                           damping=cfg.damping, max_std=cfg.max_std)
+        self.schedule.observe(traces.get("critic", traces.get("actor", math.nan)))
         return list(self._networks(agent))
+
+    def state_dict(self) -> dict[str, object]:
+        kfac = {name: kf.state_dict() for name, kf in self.kfac.items()}
+        return {"schedule": self.schedule.state_dict(), "kfac": {**self._kfac_state, **kfac}}
+
+    def load_state_dict(self, state: dict[str, object]) -> None:
+        if state:
+            self.schedule.load_state_dict(state["schedule"])  # type: ignore[arg-type]
+            self.kfac, self._kfac_state = {}, dict(state["kfac"])  # type: ignore[call-overload]
 
 
 class GaussianNoise(_Periodic):

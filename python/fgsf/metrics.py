@@ -41,7 +41,7 @@ COLUMNS = (
     "kl_critic", "kl_actor", "policy_kl",
     "alpha", "critic_loss", "actor_loss",
     "time_env", "time_update", "time_fisher", "time_scrub", "time_eval", "time_diagnostics",
-    "time_total", "resets",
+    "time_total", "resets", "lam",
 )
 TIME_COLUMNS = tuple(c for c in COLUMNS if c.startswith("time_"))
 

@@ -139,6 +139,7 @@ class Trainer:
     def _restore(self) -> None:
         state = checkpoint.load_latest(self.run_dir, map_location=self.device)
         self.agent.load_state_dict(state["agent"])  # type: ignore[arg-type]
+        self.intervention.load_state_dict(state.get("intervention", {}))
         self.buffer.load_state_dict(state["replay"])  # type: ignore[arg-type]
         for name in RESUMED:
             setattr(self, name, state[name])
@@ -165,6 +166,7 @@ class Trainer:
             "format": checkpoint.FORMAT,
             "config": dataclasses.asdict(self.cfg),
             "agent": self.agent.state_dict(),
+            "intervention": self.intervention.state_dict(),
             "replay": self.buffer.state_dict(),
             **{name: copy.copy(getattr(self, name)) for name in RESUMED},
             "metrics_rows": self.log.rows,
@@ -288,6 +290,7 @@ class Trainer:
             "actor_loss": self.loss_sums["actor_loss"] / n if n else math.nan,
             **{f"time_{k}": v for k, v in self.timers.items()},
             "time_total": sum(self.timers.values()), "resets": self.resets,
+            "lam": self.intervention.lam,
         }
         self.loss_sums = {"critic_loss": 0.0, "actor_loss": 0.0, "n": 0.0}
         self.log.write(row)
