@@ -6,12 +6,14 @@ from the same seed with the same networks, batch and learning start:
 - ``sac``: fgsf's SAC, diagnostics at the default interval (``--log-every 1000``);
 - ``sac-nodiag``: the same with diagnostics off (one log row at the end), for their overhead;
 - ``fgsf``: FGSF (λ = 5e-7, every 10 updates, both networks), for its overhead over ``sac``;
+- ``fgsf-kfac``: the same with the Kronecker-factored Fisher (roots every 10 scrubs);
 - ``sb3``: Stable-Baselines3's SAC on the same dm-control task through a gymnasium wrapper.
 
 Contenders alternate round by round; each figure is the median over rounds.
 
     python benches/bench_train.py [--tasks walker-walk humanoid-run] [--threads 1 2]
                                   [--steps 1500] [--learning-starts 500] [--rounds 3]
+                                  [--contenders sac sac-nodiag fgsf fgsf-kfac sb3]
 """
 
 from __future__ import annotations
@@ -32,11 +34,11 @@ from fgsf.train import Trainer
 
 
 def run_fgsf(task: str, method: str, threads: int, steps: int, learning_starts: int,
-             log_every: int, out: Path) -> tuple[float, float]:
+             log_every: int, out: Path, **settings: object) -> tuple[float, float]:
     """(wall seconds of the whole loop, seconds spent in updates) for one fgsf run."""
     cfg = TrainConfig(task=task, method=method, steps=steps, learning_starts=learning_starts,
                       log_every=log_every, eval_every=10**9, checkpoint_every=10**9,
-                      torch_threads=threads, tensorboard=False, out=str(out))
+                      torch_threads=threads, tensorboard=False, out=str(out), **settings)  # type: ignore[arg-type]
     trainer = Trainer(cfg, progress=False)
     t0 = time.perf_counter()
     trainer.run()
@@ -72,6 +74,9 @@ def run_sb3(task: str, threads: int, steps: int, learning_starts: int) -> tuple[
     return wall, float("nan")
 
 
+CONTENDERS = ("sac", "sac-nodiag", "fgsf", "fgsf-kfac", "sb3")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", nargs="+", default=["walker-walk", "humanoid-run"])
@@ -79,6 +84,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=1500)
     parser.add_argument("--learning-starts", type=int, default=500)
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--contenders", nargs="+", choices=CONTENDERS, default=list(CONTENDERS))
     parser.add_argument("--no-sb3", action="store_true", help="skip Stable-Baselines3")
     args = parser.parse_args()
     updates = args.steps - args.learning_starts
@@ -90,17 +96,18 @@ def main() -> None:
         for threads in args.threads:
             walls: dict[str, list[float]] = {}
             update_s: dict[str, list[float]] = {}
-            contenders = ["sac", "sac-nodiag", "fgsf"] + ([] if args.no_sb3 else ["sb3"])
+            contenders = ["sac"] + [c for c in args.contenders if c != "sac" and not (c == "sb3" and args.no_sb3)]
             for _ in range(args.rounds):
                 for name in contenders:
                     with tempfile.TemporaryDirectory() as tmp:
                         if name == "sb3":
                             wall, upd = run_sb3(task, threads, args.steps, args.learning_starts)
                         else:
-                            method = "fgsf" if name == "fgsf" else "sac"
+                            method = "fgsf" if name.startswith("fgsf") else "sac"
                             log_every = args.steps if name == "sac-nodiag" else 1000
+                            extra = {"fisher_structure": "kfac"} if name == "fgsf-kfac" else {}
                             wall, upd = run_fgsf(task, method, threads, args.steps,
-                                                 args.learning_starts, log_every, Path(tmp))
+                                                 args.learning_starts, log_every, Path(tmp), **extra)
                     walls.setdefault(name, []).append(wall)
                     update_s.setdefault(name, []).append(upd)
             base = statistics.median(walls["sac"])

@@ -18,7 +18,8 @@ SETTINGS = {k: v for k, v in TINY.items() if k not in RUN_AXES}
 def test_builtin_studies_expand_to_the_thesis_grids(tmp_path: Path) -> None:
     sizes = {name: len(study.runs(tmp_path)) for name, study in BUILTIN.items()}
     # 11 tasks × 3 methods × 5 seeds; 2 tasks × 2 targets × 5; 2 × 4 λ × 5; 2 × 2 RR × 3 × 5; 11 × 2 × 5
-    assert sizes == {"baseline": 165, "components": 20, "lambda": 40, "replay-ratio": 60, "noise": 110}
+    assert sizes == {"baseline": 165, "components": 20, "lambda": 40, "replay-ratio": 60, "noise": 110,
+                     "structure": 40}  # 2 tasks × 2 structures × 2 schedules × 5
     assert len(set(ELEVEN_TASKS)) == 11 and len({t.split("-")[0] for t in ELEVEN_TASKS}) == 11
     lam = BUILTIN["lambda"].runs(tmp_path)
     assert sorted({r.config.lam for r in lam}) == [5e-9, 5e-8, 5e-7, 5e-6]
@@ -27,6 +28,10 @@ def test_builtin_studies_expand_to_the_thesis_grids(tmp_path: Path) -> None:
     assert first.dir == tmp_path / "runs" / first.variant / first.config.task / "fgsf" / "seed0"
     rr = BUILTIN["replay-ratio"].runs(tmp_path)
     assert {r.config.replay_ratio for r in rr} == {2.0, 4.0}
+    structure = BUILTIN["structure"].runs(tmp_path)
+    assert {(r.config.fisher_structure, r.config.lam_schedule) for r in structure} == {
+        ("diag", "constant"), ("diag", "adaptive"), ("kfac", "constant"), ("kfac", "adaptive")}
+    assert "fisher_structure=kfac,lam_schedule=adaptive" in {r.variant for r in structure}
 
 
 def test_toml_study_with_a_grid(tmp_path: Path) -> None:

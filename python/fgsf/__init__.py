@@ -1,11 +1,12 @@
 """fgsf: Fisher-guided selective forgetting against the primacy bias in deep RL.
 
 The kernel API (all a training loop needs): :func:`scrub_`, :class:`DiagonalFisher`,
-:func:`flatten_parameters`, and the generator and thread controls.
+:class:`KroneckerFisher`, :func:`flatten_parameters`, and the generator and thread controls.
 """
 
 from fgsf.diagonal import DiagonalFisher
 from fgsf.flat import FlatParameters, flatten_parameters
+from fgsf.kronecker import KroneckerFisher
 from fgsf.kernels import (
     get_num_threads,
     get_rng_state,
@@ -20,6 +21,7 @@ __version__ = "0.1.0"
 __all__ = [
     "DiagonalFisher",
     "FlatParameters",
+    "KroneckerFisher",
     "__version__",
     "flatten_parameters",
     "get_num_threads",

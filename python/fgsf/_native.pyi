@@ -11,6 +11,8 @@ __all__ = [
     "check_options",
     "get_num_threads",
     "get_rng_state",
+    "kfac_root",
+    "kfac_scrub_",
     "manual_seed",
     "next_seed",
     "scrub_",
@@ -50,6 +52,20 @@ def accumulate_scrub_(
     max_std: float | None,
     seed: int,
 ) -> float: ...
+def kfac_root(
+    factor: npt.NDArray[np.float64], damping: float, cap: float | None = None
+) -> npt.NDArray[np.float64]: ...
+def kfac_scrub_(
+    params: npt.NDArray[np.float32],
+    weight: int,
+    bias: int | None,
+    rows: int,
+    cols: int,
+    root_g: npt.NDArray[np.float32],
+    root_a: npt.NDArray[np.float32],
+    scale: float,
+    seed: int,
+) -> None: ...
 def check_options(lam: float, sigma: float, damping: float, power: float, max_std: float | None) -> None: ...
 def check_decay(decay: float | None) -> None: ...
 def manual_seed(seed: int) -> None: ...

@@ -28,7 +28,7 @@ class LayerGrad(NamedTuple):
     For an ``nn.Linear`` these are exactly what K-FAC's factors E[a aᵀ] and E[δ δᵀ] are made of.
     """
 
-    module: nn.Module
+    module: nn.Linear | nn.LayerNorm
     inputs: torch.Tensor
     delta: torch.Tensor
 

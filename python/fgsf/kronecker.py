@@ -68,7 +68,8 @@ class KroneckerFisher:
         _native.check_decay(decay)
         if refresh_every < 1:
             raise ValueError(f"refresh_every must be >= 1, got {refresh_every}")
-        offsets, offset = {}, 0
+        offsets: dict[torch.Tensor, int] = {}
+        offset = 0
         for p in model.parameters():
             offsets[p] = offset
             offset += p.numel()

@@ -179,6 +179,10 @@ BUILTIN: dict[str, Study] = {
                           "network is updated once per environment step, i.e. every RR updates)"),
     "noise": Study("noise", ("fgsf", "gaussian"), ELEVEN_TASKS,
                    description="§4.3.5: Fisher-shaped vs isotropic Gaussian noise"),
+    "structure": Study("structure", ("fgsf",), STRONG_PB_TASKS,
+                       grid={"fisher_structure": ("diag", "kfac"), "lam_schedule": ("constant", "adaptive")},
+                       description="beyond the thesis: diagonal vs Kronecker-factored Fisher, "
+                       "constant vs trace-adaptive λ"),
 }
 
 
