@@ -14,6 +14,7 @@
 use crate::error::KernelError;
 use crate::rng::{chunk_key, fill_normal, CHUNK};
 use faer::linalg::matmul::matmul;
+use faer::linalg::matmul::triangular::{self, BlockStructure};
 use faer::{Accum, Mat, MatRef, Par, Side};
 
 /// Where one `nn.Linear` sits in a flat parameter buffer (torch's row-major `[rows, cols]`
@@ -119,17 +120,27 @@ pub fn inverse_fourth_root(
             None => root,
         };
     }
-    let scaled = Mat::from_fn(n, n, |i, j| u[(i, j)] * roots[j]);
+    // U diag(r) Uᵀ = X Xᵀ with X = U diag(√r): only the lower triangle is computed (half the
+    // flops of a full product), then mirrored.
+    let x = Mat::from_fn(n, n, |i, j| u[(i, j)] * roots[j].sqrt());
     let mut out = Mat::<f64>::zeros(n, n);
-    matmul(
+    triangular::matmul(
         out.as_mut(),
+        BlockStructure::TriangularLower,
         Accum::Replace,
-        scaled.as_ref(),
-        u.transpose(),
+        x.as_ref(),
+        BlockStructure::Rectangular,
+        x.transpose(),
+        BlockStructure::Rectangular,
         1.0,
         Par::Seq,
     );
-    Ok((0..n * n).map(|k| out[(k / n, k % n)]).collect())
+    Ok((0..n * n)
+        .map(|k| {
+            let (i, j) = (k / n, k % n);
+            out[(i.max(j), i.min(j))]
+        })
+        .collect())
 }
 
 /// Adds `scale · root_g · E · root_a` to the layer's `[W b]` in `params`, E ~ N(0, 1) drawn
