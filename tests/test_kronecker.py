@@ -39,10 +39,12 @@ def _inv_sqrt(m: np.ndarray) -> np.ndarray:
 
 def test_factors_and_trace_identity() -> None:
     _, kf, a, g = _layer_and_factors()
-    np.testing.assert_allclose(kf.A[0].numpy(), a, rtol=1e-6)
-    np.testing.assert_allclose(kf.G[0].numpy(), g, rtol=1e-6, atol=1e-12)
-    assert kf.trace() == pytest.approx(np.trace(np.kron(a, g)), rel=1e-10)
-    assert kf.trace() == pytest.approx(np.trace(a) * np.trace(g), rel=1e-10)
+    # The batch Gram matrices are float32 (then accumulated in float64): ~1e-6 of the scale.
+    np.testing.assert_allclose(kf.A[0].numpy(), a, rtol=1e-5, atol=1e-6 * np.abs(a).max())
+    np.testing.assert_allclose(kf.G[0].numpy(), g, rtol=1e-5, atol=1e-6 * np.abs(g).max())
+    a, g = kf.A[0].numpy(), kf.G[0].numpy()
+    assert kf.trace() == pytest.approx(np.trace(np.kron(a, g)), rel=1e-12)
+    assert kf.trace() == pytest.approx(np.trace(a) * np.trace(g), rel=1e-12)
 
 
 def test_root_matches_numpy_eigh() -> None:

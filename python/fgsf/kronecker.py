@@ -106,11 +106,13 @@ class KroneckerFisher:
                 i = self._index.get(m)
                 if i is None:
                     continue
-                a, d = a.double(), d.double()
                 if self.layers[i].bias is not None:
                     a = torch.cat([a, torch.ones_like(a[:, :1])], 1)
-                self.A[i].lerp_(a.T @ a / a.shape[0], w)
-                self.G[i].lerp_(d.T @ d / d.shape[0], w)
+                # The batch's Gram matrices in the activations' float32 (the fast matmul); only
+                # the running factors are float64. Rounding of ~1e-7·‖A‖ sits far below the
+                # damping that the roots add to the small eigenvalues.
+                self.A[i].lerp_((a.T @ a).double() / a.shape[0], w)
+                self.G[i].lerp_((d.T @ d).double() / d.shape[0], w)
         self.count += 1
 
     def trace(self) -> float:
