@@ -102,6 +102,15 @@ def test_kfac_scrub_is_the_kronecker_fisher_scrub_at_the_scheduled_lambda():
     assert set(state) == {"schedule", "kfac"} and set(state["kfac"]) == {"critic"}
 
 
+def test_kfac_samples_its_factors_every_kfac_every_scrubs_and_scrubs_every_time():
+    agent, intervention, _ = setup(method="fgsf", scrub_every=2, fisher_structure="kfac", kfac_every=3)
+    wanted = [i for i in range(1, 21) if intervention.wants_fisher(i) != (False, False)]
+    assert wanted == [2, 8, 14, 20]  # scrubs 1, 4, 7, 10 of those at updates 2, 4, ..., 20
+    changed = run_updates(agent, intervention, 20)
+    assert [i + 1 for i, c in enumerate(changed) if c] == list(range(2, 21, 2))
+    assert intervention.kfac["critic"].count == 4 and intervention.schedule.lam == 5e-7
+
+
 def test_gaussian_variance_follows_the_parameter_mean():
     agent, intervention, _ = setup(method="gaussian", scrub="critic", scrub_every=1)
     result = agent.update(batch(0), update_target=True)

@@ -58,10 +58,10 @@ class TrainConfig:
     fisher_structure: str = _f("diag", "method fgsf: the Fisher that shapes the noise: diag (per "
                                "weight) or kfac (Kronecker-factored per nn.Linear)",
                                choices=FISHER_STRUCTURES)
-    kfac_every: int = _f(10, "fisher structure kfac: scrubs between two recomputations of the "
-                         "factors' inverse fourth roots")
+    kfac_every: int = _f(20, "fisher structure kfac: scrubs between two samples of the factors "
+                         "(and recomputations of their inverse fourth roots); noise every scrub")
     kfac_decay: typing.Optional[float] = _f(0.9, "fisher structure kfac: EMA decay of the factors "
-                                            "over scrubs (none: running mean)")
+                                            "over their samples (none: running mean)")
     lam_schedule: str = _f("constant", "method fgsf: constant lambda, or adaptive (follows the "
                            "Fisher-trace phases, see fgsf.schedule)", choices=LAM_SCHEDULES)
     damping: float = _f(DEFAULT_DAMPING, "method fgsf: added to every Fisher entry (kfac: split "

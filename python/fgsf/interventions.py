@@ -8,8 +8,9 @@
   or both. The target critics are not scrubbed: they trail the online critic by Polyak
   averaging (τ = 0.005), which passes the scrub on slowly instead of injecting it into the
   bootstrap targets at once. With ``--fisher-structure kfac`` the noise comes from
-  Kronecker factors accumulated (EMA) over the scrub updates' batches instead
-  (:mod:`fgsf.kronecker`); with ``--lam-schedule adaptive`` λ follows the trace of the Fisher
+  Kronecker factors instead (:mod:`fgsf.kronecker`), sampled from the batch of every
+  ``kfac_every``-th scrub (EMA over those samples), their roots recomputed right after, the
+  noise drawn at every scrub; with ``--lam-schedule adaptive`` λ follows the trace of the Fisher
   each scrub used (:mod:`fgsf.schedule`).
 - ``gaussian`` (the thesis's ablation): isotropic noise at the same frequency on the same
   networks, with variance 0.001·|mean of the network's parameters| (§5.4's N(0, 0.001 μ)),
@@ -93,8 +94,15 @@ class FisherScrub(_Periodic):
     def lam(self) -> float:
         return self.schedule.lam
 
+    def _samples_factors(self, update_index: int) -> bool:
+        """K-FAC: whether this update's scrub refreshes the factors and their roots; it is
+        every ``kfac_every``-th scrub, counting from the first (scrub k is update k·scrub_every)."""
+        return (update_index // self.cfg.scrub_every - 1) % self.cfg.kfac_every == 0
+
     def wants_fisher(self, update_index: int) -> tuple[bool, bool]:
         due = self._due(update_index)
+        if due and self.cfg.fisher_structure == "kfac":
+            due = self._samples_factors(update_index)  # the other scrubs reuse the roots
         return due and self.cfg.scrub != "actor", due and self.cfg.scrub != "critic"
 
     def _kronecker(self, agent: SAC, name: str) -> KroneckerFisher:
@@ -113,19 +121,23 @@ class FisherScrub(_Periodic):
         fishers = {"critic": (result.critic_fisher, result.critic_layers),
                    "actor": (result.actor_fisher, result.actor_layers)}
         traces = {}
+        kfac, fresh = cfg.fisher_structure == "kfac", self._samples_factors(update_index)
         for name, flat in self._networks(agent).items():
             fisher, layers = fishers[name]
-            assert fisher is not None and layers is not None, \
-                f"update {update_index} did not return the {name} Fisher"
-            if cfg.fisher_structure == "kfac":
+            if kfac:
                 kf = self._kronecker(agent, name)
-                kf.update_(layers)
+                assert kf.scrubs == update_index // cfg.scrub_every - 1, "scrubs out of step"
+                if fresh:
+                    assert layers is not None, f"update {update_index} did not return the {name} layers"
+                    kf.update_(layers)  # roots follow in this scrub_ (refresh_every = kfac_every)
                 traces[name] = kf.scrub_(flat.params, lam, sigma=cfg.sigma, damping=cfg.damping,
                                          max_std=cfg.max_std)
             else:
+                assert fisher is not None, f"update {update_index} did not return the {name} Fisher"
                 traces[name] = fgsf.scrub_(flat.params, fisher, lam, sigma=cfg.sigma,
                                            damping=cfg.damping, max_std=cfg.max_std)
-        self.schedule.observe(traces.get("critic", traces.get("actor", math.nan)))
+        if fresh or not kfac:  # K-FAC's trace changes only when its factors do
+            self.schedule.observe(traces.get("critic", traces.get("actor", math.nan)))
         return list(self._networks(agent))
 
     def state_dict(self) -> dict[str, object]:

@@ -28,7 +28,7 @@ class UpdateResult:
     critic_loss: float
     actor_loss: float
     alpha: float
-    # Diagonal Fisher (mean over the batch) of the networks asked for, else None.
+    # Diagonal Fisher (mean over the batch) of the networks asked for (not with K-FAC), else None.
     critic_fisher: torch.Tensor | None = None
     actor_fisher: torch.Tensor | None = None
     fisher_seconds: float = 0.0
@@ -85,17 +85,19 @@ class SAC:
             return [torch.ones_like(q1), torch.ones_like(q2)]
         return [(q1 - y).detach(), (q2 - y).detach()]  # empirical: the replay TD targets
 
-    def _critic_fisher(self, q1: torch.Tensor, q2: torch.Tensor,
-                       y: torch.Tensor) -> tuple[torch.Tensor, list[LayerGrad]]:
-        layers = self.critic_tape.layer_grads([q1, q2], self._critic_output_grads(q1, q2, y, self.cfg.fisher))
-        return self.critic_tape.squares(layers).div_(q1.shape[0]), layers
+    def _critic_layers(self, q1: torch.Tensor, q2: torch.Tensor, y: torch.Tensor) -> list[LayerGrad]:
+        return self.critic_tape.layer_grads([q1, q2], self._critic_output_grads(q1, q2, y, self.cfg.fisher))
 
-    def _actor_fisher(self, u: torch.Tensor, mean: torch.Tensor,
-                      log_std: torch.Tensor) -> tuple[torch.Tensor, list[LayerGrad]]:
-        """E[(∇φ log π(a|s))²] with a ~ π(·|s): the score of the sampled pre-tanh action."""
+    def _actor_layers(self, u: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor) -> list[LayerGrad]:
+        """For E[(∇φ log π(a|s))²] with a ~ π(·|s): the score of the sampled pre-tanh action."""
         score = Actor.gaussian_log_prob(u.detach(), mean, log_std)
-        layers = self.actor_tape.layer_grads([score], [torch.ones_like(score)])
-        return self.actor_tape.squares(layers).div_(u.shape[0]), layers
+        return self.actor_tape.layer_grads([score], [torch.ones_like(score)])
+
+    def _diagonal(self, tape: LayerTape, layers: list[LayerGrad]) -> torch.Tensor | None:
+        """The diagonal Fisher (batch mean); skipped (None) where K-FAC shapes the noise instead."""
+        if self.cfg.fisher_structure == "kfac":
+            return None
+        return tape.squares(layers).div_(layers[0].inputs.shape[0])
 
     @torch.no_grad()
     def _td_target(self, batch: Batch) -> torch.Tensor:
@@ -111,7 +113,9 @@ class SAC:
             q1, q2 = self.critic(batch.obs, batch.action)
         with self.actor_tape:
             _, _, u, mean, log_std = self.actor.sample(batch.obs)
-        return self._critic_fisher(q1, q2, y)[0], self._actor_fisher(u, mean, log_std)[0]
+        critic, actor = self._critic_layers(q1, q2, y), self._actor_layers(u, mean, log_std)
+        return (self.critic_tape.squares(critic).div_(q1.shape[0]),
+                self.actor_tape.squares(actor).div_(u.shape[0]))
 
     # --- one update ---------------------------------------------------------------------------
 
@@ -130,7 +134,8 @@ class SAC:
         cf = cl = None
         if critic_fisher:
             t0 = time.perf_counter()
-            cf, cl = self._critic_fisher(q1, q2, y)
+            cl = self._critic_layers(q1, q2, y)
+            cf = self._diagonal(self.critic_tape, cl)
             fisher_seconds += time.perf_counter() - t0
         self.critic_flat.zero_grad()
         critic_loss.backward()
@@ -148,7 +153,8 @@ class SAC:
         af = al = None
         if actor_fisher:
             t0 = time.perf_counter()
-            af, al = self._actor_fisher(u, mean, log_std)
+            al = self._actor_layers(u, mean, log_std)
+            af = self._diagonal(self.actor_tape, al)
             fisher_seconds += time.perf_counter() - t0
         self.actor_flat.zero_grad()
         actor_loss.backward()
