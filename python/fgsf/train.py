@@ -317,13 +317,15 @@ class Trainer:
                     while self.update_credit >= 1.0:
                         self.update_credit -= 1.0
                         self._update()
-                with self._timed("scrub"):
-                    if self.intervention.after_env_step(self.agent, self.step):
-                        self.resets += 1
                 if self.step % cfg.eval_every == 0:
                     self.last_eval = self._evaluate()
                 if self.step % cfg.log_every == 0:
                     self._log(bar)
+                # After evaluating and logging step s: a reset at s acts on the steps that follow,
+                # so an evaluation never measures the brand-new agent of a reset at its own step.
+                with self._timed("scrub"):
+                    if self.intervention.after_env_step(self.agent, self.step):
+                        self.resets += 1
                 bar.update(1)
                 if self.step % cfg.checkpoint_every == 0 or self._stop_signal is not None:
                     checkpoint.save(self.run_dir, self.step, self._payload())
