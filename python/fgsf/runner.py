@@ -132,6 +132,13 @@ def execute(run: Run, log: Path, threads: int, stop: threading.Event | None = No
     gets SIGTERM from the kernel (``FGSF_PARENT_PID``, see ``fgsf.cli``) and checkpoints too.
     """
     t0 = time.monotonic()
+    try:
+        return _execute(run, log, threads, stop, t0)
+    except Exception as e:  # noqa: BLE001 - a run that cannot even start is a failed run, not a crashed study
+        return Outcome(run.name, -1, False, f"{type(e).__name__}: {e}", time.monotonic() - t0)
+
+
+def _execute(run: Run, log: Path, threads: int, stop: threading.Event | None, t0: float) -> Outcome:
     log.parent.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads),
            "RAYON_NUM_THREADS": str(threads), PARENT_ENV: str(os.getpid())}
