@@ -185,7 +185,7 @@ def test_interrupted_and_killed_study_completes_without_redoing_finished_runs(tm
     assert data["finished_runs"] == len(finished) and len(data["in_progress"]) >= 1
 
     # SIGKILL of the study itself: its runs get SIGTERM from the kernel and checkpoint too.
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     _wait_for(lambda: len(_summaries(out)) >= len(finished) + 1 and logging_unfinished())
     proc.kill()
     proc.wait()
