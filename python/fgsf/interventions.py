@@ -94,10 +94,14 @@ class FisherScrub(_Periodic):
     def lam(self) -> float:
         return self.schedule.lam
 
+    def _scrub_index(self, update_index: int) -> int:
+        """0-based index of the scrub at a due update (scrub k+1 is update (k+1)·scrub_every)."""
+        return update_index // self.cfg.scrub_every - 1
+
     def _samples_factors(self, update_index: int) -> bool:
         """K-FAC: whether this update's scrub refreshes the factors and their roots; it is
-        every ``kfac_every``-th scrub, counting from the first (scrub k is update k·scrub_every)."""
-        return (update_index // self.cfg.scrub_every - 1) % self.cfg.kfac_every == 0
+        every ``kfac_every``-th scrub, counting from the first."""
+        return self._scrub_index(update_index) % self.cfg.kfac_every == 0
 
     def wants_fisher(self, update_index: int) -> tuple[bool, bool]:
         due = self._due(update_index)
@@ -126,7 +130,7 @@ class FisherScrub(_Periodic):
             fisher, layers = fishers[name]
             if kfac:
                 kf = self._kronecker(agent, name)
-                assert kf.scrubs == update_index // cfg.scrub_every - 1, "scrubs out of step"
+                assert kf.scrubs == self._scrub_index(update_index), "scrubs out of step"
                 if fresh:
                     assert layers is not None, f"update {update_index} did not return the {name} layers"
                     kf.update_(layers)  # roots follow in this scrub_ (refresh_every = kfac_every)
