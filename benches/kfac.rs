@@ -36,7 +36,7 @@ fn roots(c: &mut Criterion) {
         let m = factor(n, 256);
         group.sample_size(if n >= 1024 { 10 } else { 30 });
         group.bench_with_input(BenchmarkId::from_parameter(n), &m, |b, m| {
-            b.iter(|| inverse_fourth_root("A", black_box(m), n, 1e-4, None).unwrap());
+            b.iter(|| inverse_fourth_root("A", black_box(m), n, 1e-4, None, 0.0).unwrap());
         });
     }
     group.finish();
@@ -44,12 +44,12 @@ fn roots(c: &mut Criterion) {
 
 fn noise(c: &mut Criterion) {
     let (rows, cols) = (256, 256);
-    let root_g: Vec<f32> = inverse_fourth_root("G", &factor(rows, 256), rows, 1e-4, None)
+    let root_g: Vec<f32> = inverse_fourth_root("G", &factor(rows, 256), rows, 1e-4, None, 0.0)
         .unwrap()
         .iter()
         .map(|&x| x as f32)
         .collect();
-    let root_a: Vec<f32> = inverse_fourth_root("A", &factor(cols + 1, 256), cols + 1, 1e-4, None)
+    let root_a: Vec<f32> = inverse_fourth_root("A", &factor(cols + 1, 256), cols + 1, 1e-4, None, 0.0)
         .unwrap()
         .iter()
         .map(|&x| x as f32)

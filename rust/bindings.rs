@@ -9,7 +9,8 @@ use crate::chunks::Par;
 use crate::error::KernelError;
 use crate::kfac::{self, LinearSlice};
 use crate::rng::{chunk_key, mix64};
-use crate::scrub::{self, Average, ScrubOptions};
+use crate::law::{Law, ScrubOptions};
+use crate::scrub::{self, Average, Request, Scrubbed};
 use numpy::{
     BorrowError, PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2,
     PyReadwriteArray1, PyUntypedArrayMethods,
@@ -180,14 +181,33 @@ fn on_pool<T: Send>(
         .map_err(|e| value_error(&e))
 }
 
-fn options(lam: f64, sigma: f64, damping: f64, power: f64, max_std: Option<f64>) -> ScrubOptions {
+/// `relative` is `(floor, samples)` for [`Law::Relative`], None for the absolute law.
+fn options(
+    lam: f64,
+    sigma: f64,
+    damping: f64,
+    power: f64,
+    max_std: Option<f64>,
+    relative: Option<(f64, f64)>,
+) -> ScrubOptions {
     ScrubOptions {
         lam,
         sigma,
         damping,
         power,
         max_std,
+        law: relative.map_or(Law::Absolute, |(floor, samples)| Law::Relative { floor, samples }),
     }
+}
+
+/// A scrub's statistics as Python gets them: `(capped, energy, histogram)`, or None.
+type PyStats<'py> = Option<(u64, f64, Bound<'py, PyArray1<u64>>)>;
+
+fn py_scrubbed(py: Python<'_>, s: Scrubbed) -> (f64, PyStats<'_>) {
+    let stats = s
+        .stats
+        .map(|st| (st.capped, st.energy, PyArray1::from_vec(py, st.histogram)));
+    (s.trace, stats)
 }
 
 fn average(decay: Option<f64>) -> Average {
@@ -202,14 +222,16 @@ fn average(decay: Option<f64>) -> Average {
 /// Raises:
 ///     ValueError: naming the first argument outside its domain.
 #[pyfunction]
+#[pyo3(signature = (lam, sigma, damping, power, max_std, relative=None))]
 fn check_options(
     lam: f64,
     sigma: f64,
     damping: f64,
     power: f64,
     max_std: Option<f64>,
+    relative: Option<(f64, f64)>,
 ) -> PyResult<()> {
-    options(lam, sigma, damping, power, max_std)
+    options(lam, sigma, damping, power, max_std, relative)
         .noise_scale()
         .map(|_| ())
         .map_err(|e| value_error(&e))
@@ -225,38 +247,55 @@ fn check_decay(decay: Option<f64>) -> PyResult<()> {
         .map_err(|e| value_error(&e))
 }
 
-/// Adds Fisher-shaped noise to `params` in place.
+/// Adds Fisher-shaped noise to `params` in place (None: only computes what it would add).
 ///
 /// Args:
-///     params: float32 weights, written in place.
+///     params: float32 weights, written in place, or None.
 ///     grads_sq: float32 diagonal Fisher, as long as `params`.
 ///     lam, sigma, damping, power, max_std: see `fgsf.scrub_`.
+///     relative: `(floor, samples)` of the relative law, or None for the absolute one.
+///     segments: one past the end of each segment (empty: one segment).
 ///     seed: the noise stream.
+///     stats: whether to compute the statistics.
 ///
 /// Returns:
-///     Tr(F) = sum(grads_sq), in float64.
+///     Tr(F) = sum(grads_sq) in float64, and `(capped, energy, histogram)` or None.
 #[pyfunction]
 #[allow(clippy::too_many_arguments)]
-fn scrub_(
-    py: Python<'_>,
-    params: &Bound<'_, PyAny>,
-    grads_sq: &Bound<'_, PyAny>,
+fn scrub_<'py>(
+    py: Python<'py>,
+    params: Option<&Bound<'py, PyAny>>,
+    grads_sq: &Bound<'py, PyAny>,
     lam: f64,
     sigma: f64,
     damping: f64,
     power: f64,
     max_std: Option<f64>,
+    relative: Option<(f64, f64)>,
+    segments: Vec<usize>,
     seed: u64,
-) -> PyResult<f64> {
-    let (p, g) = (as_array(params, "params")?, as_array(grads_sq, "grads_sq")?);
-    check_disjoint(&[(p, "params"), (g, "grads_sq")])?;
-    let (mut p, g) = (writable(p, "params")?, readable(g, "grads_sq")?);
-    let (p, g) = (
-        contiguous(p.as_slice_mut(), "params")?,
-        contiguous(g.as_slice(), "grads_sq")?,
-    );
-    let opts = options(lam, sigma, damping, power, max_std);
-    on_pool(py, |par| scrub::scrub(p, g, &opts, seed, par))
+    stats: bool,
+) -> PyResult<(f64, PyStats<'py>)> {
+    let g = as_array(grads_sq, "grads_sq")?;
+    let p = params.map(|p| as_array(p, "params")).transpose()?;
+    if let Some(p) = p {
+        check_disjoint(&[(p, "params"), (g, "grads_sq")])?;
+    }
+    let mut p = p.map(|p| writable(p, "params")).transpose()?;
+    let g = readable(g, "grads_sq")?;
+    let p = p
+        .as_mut()
+        .map(|p| contiguous(p.as_slice_mut(), "params"))
+        .transpose()?;
+    let g = contiguous(g.as_slice(), "grads_sq")?;
+    let req = Request {
+        opts: options(lam, sigma, damping, power, max_std, relative),
+        segments: &segments,
+        seed,
+        stats,
+    };
+    let out = on_pool(py, |par| scrub::scrub_with(p, g, &req, par))?;
+    Ok(py_scrubbed(py, out))
 }
 
 /// Folds a batch of squared gradients into a Fisher buffer in place.
@@ -289,17 +328,17 @@ fn accumulate_(
     })
 }
 
-/// `accumulate_` then `scrub_` from the updated Fisher, in one pass.
+/// `accumulate_` then `scrub_` from the updated Fisher, in one pass that writes.
 ///
 /// Returns:
-///     The new Tr(F), in float64.
+///     The new Tr(F) in float64, and the statistics as `scrub_` gives them.
 #[pyfunction]
 #[allow(clippy::too_many_arguments)]
-fn accumulate_scrub_(
-    py: Python<'_>,
-    params: &Bound<'_, PyAny>,
-    fisher: &Bound<'_, PyAny>,
-    grads_sq: &Bound<'_, PyAny>,
+fn accumulate_scrub_<'py>(
+    py: Python<'py>,
+    params: &Bound<'py, PyAny>,
+    fisher: &Bound<'py, PyAny>,
+    grads_sq: &Bound<'py, PyAny>,
     count: u64,
     decay: Option<f64>,
     lam: f64,
@@ -307,8 +346,11 @@ fn accumulate_scrub_(
     damping: f64,
     power: f64,
     max_std: Option<f64>,
+    relative: Option<(f64, f64)>,
+    segments: Vec<usize>,
     seed: u64,
-) -> PyResult<f64> {
+    stats: bool,
+) -> PyResult<(f64, PyStats<'py>)> {
     let (p, f, g) = (
         as_array(params, "params")?,
         as_array(fisher, "fisher")?,
@@ -323,26 +365,33 @@ fn accumulate_scrub_(
     let p = contiguous(p.as_slice_mut(), "params")?;
     let f = contiguous(f.as_slice_mut(), "fisher")?;
     let g = contiguous(g.as_slice(), "grads_sq")?;
-    let opts = options(lam, sigma, damping, power, max_std);
-    on_pool(py, |par| {
-        scrub::accumulate_scrub(p, f, g, (average(decay), count), &opts, seed, par)
-    })
+    let req = Request {
+        opts: options(lam, sigma, damping, power, max_std, relative),
+        segments: &segments,
+        seed,
+        stats,
+    };
+    let out = on_pool(py, |par| {
+        scrub::accumulate_scrub_with(p, f, g, (average(decay), count), &req, par)
+    })?;
+    Ok(py_scrubbed(py, out))
 }
 
 /// `(factor + damping·I)^(-1/4)` of a symmetric PSD float64 matrix (faer eigendecomposition),
-/// each eigenvalue's root capped at `cap`.
+/// each damped eigenvalue raised to at least `floor`, each root capped at `cap`.
 ///
 /// Raises:
 ///     ValueError: when the factor is not square, finite, symmetric or PSD, or is singular
 ///         with no damping and no cap.
 #[pyfunction]
-#[pyo3(signature = (factor, damping, cap=None))]
+#[pyo3(signature = (factor, damping, cap=None, floor=0.0))]
 #[allow(clippy::needless_pass_by_value)] // PyO3 hands extracted arrays over by value
 fn kfac_root<'py>(
     py: Python<'py>,
     factor: PyReadonlyArray2<'py, f64>,
     damping: f64,
     cap: Option<f64>,
+    floor: f64,
 ) -> PyResult<Bound<'py, PyArray2<f64>>> {
     let (n, m) = (factor.shape()[0], factor.shape()[1]);
     if n != m {
@@ -352,7 +401,7 @@ fn kfac_root<'py>(
     }
     let values = contiguous(factor.as_slice(), "factor")?;
     let root = py
-        .detach(|| kfac::inverse_fourth_root("factor", values, n, damping, cap))
+        .detach(|| kfac::inverse_fourth_root("factor", values, n, damping, cap, floor))
         .map_err(|e| value_error(&e))?;
     PyArray1::from_vec(py, root).reshape([n, n])
 }
@@ -422,5 +471,6 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(get_num_threads, m)?)?;
     m.add_function(wrap_pyfunction!(simd_backend, m)?)?;
     m.add("CHUNK", crate::rng::CHUNK)?;
+    m.add("HIST_SHIFT", scrub::HIST_SHIFT)?;
     Ok(())
 }

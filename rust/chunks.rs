@@ -45,6 +45,16 @@ impl Buffers for &mut [f32] {
     }
 }
 
+/// A bare length, for passes that index buffers themselves: chunks of it are their lengths.
+impl Buffers for usize {
+    fn len(&self) -> usize {
+        *self
+    }
+    fn split(self, mid: usize) -> (Self, Self) {
+        (mid, self - mid)
+    }
+}
+
 impl<A: Buffers, B: Buffers> Buffers for (A, B) {
     fn len(&self) -> usize {
         self.0.len()
@@ -75,20 +85,34 @@ where
     B: Buffers,
     F: Fn(usize, B) -> f64 + Sync,
 {
-    let mut parts = vec![0f64; bufs.len().div_ceil(CHUNK)];
+    map_chunks(bufs, par, kernel).iter().sum()
+}
+
+/// Calls `kernel(chunk_index, chunk)` on every [`CHUNK`]-sized piece of `bufs` (the last one may
+/// be shorter) and returns its results in chunk order, whichever thread computed them.
+pub fn map_chunks<B, T, F>(bufs: B, par: Par<'_>, kernel: F) -> Vec<T>
+where
+    B: Buffers,
+    T: Default + Send,
+    F: Fn(usize, B) -> T + Sync,
+{
+    let mut parts: Vec<T> = std::iter::repeat_with(T::default)
+        .take(bufs.len().div_ceil(CHUNK))
+        .collect();
     match par {
         Par::Pool(pool) if bufs.len() >= PARALLEL_MIN_LEN && pool.current_num_threads() > 1 => {
             pool.install(|| split_and_run(bufs, 0, &mut parts, &kernel, true));
         }
         _ => split_and_run(bufs, 0, &mut parts, &kernel, false),
     }
-    parts.iter().sum()
+    parts
 }
 
-fn split_and_run<B, F>(bufs: B, first: usize, parts: &mut [f64], kernel: &F, parallel: bool)
+fn split_and_run<B, T, F>(bufs: B, first: usize, parts: &mut [T], kernel: &F, parallel: bool)
 where
     B: Buffers,
-    F: Fn(usize, B) -> f64 + Sync,
+    T: Send,
+    F: Fn(usize, B) -> T + Sync,
 {
     // Halve down to pieces of a few chunks; rayon's work stealing balances the rest.
     const LEAF_CHUNKS: usize = 4;

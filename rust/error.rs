@@ -20,6 +20,8 @@ pub enum KernelError {
     },
     /// A Kronecker factor, its root, or a layer's place in the buffer is unusable.
     InvalidFactor { name: &'static str, reason: String },
+    /// The segment boundaries of a buffer do not describe it.
+    InvalidSegments { reason: String },
     /// A Fisher (squared-gradient) entry is NaN, infinite or negative.
     InvalidEntry {
         name: &'static str,
@@ -46,6 +48,7 @@ impl fmt::Display for KernelError {
                 expected,
             } => write!(f, "{name} must be {expected}, got {value}"),
             Self::InvalidFactor { name, reason } => write!(f, "{name} {reason}"),
+            Self::InvalidSegments { reason } => write!(f, "segments {reason}"),
             Self::InvalidEntry { name, index, value } => {
                 // Spelled as Python spells it, so both paths give one message.
                 let value = if value.is_nan() {

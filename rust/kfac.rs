@@ -31,8 +31,9 @@ fn factor_error(name: &'static str, reason: String) -> KernelError {
     KernelError::InvalidFactor { name, reason }
 }
 
-/// `(M + damping·I)^(-1/4)` of a symmetric positive semi-definite `n × n` matrix, each
-/// eigenvalue's root capped at `cap`; row-major (it is symmetric).
+/// `(M + damping·I)^(-1/4)` of a symmetric positive semi-definite `n × n` matrix, each damped
+/// eigenvalue first raised to at least `floor` (the relative law's floor, 0 for none) and each
+/// root capped at `cap`; row-major (it is symmetric).
 ///
 /// # Errors
 /// When `m` is not `n × n`, not finite, not symmetric (relative 1e-5), has an eigenvalue below
@@ -44,6 +45,7 @@ pub fn inverse_fourth_root(
     n: usize,
     damping: f64,
     cap: Option<f64>,
+    floor: f64,
 ) -> Result<Vec<f64>, KernelError> {
     if m.len() != n * n || n == 0 {
         return Err(factor_error(
@@ -58,6 +60,13 @@ pub fn inverse_fourth_root(
         return Err(KernelError::InvalidScalar {
             name: "damping",
             value: damping,
+            expected: "finite and >= 0",
+        });
+    }
+    if !(floor.is_finite() && floor >= 0.0) {
+        return Err(KernelError::InvalidScalar {
+            name: "floor",
+            value: floor,
             expected: "finite and >= 0",
         });
     }
@@ -107,14 +116,14 @@ pub fn inverse_fourth_root(
                 ),
             ));
         }
-        let x = s[i].max(0.0) + damping;
+        let x = (s[i].max(0.0) + damping).max(floor);
         let root = 1.0 / x.sqrt().sqrt();
         roots[i] = match cap {
             Some(cap) => root.min(cap),
             None if x == 0.0 => {
                 return Err(factor_error(
                     name,
-                    "is singular; give damping > 0 or a cap".to_owned(),
+                    "is singular; give damping > 0, a floor or a cap".to_owned(),
                 ))
             }
             None => root,

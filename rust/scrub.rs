@@ -1,160 +1,63 @@
 //! The diagonal Fisher kernels: validate, accumulate, and scrub in place.
 //!
-//! Scrubbing adds `min(c · (F_i + damping)^power, max_std) · e_i` to each weight, with
-//! `c = (lam · sigma²)^(1/4)` and `e ~ N(0, I)` from [`crate::rng`]. Every function checks all
-//! of its input before it writes anything, so an error leaves every buffer as it was.
+//! Scrubbing adds `std_i · e_i` to each weight, with `std_i` from the noise law of
+//! [`crate::law`] and `e ~ N(0, I)` from [`crate::rng`]. Every function checks all of its input
+//! before it writes anything, so an error leaves every buffer as it was. On request a scrub also
+//! returns [`ScrubStats`] of the stds it used, computed in the same pass.
 
-use crate::chunks::{sum_over_chunks, Par};
+use crate::chunks::{map_chunks, sum_over_chunks, Par};
 use crate::error::KernelError;
-use crate::rng::{chunk_key, fill_normal, CHUNK};
+use crate::law::{for_each_piece, require, NoiseScale, ScrubOptions, Segment, Summary};
+use crate::rng::{chunk_key, CHUNK};
+use std::sync::{Mutex, PoisonError};
 
-/// The scalar arguments of a scrub, as the user gave them.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct ScrubOptions {
-    /// Forgetting strength λ ≥ 0; 0 leaves the weights bit-for-bit unchanged.
-    pub lam: f64,
-    /// Uncertainty σ ≥ 0 of the quadratic approximation; enters as (λσ²)^(1/4).
-    pub sigma: f64,
-    /// Added to every Fisher entry before the power, ≥ 0.
-    pub damping: f64,
-    /// Exponent on the damped Fisher, in [-1, 0]: -1/4 is the thesis's F^(-1/4).
-    pub power: f64,
-    /// Cap on the per-weight noise std, > 0; `None` for no cap.
-    pub max_std: Option<f64>,
+/// Bins of the histogram of noise stds: a std's f32 bits shifted right by [`HIST_SHIFT`], so 16
+/// bins per octave (each 4.4% wide) over the whole positive f32 range.
+pub const HIST_BINS: usize = 1 << 12;
+/// See [`HIST_BINS`]: bin `b` holds the stds in `[f32::from_bits(b << 19), f32::from_bits((b + 1) << 19))`.
+pub const HIST_SHIFT: u32 = 19;
+
+/// What one scrub did, per weight, summed over the buffer.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ScrubStats {
+    /// Weights whose std is the largest its segment allows (the cap, or the floor's std).
+    pub capped: u64,
+    /// Σ std² in f64: the expected squared norm of the noise.
+    pub energy: f64,
+    /// Counts of the stds per bin (see [`HIST_BINS`]).
+    pub histogram: Vec<u64>,
 }
 
-impl ScrubOptions {
-    /// The thesis's defaults (σ = 1, damping 1e-8, power −1/4, no cap) at strength `lam`.
+/// The result of a scrub: Tr(F) = Σ F (f64) and, when asked for, its statistics.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Scrubbed {
+    pub trace: f64,
+    pub stats: Option<ScrubStats>,
+}
+
+/// Everything about a scrub but the buffers.
+#[derive(Clone, Copy, Debug)]
+pub struct Request<'a> {
+    pub opts: ScrubOptions,
+    /// One past the last element of each consecutive segment (e.g. each layer's weight and
+    /// bias), the last one the buffer's length; empty for one segment. Only the relative law
+    /// reads them, but they are checked for either.
+    pub segments: &'a [usize],
+    /// The noise stream; see [`crate::rng`].
+    pub seed: u64,
+    /// Whether to compute [`ScrubStats`].
+    pub stats: bool,
+}
+
+impl<'a> Request<'a> {
+    /// One segment, no statistics.
     #[must_use]
-    pub fn new(lam: f64) -> Self {
+    pub fn new(opts: ScrubOptions, seed: u64) -> Self {
         Self {
-            lam,
-            sigma: 1.0,
-            damping: 1e-8,
-            power: -0.25,
-            max_std: None,
-        }
-    }
-
-    /// Checks every scalar and returns the per-element noise rule.
-    ///
-    /// # Errors
-    /// [`KernelError::InvalidScalar`] naming the first argument out of its domain, or `damping`
-    /// when no `max_std` is given and a zero Fisher entry would get a noise std that is not a
-    /// finite f32.
-    pub fn noise_scale(&self) -> Result<NoiseScale, KernelError> {
-        let nonneg = "finite and >= 0";
-        require(
-            "lam",
-            self.lam,
-            self.lam.is_finite() && self.lam >= 0.0,
-            nonneg,
-        )?;
-        require(
-            "sigma",
-            self.sigma,
-            self.sigma.is_finite() && self.sigma >= 0.0,
-            nonneg,
-        )?;
-        let damping_ok = self.damping.is_finite() && self.damping >= 0.0;
-        require("damping", self.damping, damping_ok, nonneg)?;
-        let power_ok = (-1.0..=0.0).contains(&self.power);
-        require("power", self.power, power_ok, "in [-1, 0]")?;
-        if let Some(m) = self.max_std {
-            require("max_std", m, m > 0.0 && !m.is_nan(), "> 0 (or None)")?;
-        }
-        let c = (self.lam * self.sigma * self.sigma).powf(0.25);
-        let max_std = self
-            .max_std
-            .map_or(f32::INFINITY, |m| m.min(f64::from(f32::MAX)) as f32);
-        if self.max_std.is_none() && c > 0.0 {
-            // The largest std is the one at F = 0; it must be a finite f32 when nothing caps it.
-            let damped = f64::from(self.damping as f32).powf(self.power);
-            let finite = damped < f64::from(f32::MAX) && c * damped < f64::from(f32::MAX);
-            let why = "large enough that the noise std at a zero Fisher entry is finite \
-                       (or give max_std)";
-            require("damping", self.damping, finite, why)?;
-        }
-        let power = match self.power {
-            -0.25 => Power::InvFourthRoot,
-            -0.5 => Power::InvSqrt,
-            p => Power::Other(p as f32),
-        };
-        Ok(NoiseScale {
-            c: c as f32,
-            damping: self.damping as f32,
-            power,
-            max_std,
-        })
-    }
-}
-
-fn require(
-    name: &'static str,
-    value: f64,
-    ok: bool,
-    expected: &'static str,
-) -> Result<(), KernelError> {
-    if ok {
-        Ok(())
-    } else {
-        Err(KernelError::InvalidScalar {
-            name,
-            value,
-            expected,
-        })
-    }
-}
-
-#[derive(Clone, Copy, Debug, PartialEq)]
-enum Power {
-    InvFourthRoot,
-    InvSqrt,
-    Other(f32),
-}
-
-/// The validated per-element noise rule: `std(F) = min(c · (F + damping)^power, max_std)`.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct NoiseScale {
-    c: f32,
-    damping: f32,
-    power: Power,
-    max_std: f32,
-}
-
-impl NoiseScale {
-    /// True when the scrub adds nothing (λ = 0 or σ = 0).
-    #[must_use]
-    pub fn is_zero(&self) -> bool {
-        self.c == 0.0
-    }
-
-    /// `params[i] += std(fisher[i]) · noise[i]` (noise as f32 bits, see [`fill_normal`]), with
-    /// the power's branch hoisted out of the loop. The roots are the hardware's: correctly
-    /// rounded, so the same bits everywhere, and exact at the edges (`c/0 = ∞`, capped).
-    #[inline(always)]
-    fn add_noise(&self, params: &mut [f32], fisher: &[f32], noise: &[u32]) {
-        let c = self.c;
-        match self.power {
-            Power::InvFourthRoot => self.add_with(params, fisher, noise, |x| c / x.sqrt().sqrt()),
-            Power::InvSqrt => self.add_with(params, fisher, noise, |x| c / x.sqrt()),
-            Power::Other(p) => self.add_with(params, fisher, noise, |x| c * x.powf(p)),
-        }
-    }
-
-    /// The loop itself; `scaled(x)` is `c · x^power`.
-    #[inline(always)]
-    fn add_with(
-        &self,
-        params: &mut [f32],
-        fisher: &[f32],
-        noise: &[u32],
-        scaled: impl Fn(f32) -> f32,
-    ) {
-        for ((w, &f), &e) in params.iter_mut().zip(fisher).zip(noise) {
-            let s = scaled(f + self.damping);
-            let s = if s < self.max_std { s } else { self.max_std };
-            *w = s.mul_add(f32::from_bits(e), *w);
+            opts,
+            segments: &[],
+            seed,
+            stats: false,
         }
     }
 }
@@ -255,13 +158,92 @@ fn same_length(
     }
 }
 
-/// Adds Fisher-shaped noise to `params` in place and returns Tr(F) = Σ `grads_sq` (f64).
-///
-/// The noise is the stream `seed`; see [`crate::rng`].
+/// Checks `segments` against a buffer of `len` elements and returns each segment's length.
+fn segment_lengths(segments: &[usize], len: usize) -> Result<Vec<usize>, KernelError> {
+    if segments.is_empty() {
+        return Ok(vec![len]);
+    }
+    let bad = |reason: String| Err(KernelError::InvalidSegments { reason });
+    let mut start = 0;
+    let mut lengths = Vec::with_capacity(segments.len());
+    for (i, &end) in segments.iter().enumerate() {
+        if end < start {
+            return bad(format!("must not decrease, but entry {i} is {end} after {start}"));
+        }
+        lengths.push(end - start);
+        start = end;
+    }
+    if start != len {
+        return bad(format!("must end at the buffer's length {len}, got {start}"));
+    }
+    Ok(lengths)
+}
+
+/// One chunk's part of a [`Summary`], and whether it saw a bad entry.
+#[derive(Clone, Copy, Default)]
+struct Part {
+    sum: f64,
+    min: f32,
+    bad: bool,
+}
+
+fn part_of(values: &[f32]) -> Part {
+    let valid = |v: f32| (0.0..=f32::MAX).contains(&v);
+    Part {
+        sum: lane_sum(values),
+        min: values.iter().fold(f32::INFINITY, |m, &v| m.min(v)),
+        bad: !values.iter().fold(true, |ok, &v| ok & valid(v)),
+    }
+}
+
+/// The [`Summary`] of each segment of the Fisher that `part(range)` describes chunk by chunk
+/// (a segment's chunks start at the segment, so the sums do not depend on the threads).
+fn summarize(
+    lengths: &[usize],
+    par: Par<'_>,
+    part: impl Fn(std::ops::Range<usize>) -> Part + Sync,
+) -> (Vec<Summary>, bool) {
+    let mut start = 0;
+    let mut any_bad = false;
+    let summaries = lengths
+        .iter()
+        .map(|&len| {
+            let first = start;
+            let parts = map_chunks(len, par, |k, n| {
+                let lo = first + k * CHUNK;
+                part(lo..lo + n)
+            });
+            start += len;
+            any_bad |= parts.iter().any(|p| p.bad);
+            Summary {
+                sum: parts.iter().map(|p| p.sum).sum(),
+                min: parts.iter().fold(f32::INFINITY, |m, p| m.min(p.min)),
+                len,
+            }
+        })
+        .collect();
+    (summaries, any_bad)
+}
+
+/// Validates a Fisher buffer and summarises its segments.
+fn summarize_fisher(
+    name: &'static str,
+    fisher: &[f32],
+    lengths: &[usize],
+    par: Par<'_>,
+) -> Result<Vec<Summary>, KernelError> {
+    let (summaries, bad) = summarize(lengths, par, |r| part_of(&fisher[r]));
+    if bad {
+        check_entries(name, fisher, Par::Seq)?;
+    }
+    Ok(summaries)
+}
+
+/// Adds Fisher-shaped noise to `params` in place and returns Tr(F) = Σ `grads_sq` (f64), with
+/// the options of `opts`, one segment and no statistics.
 ///
 /// # Errors
-/// A length mismatch, a scalar out of its domain, or a bad `grads_sq` entry; `params` is then
-/// untouched.
+/// See [`scrub_with`].
 pub fn scrub(
     params: &mut [f32],
     grads_sq: &[f32],
@@ -269,17 +251,55 @@ pub fn scrub(
     seed: u64,
     par: Par<'_>,
 ) -> Result<f64, KernelError> {
-    same_length("grads_sq", grads_sq.len(), "params", params.len())?;
-    let scale = opts.noise_scale()?;
-    if scale.is_zero() {
-        return fisher_trace("grads_sq", grads_sq, par);
+    scrub_with(Some(params), grads_sq, &Request::new(*opts, seed), par).map(|s| s.trace)
+}
+
+/// Adds Fisher-shaped noise to `params` in place (or, with `params = None`, only computes what
+/// it would add) and returns Tr(F) = Σ `grads_sq` (f64) and the statistics asked for.
+///
+/// # Errors
+/// A length mismatch, bad segments, a scalar out of its domain, a bad `grads_sq` entry, or a
+/// law that would give some entry infinite noise; `params` is then untouched.
+pub fn scrub_with(
+    params: Option<&mut [f32]>,
+    grads_sq: &[f32],
+    req: &Request<'_>,
+    par: Par<'_>,
+) -> Result<Scrubbed, KernelError> {
+    if let Some(p) = &params {
+        same_length("grads_sq", grads_sq.len(), "params", p.len())?;
     }
-    check_entries("grads_sq", grads_sq, par)?;
-    // The trace is summed in the same pass, while each chunk of the Fisher is in cache.
-    Ok(sum_over_chunks((params, grads_sq), par, |k, (w, f)| {
-        simd::scrub_chunk(w, f, &scale, chunk_key(seed, k as u64));
-        lane_sum(f)
-    }))
+    let lengths = segment_lengths(req.segments, grads_sq.len())?;
+    let scale = req.opts.noise_scale()?;
+    let summaries = summarize_fisher("grads_sq", grads_sq, &lengths, par)?;
+    let plan = scale.plan(&summaries)?;
+    let trace = summaries.iter().map(|s| s.sum).sum();
+    let stats = if scale.is_zero() {
+        req.stats.then(|| zero_stats(grads_sq.len()))
+    } else {
+        let seed = req.seed;
+        match (params, req.stats) {
+            (Some(p), false) => {
+                map_chunks((p, grads_sq), par, |k, (w, f)| {
+                    simd::scrub_chunk(w, f, &scale, &plan, k * CHUNK, chunk_key(seed, k as u64));
+                });
+                None
+            }
+            (Some(p), true) => Some(with_stats(|hist| {
+                map_chunks((p, grads_sq), par, |k, (w, f)| {
+                    let key = chunk_key(seed, k as u64);
+                    hist.add(simd::stats_chunk(Some(w), f, &scale, &plan, k * CHUNK, key))
+                })
+            })),
+            (None, true) => Some(with_stats(|hist| {
+                map_chunks(grads_sq, par, |k, f| {
+                    hist.add(simd::stats_chunk(None, f, &scale, &plan, k * CHUNK, 0))
+                })
+            })),
+            (None, false) => None,
+        }
+    };
+    Ok(Scrubbed { trace, stats })
 }
 
 /// Folds `grads_sq` into `fisher` (weight from [`Average::batch_weight`]) and returns the new
@@ -298,62 +318,181 @@ pub fn accumulate(
     let w = average.batch_weight(count)?;
     check_entries("grads_sq", grads_sq, par)?;
     Ok(sum_over_chunks((fisher, grads_sq), par, |_, (f, g)| {
-        simd::accumulate_chunk(f, g, w)
+        simd::accumulate_chunk(f, g, w);
+        lane_sum(f)
     }))
 }
 
-/// [`accumulate`] then [`scrub`] from the updated Fisher, in one pass over the buffers.
+/// [`accumulate`] then [`scrub`] from the updated Fisher, in one pass over the buffers, with
+/// one segment and no statistics.
 ///
 /// # Errors
-/// Any error of either; `params` and `fisher` are then untouched.
+/// See [`accumulate_scrub_with`].
 pub fn accumulate_scrub(
     params: &mut [f32],
     fisher: &mut [f32],
     grads_sq: &[f32],
-    (average, count): (Average, u64),
+    average: (Average, u64),
     opts: &ScrubOptions,
     seed: u64,
     par: Par<'_>,
 ) -> Result<f64, KernelError> {
+    let req = Request::new(*opts, seed);
+    accumulate_scrub_with(params, fisher, grads_sq, average, &req, par).map(|s| s.trace)
+}
+
+/// [`accumulate`] then [`scrub_with`] from the updated Fisher. A read-only pass first computes
+/// what the updated Fisher will be (its segments' sums and smallest entries) without storing
+/// it, so every check runs before the one pass that writes both buffers.
+///
+/// # Errors
+/// Any error of either; `params` and `fisher` are then untouched.
+pub fn accumulate_scrub_with(
+    params: &mut [f32],
+    fisher: &mut [f32],
+    grads_sq: &[f32],
+    (average, count): (Average, u64),
+    req: &Request<'_>,
+    par: Par<'_>,
+) -> Result<Scrubbed, KernelError> {
     same_length("fisher", fisher.len(), "params", params.len())?;
     same_length("grads_sq", grads_sq.len(), "params", params.len())?;
+    let lengths = segment_lengths(req.segments, params.len())?;
     let w = average.batch_weight(count)?;
-    let scale = opts.noise_scale()?;
+    let scale = req.opts.noise_scale()?;
     check_entries("grads_sq", grads_sq, par)?;
-    Ok(sum_over_chunks(
-        (params, fisher, grads_sq),
-        par,
-        |k, (p, f, g)| {
-            let trace = simd::accumulate_chunk(f, g, w);
+    let old: &[f32] = fisher;
+    let (summaries, _) = summarize(&lengths, par, |r| {
+        let mut updated = [0f32; CHUNK];
+        let updated = &mut updated[..r.len()];
+        updated.copy_from_slice(&old[r.clone()]);
+        simd::accumulate_chunk(updated, &grads_sq[r], w);
+        part_of(updated)
+    });
+    let plan = scale.plan(&summaries)?;
+    let trace = summaries.iter().map(|s| s.sum).sum();
+    let seed = req.seed;
+    let bufs = (params, fisher, grads_sq);
+    let stats = if req.stats && !scale.is_zero() {
+        Some(with_stats(|hist| {
+            map_chunks(bufs, par, |k, (p, f, g)| {
+                simd::accumulate_chunk(f, g, w);
+                let key = chunk_key(seed, k as u64);
+                hist.add(simd::stats_chunk(Some(p), f, &scale, &plan, k * CHUNK, key))
+            })
+        }))
+    } else {
+        let n = bufs.0.len();
+        map_chunks(bufs, par, |k, (p, f, g)| {
+            simd::accumulate_chunk(f, g, w);
             if !scale.is_zero() {
-                simd::scrub_chunk(p, f, &scale, chunk_key(seed, k as u64));
+                simd::scrub_chunk(p, f, &scale, &plan, k * CHUNK, chunk_key(seed, k as u64));
             }
-            trace
-        },
-    ))
+        });
+        req.stats.then(|| zero_stats(n))
+    };
+    Ok(Scrubbed { trace, stats })
+}
+
+/// The statistics of a scrub that adds nothing: every std 0, none at a bound.
+fn zero_stats(n: usize) -> ScrubStats {
+    let mut histogram = vec![0; HIST_BINS];
+    histogram[0] = n as u64;
+    ScrubStats {
+        capped: 0,
+        energy: 0.0,
+        histogram,
+    }
+}
+
+/// The histogram that chunks add their counts to, in any order (integer sums are exact).
+struct SharedHistogram(Mutex<Vec<u64>>);
+
+impl SharedHistogram {
+    fn add(&self, (energy, capped, hist): (f64, u64, Box<[u32; HIST_BINS]>)) -> (f64, u64) {
+        let mut total = self.0.lock().unwrap_or_else(PoisonError::into_inner);
+        for (t, &h) in total.iter_mut().zip(hist.iter()) {
+            *t += u64::from(h);
+        }
+        (energy, capped)
+    }
+}
+
+/// Runs the per-chunk statistics pass `run` and adds its parts up in chunk order.
+fn with_stats(run: impl FnOnce(&SharedHistogram) -> Vec<(f64, u64)>) -> ScrubStats {
+    let hist = SharedHistogram(Mutex::new(vec![0; HIST_BINS]));
+    let parts = run(&hist);
+    ScrubStats {
+        capped: parts.iter().map(|p| p.1).sum(),
+        energy: parts.iter().map(|p| p.0).sum(),
+        histogram: hist.0.into_inner().unwrap_or_else(PoisonError::into_inner),
+    }
 }
 
 /// The chunk kernels, compiled twice: for the baseline target and with AVX2 and FMA, picked at
 /// run time. Both give the same bits (see [`crate::fastmath`]).
 mod simd {
-    use super::{fill_normal, lane_sum, NoiseScale, CHUNK};
+    use super::{for_each_piece, NoiseScale, Segment, CHUNK, HIST_BINS, HIST_SHIFT};
+    use crate::rng::fill_normal;
 
     #[inline(always)]
-    fn scrub_chunk_body(params: &mut [f32], fisher: &[f32], scale: &NoiseScale, key: u64) {
+    fn scrub_chunk_body(
+        params: &mut [f32],
+        fisher: &[f32],
+        scale: &NoiseScale,
+        plan: &[Segment],
+        start: usize,
+        key: u64,
+    ) {
         // A short last chunk uses the first elements of a full one, so element i's noise
         // depends only on (seed, i).
         let mut noise = [0u32; CHUNK];
         fill_normal(key, &mut noise);
-        scale.add_noise(params, fisher, &noise[..params.len()]);
+        for_each_piece(plan, start, params.len(), |seg, lo, hi| {
+            scale.add_noise(seg, &mut params[lo..hi], &fisher[lo..hi], &noise[lo..hi]);
+        });
+    }
+
+    /// The stds of one chunk, their energy, how many sit at their segment's bound and their
+    /// histogram; then, given `params`, the same noise as [`scrub_chunk_body`] added to them.
+    #[inline(always)]
+    #[allow(clippy::type_complexity)]
+    fn stats_chunk_body(
+        params: Option<&mut [f32]>,
+        fisher: &[f32],
+        scale: &NoiseScale,
+        plan: &[Segment],
+        start: usize,
+        key: u64,
+    ) -> (f64, u64, Box<[u32; HIST_BINS]>) {
+        let mut stds = [0f32; CHUNK];
+        let mut hist = Box::new([0u32; HIST_BINS]);
+        let (mut energy, mut capped) = (0f64, 0u64);
+        for_each_piece(plan, start, fisher.len(), |seg, lo, hi| {
+            let piece = &mut stds[lo..hi];
+            scale.stds(seg, &fisher[lo..hi], piece);
+            for &s in piece.iter() {
+                energy += f64::from(s * s);
+                capped += u64::from(s >= seg.bound);
+                hist[(s.to_bits() >> HIST_SHIFT) as usize] += 1;
+            }
+        });
+        if let Some(params) = params {
+            let mut noise = [0u32; CHUNK];
+            fill_normal(key, &mut noise);
+            for ((w, &s), &e) in params.iter_mut().zip(&stds).zip(&noise) {
+                *w = s.mul_add(f32::from_bits(e), *w);
+            }
+        }
+        (energy, capped, hist)
     }
 
     #[inline(always)]
-    fn accumulate_chunk_body(fisher: &mut [f32], grads_sq: &[f32], w: f32) -> f64 {
+    fn accumulate_chunk_body(fisher: &mut [f32], grads_sq: &[f32], w: f32) {
         let keep = 1.0 - w;
         for (f, &g) in fisher.iter_mut().zip(grads_sq) {
             *f = keep.mul_add(*f, w * g);
         }
-        lane_sum(fisher)
     }
 
     /// Defines `$name`, which runs `$body` through its AVX2+FMA build when the CPU has both.
@@ -379,7 +518,11 @@ mod simd {
     }
 
     dispatch!(scrub_chunk, scrub_chunk_avx2, scrub_chunk_body,
-        (params: &mut [f32], fisher: &[f32], scale: &NoiseScale, key: u64) -> ());
+        (params: &mut [f32], fisher: &[f32], scale: &NoiseScale, plan: &[Segment], start: usize,
+         key: u64) -> ());
+    dispatch!(stats_chunk, stats_chunk_avx2, stats_chunk_body,
+        (params: Option<&mut [f32]>, fisher: &[f32], scale: &NoiseScale, plan: &[Segment],
+         start: usize, key: u64) -> (f64, u64, Box<[u32; HIST_BINS]>));
     dispatch!(accumulate_chunk, accumulate_chunk_avx2, accumulate_chunk_body,
-        (fisher: &mut [f32], grads_sq: &[f32], w: f32) -> f64);
+        (fisher: &mut [f32], grads_sq: &[f32], w: f32) -> ());
 }

@@ -277,13 +277,6 @@ fn bad_scalars_are_refused_and_nothing_changes() {
         ),
         (
             ScrubOptions {
-                damping: 0.0,
-                ..ScrubOptions::new(1e-7)
-            },
-            "damping",
-        ),
-        (
-            ScrubOptions {
                 power: 0.5,
                 ..ScrubOptions::new(1e-7)
             },
@@ -328,6 +321,23 @@ fn bad_scalars_are_refused_and_nothing_changes() {
         assert!(err.to_string().starts_with(name));
         assert_eq!(params, vec![0.25f32; 10]);
     }
+}
+
+#[test]
+fn zero_damping_is_refused_only_where_a_zero_entry_would_get_infinite_noise() {
+    let uncapped = ScrubOptions {
+        damping: 0.0,
+        ..ScrubOptions::new(1e-7)
+    };
+    let mut params = vec![0f32; 10];
+    scrub(&mut params, &[1e-3; 10], &uncapped, 0, Par::Seq).unwrap();
+    assert!(params.iter().all(|p| p.is_finite() && *p != 0.0));
+    let mut fisher = vec![1e-3f32; 10];
+    fisher[7] = 0.0;
+    let before = params.clone();
+    let err = scrub(&mut params, &fisher, &uncapped, 0, Par::Seq).unwrap_err();
+    assert!(err.to_string().starts_with("damping must be large enough"), "{err}");
+    assert_eq!(params, before);
 }
 
 #[test]

@@ -32,7 +32,7 @@ fn the_root_to_the_fourth_power_inverts_the_damped_factor() {
     let n = 5;
     let m = with_spectrum(&[4.0, 1.0, 0.25, 1e-3, 0.0]);
     let damping = 1e-4;
-    let r = inverse_fourth_root("A", &m, n, damping, None).unwrap();
+    let r = inverse_fourth_root("A", &m, n, damping, None, 0.0).unwrap();
     let r4 = matmul(&matmul(&r, &r, n), &matmul(&r, &r, n), n);
     let damped: Vec<f64> = (0..n * n)
         .map(|k| m[k] + if k % (n + 1) == 0 { damping } else { 0.0 })
@@ -53,7 +53,7 @@ fn the_root_to_the_fourth_power_inverts_the_damped_factor() {
 #[test]
 fn the_cap_bounds_every_eigen_root() {
     let m = with_spectrum(&[16.0, 0.0, 1e-12]);
-    let capped = inverse_fourth_root("A", &m, 3, 0.0, Some(2.0)).unwrap();
+    let capped = inverse_fourth_root("A", &m, 3, 0.0, Some(2.0), 0.0).unwrap();
     // Eigen-roots 0.5, 2 (capped from ∞) and 2 (capped from 1000): trace 4.5.
     let trace: f64 = (0..3).map(|i| capped[i * 3 + i]).sum();
     assert!((trace - 4.5).abs() < 1e-9, "{trace}");
@@ -62,7 +62,7 @@ fn the_cap_bounds_every_eigen_root() {
 #[test]
 fn bad_factors_are_refused_by_name() {
     let err = |m: &[f64], n: usize, damping: f64| {
-        inverse_fourth_root("G", m, n, damping, None)
+        inverse_fourth_root("G", m, n, damping, None, 0.0)
             .unwrap_err()
             .to_string()
     };
@@ -73,7 +73,7 @@ fn bad_factors_are_refused_by_name() {
         .contains("positive semi-definite, but has eigenvalue -5e-1"));
     assert!(err(&with_spectrum(&[1.0, 0.0]), 2, 0.0).contains("singular"));
     assert!(matches!(
-        inverse_fourth_root("G", &[1.0], 1, -1.0, None),
+        inverse_fourth_root("G", &[1.0], 1, -1.0, None, 0.0),
         Err(KernelError::InvalidScalar {
             name: "damping",
             ..

@@ -213,16 +213,16 @@ def test_native_module_refuses_bad_arrays_itself():
 
     buf = np.zeros(20, np.float32)
     with pytest.raises(ValueError, match="share memory"):
-        _native.scrub_(buf[:10], buf[5:15], 1e-3, 1.0, 1e-8, -0.25, None, 0)
+        _native.scrub_(buf[:10], buf[5:15], 1e-3, 1.0, 1e-8, -0.25, None, None, [], 0, False)
     with pytest.raises(TypeError, match="params must be a 1-D float32"):
-        _native.scrub_(np.zeros(10), np.zeros(10, np.float32), 1e-3, 1.0, 1e-8, -0.25, None, 0)
+        _native.scrub_(np.zeros(10), np.zeros(10, np.float32), 1e-3, 1.0, 1e-8, -0.25, None, None, [], 0, False)
     ro = np.zeros(10, np.float32)
     ro.setflags(write=False)
     with pytest.raises(ValueError, match="read-only"):
-        _native.scrub_(ro, np.ones(10, np.float32), 1e-3, 1.0, 1e-8, -0.25, None, 0)
+        _native.scrub_(ro, np.ones(10, np.float32), 1e-3, 1.0, 1e-8, -0.25, None, None, [], 0, False)
     with pytest.raises(ValueError, match="contiguous"):
         _native.scrub_(np.zeros(20, np.float32)[::2], np.ones(10, np.float32), 1e-3, 1.0, 1e-8,
-                       -0.25, None, 0)
+                       -0.25, None, None, [], 0, False)
 
 
 def test_gil_is_released_during_a_long_scrub():

@@ -63,17 +63,42 @@ def test_noise_covariance_is_c2_times_the_inverse_square_root_of_the_kronecker_f
     # vec([W b]) stacks columns, so the Fisher of the vector is A ⊗ G (documented split).
     fisher = np.kron(a + gamma_a * np.eye(len(a)), g + gamma_g * np.eye(len(g)))
     want = c**2 * _inv_sqrt(fisher)
-    params = fgsf.flatten_parameters(model).params
-    n = 20_000
-    samples = np.empty((n, fisher.shape[0]))
-    for s in range(n):
-        params.zero_()
-        kf.scrub_(params, lam, sigma=sigma, damping=damping, seed=s)
-        w, b = params[:12].reshape(3, 4).numpy(), params[12:].numpy()
-        samples[s] = np.hstack([w, b[:, None]]).reshape(-1, order="F")
-    got = samples.T @ samples / n
+    got = _noise_covariance(model, kf, lam, sigma=sigma, damping=damping)
     # Sample covariance of 20000 Gaussian draws: each entry within a few σ_ij √(2/n) ≈ 1% of the scale.
     assert np.abs(got - want).max() < 0.04 * np.abs(want).max()
+
+
+def _noise_covariance(model: nn.Module, kf: KroneckerFisher, lam: float, n: int = 20_000,
+                      **options: object) -> np.ndarray:
+    """The sample covariance of vec([W b]) over n scrubs of a 3×4 layer from zero weights."""
+    params = fgsf.flatten_parameters(model).params
+    samples = np.empty((n, 15))
+    for s in range(n):
+        params.zero_()
+        kf.scrub_(params, lam, seed=s, **options)  # type: ignore[arg-type]
+        w, b = params[:12].reshape(3, 4).numpy(), params[12:].numpy()
+        samples[s] = np.hstack([w, b[:, None]]).reshape(-1, order="F")
+    return samples.T @ samples / n
+
+
+def test_relative_law_normalises_and_floors_each_factor() -> None:
+    model, kf, a, g = _layer_and_factors()
+    lam, floor, n_samples = 1e-4, 0.3, 100.0
+
+    def normalised(m: np.ndarray) -> np.ndarray:
+        w, v = np.linalg.eigh(m * math.sqrt(n_samples) / (np.trace(m) / len(m)))
+        return (v * np.maximum(w, math.sqrt(n_samples * floor))) @ v.T
+
+    assert np.linalg.eigvalsh(a / (np.trace(a) / len(a))).min() < math.sqrt(floor)  # the floor binds
+    want = lam**0.5 * _inv_sqrt(np.kron(normalised(a), normalised(g)))
+    got = _noise_covariance(model, kf, lam, law="relative", floor=floor, samples=n_samples)
+    assert np.abs(got - want).max() < 0.04 * np.abs(want).max()
+    # Scaling the data's Fisher changes nothing: the law is relative.
+    kf.A[0].mul_(1e3)
+    kf.G[0].mul_(1e-5)
+    kf.roots = None
+    again = _noise_covariance(model, kf, lam, law="relative", floor=floor, samples=n_samples)
+    np.testing.assert_allclose(again, got, rtol=1e-4, atol=1e-6 * np.abs(got).max())
 
 
 def test_the_cap_bounds_every_direction() -> None:

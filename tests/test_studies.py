@@ -17,8 +17,9 @@ SETTINGS = {k: v for k, v in TINY.items() if k not in RUN_AXES}
 
 def test_builtin_studies_expand_to_the_thesis_grids(tmp_path: Path) -> None:
     sizes = {name: len(study.runs(tmp_path)) for name, study in BUILTIN.items()}
-    # 11 tasks × 3 methods × 5 seeds; 2 tasks × 2 targets × 5; 2 × 4 λ × 5; 2 × 2 RR × 3 × 5; 11 × 2 × 5
-    assert sizes == {"baseline": 165, "components": 20, "lambda": 40, "replay-ratio": 60, "noise": 110,
+    # 11 tasks × 3 methods × 5 seeds; 2 tasks × 2 targets × 5; 2 × 4 λ × 5; 2 × 2 RR × 3 × 5;
+    # 11 × (3 methods + the matched Gaussian) × 5
+    assert sizes == {"baseline": 165, "components": 20, "lambda": 40, "replay-ratio": 60, "noise": 220,
                      "structure": 40}  # 2 tasks × 2 structures × 2 schedules × 5
     assert len(set(ELEVEN_TASKS)) == 11 and len({t.split("-")[0] for t in ELEVEN_TASKS}) == 11
     lam = BUILTIN["lambda"].runs(tmp_path)
@@ -32,6 +33,11 @@ def test_builtin_studies_expand_to_the_thesis_grids(tmp_path: Path) -> None:
     assert {(r.config.fisher_structure, r.config.lam_schedule) for r in structure} == {
         ("diag", "constant"), ("diag", "adaptive"), ("kfac", "constant"), ("kfac", "adaptive")}
     assert "fisher_structure=kfac,lam_schedule=adaptive" in {r.variant for r in structure}
+    noise = BUILTIN["noise"].runs(tmp_path)
+    matched = [r for r in noise if r.config.noise_match == "fgsf"]
+    assert {r.config.method for r in matched} == {"gaussian"} and len(matched) == 55
+    assert matched[0].dir == tmp_path / "runs" / "noise_match=fgsf" / matched[0].config.task / "gaussian" / "seed0"
+    assert {r.config.method for r in noise if r.variant == "default"} == {"sac", "fgsf", "gaussian"}
 
 
 def test_toml_study_with_a_grid(tmp_path: Path) -> None:

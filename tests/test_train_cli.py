@@ -33,9 +33,11 @@ def assert_same_metrics(a: Path, b: Path) -> None:
             assert np.array_equal(ma[c], mb[c], equal_nan=True), c
 
 
-@pytest.mark.parametrize("method", ["sac", "reset", "fgsf", "gaussian"])
+@pytest.mark.parametrize("method", ["sac", "reset", "fgsf", "gaussian", "gaussian-matched"])
 def test_each_method_runs_end_to_end(tiny_config, method):
-    cfg = tiny_config(method=method, tensorboard=True)
+    matched = method == "gaussian-matched"
+    method = "gaussian" if matched else method
+    cfg = tiny_config(method=method, tensorboard=True, noise_match="fgsf" if matched else "none")
     result = run_cli("train", *to_flags(cfg))
     assert result.returncode == 0, result.stderr
     run_dir = cfg.run_dir()
@@ -47,8 +49,20 @@ def test_each_method_runs_end_to_end(tiny_config, method):
     assert np.all(np.isfinite(m["trace_critic"])) and np.all(m["trace_critic"] > 0)
     assert np.all(np.isfinite(m["eval_return"][1:]))
     assert m["resets"][-1] == (1 if method == "reset" else 0)
+    learning = m["step"] > cfg.learning_starts
     if method in ("fgsf", "gaussian"):
         assert m["time_scrub"][-1] > 0
+        for net in ("critic", "actor"):
+            capped, energy = m[f"scrub_capped_{net}"][learning], m[f"scrub_energy_{net}"][learning]
+            p10, p50, p90 = (m[f"scrub_std_p{q}_{net}"][learning] for q in (10, 50, 90))
+            assert np.all((capped >= 0) & (capped <= 1)) and np.all(energy > 0)
+            assert np.all((0 < p10) & (p10 <= p50) & (p50 <= p90))
+            if method == "gaussian":  # isotropic: one std, every weight at it
+                assert np.all(capped == 1) and np.all(p10 == p90)
+            else:  # the Fisher spreads the std: the relative law's default
+                assert np.all(capped < 0.5) and np.all(p90 / p10 >= 2)
+    else:
+        assert all(np.isnan(m[c]).all() for c in m if c.startswith("scrub_"))
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["final_eval_return"] == pytest.approx(m["eval_return"][-1])
     assert set(summary["phases"]) == {"critic", "actor"} and "window" in summary["phases"]["critic"]

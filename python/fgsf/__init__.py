@@ -8,10 +8,12 @@ from fgsf.diagonal import DiagonalFisher
 from fgsf.flat import FlatParameters, flatten_parameters
 from fgsf.kronecker import KroneckerFisher
 from fgsf.kernels import (
+    ScrubStats,
     get_num_threads,
     get_rng_state,
     manual_seed,
     scrub_,
+    scrub_stats,
     set_num_threads,
     set_rng_state,
 )
@@ -22,12 +24,14 @@ __all__ = [
     "DiagonalFisher",
     "FlatParameters",
     "KroneckerFisher",
+    "ScrubStats",
     "__version__",
     "flatten_parameters",
     "get_num_threads",
     "get_rng_state",
     "manual_seed",
     "scrub_",
+    "scrub_stats",
     "set_num_threads",
     "set_rng_state",
 ]

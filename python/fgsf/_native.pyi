@@ -5,6 +5,7 @@ import numpy.typing as npt
 
 __all__ = [
     "CHUNK",
+    "HIST_SHIFT",
     "accumulate_",
     "accumulate_scrub_",
     "check_decay",
@@ -22,17 +23,23 @@ __all__ = [
 ]
 
 CHUNK: int
+HIST_SHIFT: int
+
+_Stats = tuple[int, float, npt.NDArray[np.uint64]] | None
 
 def scrub_(
-    params: npt.NDArray[np.float32],
+    params: npt.NDArray[np.float32] | None,
     grads_sq: npt.NDArray[np.float32],
     lam: float,
     sigma: float,
     damping: float,
     power: float,
     max_std: float | None,
+    relative: tuple[float, float] | None,
+    segments: list[int],
     seed: int,
-) -> float: ...
+    stats: bool,
+) -> tuple[float, _Stats]: ...
 def accumulate_(
     fisher: npt.NDArray[np.float32],
     grads_sq: npt.NDArray[np.float32],
@@ -50,10 +57,13 @@ def accumulate_scrub_(
     damping: float,
     power: float,
     max_std: float | None,
+    relative: tuple[float, float] | None,
+    segments: list[int],
     seed: int,
-) -> float: ...
+    stats: bool,
+) -> tuple[float, _Stats]: ...
 def kfac_root(
-    factor: npt.NDArray[np.float64], damping: float, cap: float | None = None
+    factor: npt.NDArray[np.float64], damping: float, cap: float | None = None, floor: float = 0.0
 ) -> npt.NDArray[np.float64]: ...
 def kfac_scrub_(
     params: npt.NDArray[np.float32],
@@ -66,7 +76,14 @@ def kfac_scrub_(
     scale: float,
     seed: int,
 ) -> None: ...
-def check_options(lam: float, sigma: float, damping: float, power: float, max_std: float | None) -> None: ...
+def check_options(
+    lam: float,
+    sigma: float,
+    damping: float,
+    power: float,
+    max_std: float | None,
+    relative: tuple[float, float] | None = None,
+) -> None: ...
 def check_decay(decay: float | None) -> None: ...
 def manual_seed(seed: int) -> None: ...
 def next_seed() -> int: ...

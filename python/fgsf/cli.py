@@ -159,6 +159,9 @@ def _study_runs(args: argparse.Namespace):  # type: ignore[no-untyped-def]
         study.tasks = tuple(args.tasks)
     if args.methods:
         study.methods = tuple(args.methods)
+        arms = [dataclasses.replace(a, methods=tuple(m for m in a.methods if m in args.methods))
+                for a in study.arms]
+        study.arms = tuple(a for a in arms if a.methods)
     if args.seeds is not None:
         study.seeds = tuple(range(args.seeds))
     if args.steps is not None:

@@ -14,6 +14,8 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from fgsf.kernels import LAWS
+
 __all__ = ["METHODS", "TrainConfig", "add_arguments", "from_arguments", "to_flags"]
 
 METHODS = ("sac", "reset", "fgsf", "gaussian")
@@ -21,10 +23,15 @@ SCRUB_TARGETS = ("both", "critic", "actor")
 FISHER_KINDS = ("mc", "exact", "empirical")
 FISHER_STRUCTURES = ("diag", "kfac")
 LAM_SCHEDULES = ("constant", "adaptive")
+NOISE_MATCHES = ("none", "fgsf")
 
-# Calibrated in the pilot recorded in README.md ("Calibrating damping and max_std").
+# The noise law and its constants, chosen by the calibration in README.md ("Choosing the noise
+# law"); the absolute law's damping is Golatkar et al.'s.
+DEFAULT_LAW = "relative"
+DEFAULT_FLOOR = 1e-3
+DEFAULT_SAMPLES = 1e7
 DEFAULT_DAMPING = 1e-8
-DEFAULT_MAX_STD = 1e-3
+DEFAULT_MAX_STD: float | None = None
 
 
 def _f(default: object, help: str, **kw: object) -> typing.Any:  # noqa: A002 - argparse's word
@@ -64,12 +71,22 @@ class TrainConfig:
                                             "over their samples (none: running mean)")
     lam_schedule: str = _f("constant", "method fgsf: constant lambda, or adaptive (follows the "
                            "Fisher-trace phases, see fgsf.schedule)", choices=LAM_SCHEDULES)
-    damping: float = _f(DEFAULT_DAMPING, "method fgsf: added to every Fisher entry (kfac: split "
-                        "between the two factors)")
+    law: str = _f(DEFAULT_LAW, "method fgsf: noise law: relative, std = c (samples max(F / "
+                  "layer mean of F, floor))^(-1/4), or absolute, the thesis's c (F + damping)^(-1/4); "
+                  "c = (lam sigma^2)^(1/4)", choices=LAWS)
+    floor: float = _f(DEFAULT_FLOOR, "law relative: lower bound on F / (the layer's mean F); "
+                      "the largest std is floor^(-1/4) times that at mean F")
+    samples: float = _f(DEFAULT_SAMPLES, "law relative: the layer-mean Fisher counts as that of "
+                        "this many samples: a weight of mean F gets std c samples^(-1/4)")
+    damping: float = _f(DEFAULT_DAMPING, "method fgsf, law absolute: added to every Fisher entry "
+                        "(kfac: split between the two factors)")
     max_std: typing.Optional[float] = _f(DEFAULT_MAX_STD,
                                          "method fgsf: cap on the per-weight noise std (none: no cap)")
     noise_std: typing.Optional[float] = _f(None, "method gaussian: noise std (none: "
                                            "sqrt(0.001 |mean of the network's parameters|))")
+    noise_match: str = _f("none", "method gaussian: none, or fgsf: at each scrub isotropic noise "
+                          "with the energy the fgsf scrub (same Fisher, law and lam) would add",
+                          choices=NOISE_MATCHES)
     eval_every: int = _f(10_000, "environment steps between evaluations")
     eval_episodes: int = _f(10, "episodes per evaluation, with the mean action")
     log_every: int = _f(1000, "environment steps between two metrics.csv rows")
@@ -79,6 +96,11 @@ class TrainConfig:
     device: str = _f("auto", "torch device: auto (cuda when present), cpu, cuda, cuda:1, ...")
     torch_threads: int = _f(2, "torch intra-op threads (the scrub kernel uses as many)")
     tensorboard: bool = _f(True, "also write TensorBoard events")
+
+    def law_options(self) -> dict[str, typing.Any]:
+        """The keywords of :func:`fgsf.scrub_` that this run's noise law takes."""
+        return {"sigma": self.sigma, "damping": self.damping, "max_std": self.max_std,
+                "law": self.law, "floor": self.floor, "samples": self.samples}
 
     def run_dir(self) -> Path:
         return Path(self.out) / self.task / self.method / f"seed{self.seed}"
@@ -117,12 +139,17 @@ class TrainConfig:
         need(self.batch_size <= self.buffer_size, "batch_size", "must not exceed --buffer-size")
         need(self.noise_std is None or (math.isfinite(self.noise_std) and self.noise_std > 0),
              "noise_std", "must be > 0 or none")
+        need(self.law in LAWS, "law", f"must be one of {', '.join(LAWS)}")
+        need(self.noise_match in NOISE_MATCHES, "noise_match", f"must be one of {', '.join(NOISE_MATCHES)}")
+        need(self.noise_match == "none" or self.noise_std is None, "noise_std",
+             "must be none with --noise-match fgsf (the match sets the std)")
         need(self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda"),
              "device", "must be auto, cpu or cuda[:N]")
         try:
             from fgsf import _native
 
-            _native.check_options(self.lam, self.sigma, self.damping, -0.25, self.max_std)
+            relative = (self.floor, self.samples) if self.law == "relative" else None
+            _native.check_options(self.lam, self.sigma, self.damping, -0.25, self.max_std, relative)
         except ValueError as e:
             problems.append(f"scrub settings: {e}")
         if problems:
@@ -139,6 +166,7 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"unknown config keys {unknown}")
         data["hidden"] = tuple(data.get("hidden", cls.hidden))
+        data.setdefault("law", "absolute")  # configs from before the relative law ran this one
         return cls(**data)
 
 

@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import Any
+
 import torch
 
 from fgsf import _native
 from fgsf.kernels import (
     Buffer,
+    ScrubStats,
+    _law_args,
+    _segment_ends,
+    _stats,
     as_numpy,
     check_buffers,
     check_entries_torch,
@@ -78,9 +85,9 @@ class DiagonalFisher:
         self._count += 1
         return trace
 
-    def scrub_(self, params: Buffer, lam: float, **options: object) -> float:
+    def scrub_(self, params: Buffer, lam: float, **options: Any) -> Any:
         """Scrubs ``params`` from the current estimate (:func:`fgsf.scrub_`'s keywords)."""
-        return scrub_(params, self._fisher, lam, **options)  # type: ignore[arg-type]
+        return scrub_(params, self._fisher, lam, **options)
 
     def update_scrub_(
         self,
@@ -92,27 +99,42 @@ class DiagonalFisher:
         damping: float = 1e-8,
         power: float = -0.25,
         max_std: float | None = None,
+        law: str = "absolute",
+        floor: float = 1e-3,
+        samples: float = 1e6,
+        segments: Sequence[int] | None = None,
         seed: int | None = None,
-    ) -> float:
-        """:meth:`update_` then :meth:`scrub_`, in one pass over the buffers on the CPU.
+        stats: bool = False,
+    ) -> float | ScrubStats:
+        """:meth:`update_` then :meth:`scrub_` (:func:`fgsf.scrub_`'s keywords), in one pass that
+        writes the buffers on the CPU.
 
-        Returns the new Tr(F). On error nothing changes: not the estimate, not ``params``.
+        Returns the new Tr(F), or with ``stats`` the scrub's :class:`ScrubStats`. On error
+        nothing changes: not the estimate, not ``params``.
         """
         buffers = {"params": params, "fisher": self._fisher, "grads_sq": grads_sq}
         device = check_buffers(buffers, written=("params", "fisher"))
+        law_kw: dict[str, Any] = dict(sigma=sigma, damping=damping, power=power, max_std=max_std,
+                                      law=law, floor=floor, samples=samples, segments=segments)
+        relative = _law_args(law, floor, samples)
+        _native.check_options(lam, sigma, damping, power, max_std, relative)
         stream = resolve_seed(seed)
         if device.type == "cpu":
-            trace = _native.accumulate_scrub_(
+            trace, raw = _native.accumulate_scrub_(
                 as_numpy(params), as_numpy(self._fisher), as_numpy(grads_sq), self._count,
-                self._decay, lam, sigma, damping, power, max_std, stream)
+                self._decay, lam, sigma, damping, power, max_std, relative,
+                _segment_ends(segments), stream, stats)
             self._count += 1
-            return trace
+            return _stats(trace, self._fisher.numel(), raw) if stats else trace
         assert isinstance(params, torch.Tensor)  # not on the CPU, so not numpy
-        _native.check_options(lam, sigma, damping, power, max_std)
+        # The torch path checks everything before it writes, except what the updated Fisher
+        # will hold: check that on a copy first, so an error still changes nothing.
+        w = self._batch_weight()
+        check_entries_torch("grads_sq", grads_sq)
+        updated = self._fisher * (1.0 - w) + grads_sq.reshape(-1) * w
+        scrub_torch_(None, updated, lam, **law_kw)
         self.update_(grads_sq)
-        scrub_torch_(params, self._fisher, lam, sigma=sigma, damping=damping, power=power,
-                     max_std=max_std, seed=stream)
-        return self.trace()
+        return scrub_torch_(params, self._fisher, lam, seed=stream, stats=stats, **law_kw)
 
     def reset_(self) -> None:
         """Forgets every batch: zero buffer, count 0."""

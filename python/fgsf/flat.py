@@ -77,6 +77,11 @@ class FlatParameters:
         """Where each named parameter lives in the flat buffers."""
         return {s.name: slice(s.offset, s.offset + s.param.numel()) for s in self._slots}
 
+    def segments(self) -> list[int]:
+        """One past the end of each parameter in the flat buffers, in order: the ``segments``
+        of :func:`fgsf.scrub_` for a law that treats each weight and bias tensor apart."""
+        return [s.offset + s.param.numel() for s in self._slots]
+
     def zero_grad(self) -> None:
         """Zeros every gradient in place, keeping them views of :attr:`grads`."""
         self._check("grad")

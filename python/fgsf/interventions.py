@@ -4,8 +4,10 @@
 - ``reset`` (Nikishin et al. 2022): every ``reset_every`` environment steps a brand-new agent
   (actor, critics, targets, temperature, optimiser state); the replay buffer is kept.
 - ``fgsf``: every ``scrub_every`` updates, noise shaped by the diagonal Fisher of that update's
-  batch, ``(λσ²)^(1/4) (F + damping)^(-1/4)`` capped at ``max_std``, on the critic, the actor
-  or both. The target critics are not scrubbed: they trail the online critic by Polyak
+  batch, on the critic, the actor or both, by the noise law of ``--law``: ``relative``,
+  ``c (samples · max(F / F̄_layer, floor))^(-1/4)`` with F̄_layer the mean Fisher of the
+  weight's layer (each weight and bias tensor), or the thesis's ``absolute``
+  ``c (F + damping)^(-1/4)``; ``c = (λσ²)^(1/4)``, capped at ``max_std`` if given. The target critics are not scrubbed: they trail the online critic by Polyak
   averaging (τ = 0.005), which passes the scrub on slowly instead of injecting it into the
   bootstrap targets at once. With ``--fisher-structure kfac`` the noise comes from
   Kronecker factors instead (:mod:`fgsf.kronecker`), sampled from the batch of every
@@ -14,7 +16,12 @@
   each scrub used (:mod:`fgsf.schedule`).
 - ``gaussian`` (the thesis's ablation): isotropic noise at the same frequency on the same
   networks, with variance 0.001·|mean of the network's parameters| (§5.4's N(0, 0.001 μ)),
-  or the std given by ``noise_std``.
+  or the std given by ``noise_std``; with ``noise_match = "fgsf"`` the control that isolates
+  the Fisher's shaping: at each scrub, isotropic noise with exactly the expected energy
+  Σ std_i² the fgsf scrub would add to that network at that update (same Fisher, law and λ).
+
+Both noise methods keep the statistics of their last scrub of each network and the noise
+energy since the previous metrics row (:meth:`Intervention.scrub_metrics`).
 """
 
 from __future__ import annotations
@@ -25,12 +32,17 @@ import torch
 
 import fgsf
 from fgsf.config import TrainConfig
+from fgsf.kernels import ScrubStats
+from fgsf.metrics import SCRUB_COLUMNS
 from fgsf.flat import FlatParameters
 from fgsf.kronecker import KroneckerFisher
 from fgsf.sac import SAC, UpdateResult
 from fgsf.schedule import make_schedule
 
-__all__ = ["Intervention", "make_intervention"]
+__all__ = ["NETWORKS", "Intervention", "make_intervention"]
+
+NETWORKS = ("critic", "actor")
+_FIGURES = ("capped", "std_p10", "std_p50", "std_p90")
 
 
 class Intervention:
@@ -56,6 +68,14 @@ class Intervention:
         """The forgetting strength in force (NaN for methods without one)."""
         return math.nan
 
+    def scrub_metrics(self, step_sq: dict[str, float]) -> dict[str, float]:
+        """The ``scrub_*`` columns of a metrics row, NaN for methods that add no noise.
+
+        ``step_sq`` holds each network's Σ‖Δθ‖² over the optimiser steps since the previous
+        row; the energy columns are the noise's Σ std² over the same updates divided by it.
+        """
+        return dict.fromkeys(SCRUB_COLUMNS, math.nan)
+
     def state_dict(self) -> dict[str, object]:
         """What a checkpoint must keep for an exact resume (nothing, for most methods)."""
         return {}
@@ -75,12 +95,43 @@ class Reset(Intervention):
 class _Periodic(Intervention):
     """Noise on the networks named by ``--scrub`` every ``scrub_every`` updates."""
 
+    def __init__(self, cfg: TrainConfig) -> None:
+        super().__init__(cfg)
+        # Per network: the figures of its last scrub, and the noise energy since the last row.
+        self.last: dict[str, dict[str, float]] = {}
+        self.energy = dict.fromkeys(NETWORKS, 0.0)
+
     def _networks(self, agent: SAC) -> dict[str, FlatParameters]:
         chosen = {"critic": agent.critic_flat, "actor": agent.actor_flat}
         return chosen if self.cfg.scrub == "both" else {self.cfg.scrub: chosen[self.cfg.scrub]}
 
     def _due(self, update_index: int) -> bool:
         return update_index % self.cfg.scrub_every == 0
+
+    def _record(self, network: str, stats: ScrubStats) -> None:
+        self.last[network] = {"capped": stats.capped_fraction, "std_p10": stats.std_quantile(0.1),
+                              "std_p50": stats.std_quantile(0.5), "std_p90": stats.std_quantile(0.9)}
+        self.energy[network] += stats.energy
+
+    def scrub_metrics(self, step_sq: dict[str, float]) -> dict[str, float]:
+        row = {}
+        for net in NETWORKS:
+            last = self.last.get(net, {})
+            for k in _FIGURES:
+                row[f"scrub_{k}_{net}"] = last.get(k, math.nan)
+            scrubbed = net in self.last
+            row[f"scrub_energy_{net}"] = (self.energy[net] / step_sq[net]
+                                          if scrubbed and step_sq[net] > 0 else math.nan)
+        self.energy = dict.fromkeys(NETWORKS, 0.0)
+        return row
+
+    def state_dict(self) -> dict[str, object]:
+        return {"last": self.last, "energy": self.energy}
+
+    def load_state_dict(self, state: dict[str, object]) -> None:
+        if state:
+            self.last = dict(state["last"])  # type: ignore[call-overload]
+            self.energy = dict(state["energy"])  # type: ignore[call-overload]
 
 
 class FisherScrub(_Periodic):
@@ -134,37 +185,58 @@ class FisherScrub(_Periodic):
                 if fresh:
                     assert layers is not None, f"update {update_index} did not return the {name} layers"
                     kf.update_(layers)  # roots follow in this scrub_ (refresh_every = kfac_every)
-                traces[name] = kf.scrub_(flat.params, lam, sigma=cfg.sigma, damping=cfg.damping,
-                                         max_std=cfg.max_std)
+                traces[name] = kf.scrub_(flat.params, lam, **cfg.law_options())
             else:
                 assert fisher is not None, f"update {update_index} did not return the {name} Fisher"
-                traces[name] = fgsf.scrub_(flat.params, fisher, lam, sigma=cfg.sigma,
-                                           damping=cfg.damping, max_std=cfg.max_std)
+                stats = fgsf.scrub_(flat.params, fisher, lam, segments=flat.segments(),
+                                    stats=True, **cfg.law_options())
+                self._record(name, stats)
+                traces[name] = stats.trace
         if fresh or not kfac:  # K-FAC's trace changes only when its factors do
             self.schedule.observe(traces.get("critic", traces.get("actor", math.nan)))
         return list(self._networks(agent))
 
     def state_dict(self) -> dict[str, object]:
         kfac = {name: kf.state_dict() for name, kf in self.kfac.items()}
-        return {"schedule": self.schedule.state_dict(), "kfac": {**self._kfac_state, **kfac}}
+        return {**super().state_dict(), "schedule": self.schedule.state_dict(),
+                "kfac": {**self._kfac_state, **kfac}}
 
     def load_state_dict(self, state: dict[str, object]) -> None:
         if state:
+            super().load_state_dict(state)
             self.schedule.load_state_dict(state["schedule"])  # type: ignore[arg-type]
             self.kfac, self._kfac_state = {}, dict(state["kfac"])  # type: ignore[call-overload]
 
 
 class GaussianNoise(_Periodic):
+    @property
+    def matched(self) -> bool:
+        return self.cfg.noise_match == "fgsf"
+
+    def wants_fisher(self, update_index: int) -> tuple[bool, bool]:
+        due = self.matched and self._due(update_index)
+        return due and self.cfg.scrub != "actor", due and self.cfg.scrub != "critic"
+
+    def _std(self, name: str, flat: FlatParameters, result: UpdateResult) -> float:
+        if self.matched:  # the fgsf scrub's expected energy, spread evenly over the weights
+            fisher = result.critic_fisher if name == "critic" else result.actor_fisher
+            assert fisher is not None, f"the update did not return the {name} Fisher"
+            would = fgsf.scrub_stats(fisher, self.cfg.lam, segments=flat.segments(),
+                                     **self.cfg.law_options())
+            return math.sqrt(would.energy / flat.numel)
+        if self.cfg.noise_std is not None:
+            return self.cfg.noise_std
+        return math.sqrt(0.001 * abs(float(flat.params.mean(dtype=torch.float64))))
+
     def after_update(self, agent: SAC, result: UpdateResult, update_index: int) -> list[str]:
         if not self._due(update_index):
             return []
-        for flat in self._networks(agent).values():
-            params = flat.params
-            std = self.cfg.noise_std
-            if std is None:
-                std = math.sqrt(0.001 * abs(float(params.mean(dtype=torch.float64))))
+        for name, flat in self._networks(agent).items():
+            std = self._std(name, flat, result)
             # Isotropic noise through the same kernel: power 0 makes every std (λσ²)^(1/4) = std.
-            fgsf.scrub_(params, torch.zeros_like(params), std**4, power=0.0, damping=1.0)
+            params = flat.params
+            self._record(name, fgsf.scrub_(params, torch.zeros_like(params), std**4, power=0.0,
+                                           damping=1.0, stats=True))
         return list(self._networks(agent))
 
 

@@ -8,7 +8,10 @@ buffer untouched.
 
 from __future__ import annotations
 
-from typing import Union
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal, Union, overload
 
 import numpy as np
 import torch
@@ -18,7 +21,9 @@ from fgsf import _native
 Buffer = Union[torch.Tensor, np.ndarray]
 
 __all__ = [
+    "LAWS",
     "Buffer",
+    "ScrubStats",
     "as_numpy",
     "check_buffers",
     "check_entries_torch",
@@ -27,6 +32,7 @@ __all__ = [
     "manual_seed",
     "resolve_seed",
     "scrub_",
+    "scrub_stats",
     "scrub_torch_",
     "set_num_threads",
     "set_rng_state",
@@ -131,6 +137,75 @@ def as_numpy(x: Buffer) -> np.ndarray:
     return x.detach().view(-1).numpy() if isinstance(x, torch.Tensor) else x.reshape(-1)
 
 
+LAWS = ("absolute", "relative")
+_HIST_SHIFT = _native.HIST_SHIFT
+
+
+@dataclass(frozen=True)
+class ScrubStats:
+    """What one scrub did, over every weight it touched (``stats=True``, or :func:`scrub_stats`).
+
+    The stds are binned by their float32 bits (16 bins per octave, 4.4% wide), so a quantile is
+    exact to that width without a sort.
+    """
+
+    trace: float
+    """Tr(F) = Σ F_i, in float64."""
+    numel: int
+    capped: int
+    """Weights whose std is the largest the law allows them: ``max_std``, or the floor's std."""
+    energy: float
+    """Σ std_i²: the expected squared norm of the noise (float64)."""
+    histogram: np.ndarray = field(repr=False)
+    """Counts of the stds per bin; bin ``b`` starts at the float32 with bits ``b << 19``."""
+
+    @property
+    def capped_fraction(self) -> float:
+        return self.capped / self.numel if self.numel else math.nan
+
+    def std_quantile(self, q: float) -> float:
+        """The ``q``-quantile of the per-weight std: the geometric middle of its bin."""
+        if not 0.0 <= q <= 1.0:
+            raise ValueError(f"q must be in [0, 1], got {q}")
+        if self.numel == 0:
+            return math.nan
+        cumulative = np.cumsum(self.histogram)
+        b = int(np.searchsorted(cumulative, max(1, math.ceil(q * self.numel))))
+        edges = (np.array([b, b + 1], dtype=np.uint32) << _HIST_SHIFT).view(np.float32)
+        return float(edges[0]) if edges[0] == 0 else float(np.sqrt(edges[0] * np.float64(edges[1])))
+
+
+def _law_args(law: str, floor: float, samples: float) -> tuple[float, float] | None:
+    if law not in LAWS:
+        raise ValueError(f"law must be one of {', '.join(LAWS)}, got {law!r}")
+    return (floor, samples) if law == "relative" else None
+
+
+def _segment_ends(segments: Sequence[int] | None) -> list[int]:
+    if segments is None:
+        return []
+    ends = [int(e) for e in segments]
+    if any(e < 0 for e in ends):
+        raise ValueError(f"segments must be non-negative ends, got {ends}")
+    return ends
+
+
+def _stats(trace: float, numel: int, raw: tuple[int, float, np.ndarray] | None) -> ScrubStats:
+    assert raw is not None
+    capped, energy, histogram = raw
+    return ScrubStats(trace, numel, capped, energy, histogram)
+
+
+@overload
+def scrub_(params: Buffer, grads_sq: Buffer, lam: float, *, sigma: float = ..., damping: float = ...,
+           power: float = ..., max_std: float | None = ..., law: str = ..., floor: float = ...,
+           samples: float = ..., segments: Sequence[int] | None = ..., seed: int | None = ...,
+           stats: Literal[False] = ...) -> float: ...
+@overload
+def scrub_(params: Buffer, grads_sq: Buffer, lam: float, *, sigma: float = ..., damping: float = ...,
+           power: float = ..., max_std: float | None = ..., law: str = ..., floor: float = ...,
+           samples: float = ..., segments: Sequence[int] | None = ..., seed: int | None = ...,
+           stats: Literal[True]) -> ScrubStats: ...
 def scrub_(
     params: Buffer,
     grads_sq: Buffer,
@@ -140,13 +215,23 @@ def scrub_(
     damping: float = 1e-8,
     power: float = -0.25,
     max_std: float | None = None,
+    law: str = "absolute",
+    floor: float = 1e-3,
+    samples: float = 1e6,
+    segments: Sequence[int] | None = None,
     seed: int | None = None,
-) -> float:
+    stats: bool = False,
+) -> float | ScrubStats:
     """Adds Fisher-shaped noise to ``params`` in place.
 
-    ``params += min((lam * sigma**2)**0.25 * (grads_sq + damping)**power, max_std) * e`` with
-    ``e ~ N(0, I)``: the thesis's FGSF step (power -1/4, from Golatkar et al. 2020); power -1/2
-    is what Golatkar's public code does.
+    ``params += min(c * x**power, max_std) * e`` with ``c = (lam * sigma**2)**0.25`` and
+    ``e ~ N(0, I)``, where ``x`` is, by ``law``:
+
+    - ``"absolute"`` (the thesis's formula, Golatkar et al. 2020): ``x = grads_sq + damping``;
+    - ``"relative"``: ``x = samples * max(grads_sq / mean, floor)``, ``mean`` the mean Fisher of
+      the weight's segment (e.g. its layer). The Fisher then only shapes the noise: a weight of
+      mean Fisher gets std ``c * samples**power``, one at or below the floor
+      ``c * (samples * floor)**power``, whatever the task's Fisher magnitude.
 
     Args:
         params: float32 weights of any contiguous shape, changed in place (CPU tensor, numpy
@@ -155,23 +240,64 @@ def scrub_(
             elements as ``params``, finite and non-negative.
         lam: forgetting strength >= 0; 0 leaves ``params`` bit-for-bit unchanged.
         sigma: uncertainty of the quadratic approximation, >= 0.
-        damping: added to every Fisher entry, >= 0. Parameters with zero Fisher get the
-            largest noise, ``(lam sigma^2)^(1/4) damping^power``.
-        power: exponent in [-1, 0].
+        damping: absolute law: added to every Fisher entry, >= 0. Parameters with zero Fisher
+            get the largest noise, ``(lam sigma^2)^(1/4) damping^power``.
+        power: exponent in [-1, 0]; -1/4 is the thesis's, -1/2 what Golatkar's public code does.
         max_std: cap on the per-weight noise std (> 0), or None.
+        law: ``"absolute"`` or ``"relative"``.
+        floor: relative law: lower bound on ``grads_sq / mean``, >= 0.
+        samples: relative law: the mean Fisher counts as that of this many samples, > 0.
+        segments: one past the last element of each segment, the last one ``numel`` (e.g.
+            ``FlatParameters.segments()``); None for one segment.
         seed: noise stream; None takes the next one from :func:`manual_seed`'s generator.
+        stats: also compute :class:`ScrubStats` of the stds, in the same pass.
 
     Returns:
-        Tr(F) = sum(grads_sq), computed in float64.
+        Tr(F) = sum(grads_sq) in float64, or with ``stats`` the :class:`ScrubStats`.
+
+    Raises:
+        ValueError, TypeError: naming the bad argument; ``params`` is then untouched. A zero
+            Fisher entry with ``damping=0`` (or ``floor=0``) and no ``max_std`` would get infinite
+            noise and is refused.
     """
     device = check_buffers({"params": params, "grads_sq": grads_sq}, written=("params",))
+    relative, ends = _law_args(law, floor, samples), _segment_ends(segments)
     stream = resolve_seed(seed)
     if device.type != "cpu":  # numpy arrays are always on the CPU: these are tensors
         assert isinstance(params, torch.Tensor) and isinstance(grads_sq, torch.Tensor)
         return scrub_torch_(params, grads_sq, lam, sigma=sigma, damping=damping, power=power,
-                            max_std=max_std, seed=stream)
-    return _native.scrub_(as_numpy(params), as_numpy(grads_sq), lam, sigma, damping, power,
-                          max_std, stream)
+                            max_std=max_std, law=law, floor=floor, samples=samples,
+                            segments=segments, seed=stream, stats=stats)
+    trace, raw = _native.scrub_(as_numpy(params), as_numpy(grads_sq), lam, sigma, damping, power,
+                                max_std, relative, ends, stream, stats)
+    return _stats(trace, _numel(grads_sq), raw) if stats else trace
+
+
+def scrub_stats(
+    grads_sq: Buffer,
+    lam: float,
+    *,
+    sigma: float = 1.0,
+    damping: float = 1e-8,
+    power: float = -0.25,
+    max_std: float | None = None,
+    law: str = "absolute",
+    floor: float = 1e-3,
+    samples: float = 1e6,
+    segments: Sequence[int] | None = None,
+) -> ScrubStats:
+    """The :class:`ScrubStats` of the scrub :func:`scrub_` would do with these arguments, without
+    doing it: no buffer is written and no noise stream is used."""
+    device = check_buffers({"grads_sq": grads_sq}, written=())
+    relative, ends = _law_args(law, floor, samples), _segment_ends(segments)
+    if device.type != "cpu":
+        assert isinstance(grads_sq, torch.Tensor)
+        return scrub_torch_(None, grads_sq, lam, sigma=sigma, damping=damping, power=power,
+                            max_std=max_std, law=law, floor=floor, samples=samples,
+                            segments=segments, stats=True)
+    trace, raw = _native.scrub_(None, as_numpy(grads_sq), lam, sigma, damping, power, max_std,
+                                relative, ends, 0, True)
+    return _stats(trace, _numel(grads_sq), raw)
 
 
 def check_entries_torch(name: str, x: torch.Tensor) -> None:
@@ -185,7 +311,7 @@ def check_entries_torch(name: str, x: torch.Tensor) -> None:
 
 @torch.no_grad()
 def scrub_torch_(
-    params: torch.Tensor,
+    params: torch.Tensor | None,
     grads_sq: torch.Tensor,
     lam: float,
     *,
@@ -193,25 +319,69 @@ def scrub_torch_(
     damping: float = 1e-8,
     power: float = -0.25,
     max_std: float | None = None,
+    law: str = "absolute",
+    floor: float = 1e-3,
+    samples: float = 1e6,
+    segments: Sequence[int] | None = None,
     seed: int = 0,
-) -> float:
-    """:func:`scrub_` written in torch, for tensors on any device (the CUDA path).
+    stats: bool = False,
+) -> Any:
+    """:func:`scrub_` written in torch, for tensors on any device (the CUDA path); ``params``
+    None computes the statistics only, as :func:`scrub_stats`.
 
-    Same formula, arguments and checks; its noise comes from torch's generator, so it agrees
-    with the Rust kernel in distribution, not bit for bit.
+    Same formula, arguments, checks and statistics; its noise comes from torch's generator, so
+    it agrees with the Rust kernel in distribution, not bit for bit.
     """
-    check_buffers({"params": params, "grads_sq": grads_sq}, written=("params",))
-    _native.check_options(lam, sigma, damping, power, max_std)
+    buffers = {"grads_sq": grads_sq} if params is None else {"params": params, "grads_sq": grads_sq}
+    check_buffers(buffers, written=("params",))
+    relative = _law_args(law, floor, samples)
+    _native.check_options(lam, sigma, damping, power, max_std, relative)
     f = grads_sq.view(-1)
     check_entries_torch("grads_sq", f)
+    lengths = _segment_lengths(_segment_ends(segments), f.numel())
     trace = float(f.sum(dtype=torch.float64))
-    c = (lam * sigma * sigma) ** 0.25
+    c = float(np.float32((lam * sigma * sigma) ** 0.25))
     if c == 0.0:
+        histogram = np.zeros(2 ** (31 - _HIST_SHIFT), dtype=np.uint64)
+        histogram[0] = f.numel()
+        return ScrubStats(trace, f.numel(), 0, 0.0, histogram) if stats else trace
+    if relative is None:
+        x = f + np.float32(damping)
+        zero_x = torch.full_like(f, float(np.float32(damping)))
+    else:
+        means = torch.stack([s.sum(dtype=torch.float64) / max(1, s.numel())
+                             for s in f.split(lengths)]) if lengths else f.new_zeros(0, dtype=torch.float64)
+        a = torch.where(means > 0, samples / means.clamp(min=1e-300), 0.0).clamp(max=3.4e38).float()
+        a = a.repeat_interleave(torch.tensor(lengths, device=f.device))
+        lo = float(np.float32(samples * floor))
+        x = torch.maximum(f * a, torch.tensor(lo, device=f.device))
+        zero_x = torch.full_like(f, lo)
+    cap = math.inf if max_std is None else max_std
+    std, bound = (c * x.pow(power)).clamp_(max=cap), (c * zero_x.pow(power)).clamp_(max=cap)
+    if max_std is None and not bool(torch.isfinite(std).all()):
+        name, value = ("damping", damping) if relative is None else ("floor", floor)
+        raise ValueError(f"{name} must be large enough that the noise std of the smallest Fisher "
+                         f"entry is finite (or give max_std), got {value}")
+    if params is not None:
+        gen = torch.Generator(device=params.device).manual_seed(_as_u64(seed, "seed"))
+        noise = torch.randn(f.shape, generator=gen, device=f.device, dtype=f.dtype)
+        params.view(-1).addcmul_(std, noise)
+    if not stats:
         return trace
-    gen = torch.Generator(device=params.device).manual_seed(_as_u64(seed, "seed"))
-    noise = torch.randn(f.shape, generator=gen, device=f.device, dtype=f.dtype)
-    std = (f + damping).pow_(power).mul_(c)
-    if max_std is not None:
-        std.clamp_(max=max_std)
-    params.view(-1).addcmul_(std, noise)
-    return trace
+    bins = torch.bincount(std.view(torch.int32) >> _HIST_SHIFT, minlength=2 ** (31 - _HIST_SHIFT))
+    return ScrubStats(trace, f.numel(), int((std >= bound).sum()),
+                      float((std * std).sum(dtype=torch.float64)),
+                      bins.cpu().numpy().astype(np.uint64))
+
+
+def _segment_lengths(ends: list[int], numel: int) -> list[int]:
+    """Each segment's length, with the kernel's checks and messages."""
+    if not ends:
+        return [numel]
+    starts = [0, *ends[:-1]]
+    for i, (start, end) in enumerate(zip(starts, ends)):
+        if end < start:
+            raise ValueError(f"segments must not decrease, but entry {i} is {end} after {start}")
+    if ends[-1] != numel:
+        raise ValueError(f"segments must end at the buffer's length {numel}, got {ends[-1]}")
+    return [e - s for s, e in zip(starts, ends)]

@@ -15,6 +15,11 @@ damping: ``γ_A = π √γ``, ``γ_G = √γ / π`` with ``π = sqrt((Tr A / dim
 The damped product is ``A ⊗ G + γ I + γ_A I ⊗ G + γ_G A ⊗ I``: keeping it Kronecker-factored
 costs the two cross terms, and π makes them equally large relative to their factors.
 
+**Relative law.** As for the diagonal scrub (:func:`fgsf.scrub_`), the Fisher can shape the
+noise while λ alone sets its strength: each factor is divided by its mean eigenvalue and scaled
+by √samples, its eigenvalues floored at √(samples · floor), and no damping is added (see
+:meth:`KroneckerFisher.refresh_`).
+
 **Cap.** ``max_std`` caps each factor's eigen-roots at ``sqrt(max_std / c)``, so no direction's
 std exceeds ``max_std`` — the diagonal scrub's guarantee (a product of two capped roots is at
 most ``max_std / c``).
@@ -36,7 +41,7 @@ from torch import nn
 
 from fgsf import _native
 from fgsf.fisher import LayerGrad
-from fgsf.kernels import as_numpy, check_buffers
+from fgsf.kernels import _law_args, as_numpy, check_buffers
 
 __all__ = ["KroneckerFisher"]
 
@@ -119,16 +124,30 @@ class KroneckerFisher:
         """Tr(A ⊗ G) summed over layers: Σ Tr(A)·Tr(G)."""
         return float(sum(a.trace() * g.trace() for a, g in zip(self.A, self.G)))
 
-    def refresh_(self, damping: float, cap: float | None) -> None:
-        """Recomputes every layer's two damped roots (all of them before any is kept)."""
+    def refresh_(self, damping: float, cap: float | None,
+                 relative: tuple[float, float] | None = None) -> None:
+        """Recomputes every layer's two roots (all of them before any is kept).
+
+        Absolute law: damped roots, the damping split between the factors as in K-FAC.
+        Relative law ``(floor, samples)``: each factor divided by its mean eigenvalue
+        (trace / dimension) times √samples, its eigenvalues raised to at least √(samples·floor):
+        the Kronecker product then has mean eigenvalue ``samples`` like the diagonal law's
+        ``samples · F / F̄``, and no eigenvalue below ``samples · floor``.
+        """
         roots = []
         for lay, a, g in zip(self.layers, self.A, self.G):
             ta, tg = float(a.trace()) / lay.k, float(g.trace()) / lay.rows
             pi = math.sqrt(ta / tg) if ta > 0 and tg > 0 else 1.0
             pair = []
-            for which, factor, gamma in (("G", g, math.sqrt(damping) / pi), ("A", a, pi * math.sqrt(damping))):
+            for which, factor, gamma, mean in (("G", g, math.sqrt(damping) / pi, tg),
+                                               ("A", a, pi * math.sqrt(damping), ta)):
+                m, floor = factor.cpu().numpy(), 0.0
+                if relative is not None:
+                    rel_floor, samples = relative
+                    m = m * (math.sqrt(samples) / mean if mean > 0 else 0.0)
+                    gamma, floor = 0.0, math.sqrt(samples * rel_floor)
                 try:
-                    root = _native.kfac_root(factor.cpu().numpy(), gamma, cap)
+                    root = _native.kfac_root(m, gamma, cap, floor)
                 except ValueError as e:
                     raise ValueError(f"layer {lay.name!r} ({lay.rows}×{lay.cols}): factor {which}: {e}") from None
                 pair.append(torch.from_numpy(root.astype(np.float32)).to(factor.device))
@@ -136,14 +155,18 @@ class KroneckerFisher:
         self.roots = roots
 
     def scrub_(self, params: torch.Tensor, lam: float, *, sigma: float = 1.0, damping: float = 1e-8,
-               max_std: float | None = None, seed: int | None = None) -> float:
+               max_std: float | None = None, law: str = "absolute", floor: float = 1e-3,
+               samples: float = 1e6, seed: int | None = None) -> float:
         """Adds the K-FAC noise to ``params`` (the model's flat buffer) in place; returns :meth:`trace`.
 
-        Every check (options, buffer, factors) runs before the first write.
+        ``law``, ``floor`` and ``samples`` as for :func:`fgsf.scrub_`, on the factors'
+        eigenvalues (:meth:`refresh_`). Every check (options, buffer, factors) runs before the
+        first write.
         """
+        relative = _law_args(law, floor, samples)
         # lam, sigma and max_std as for the diagonal scrub; damping 0 is allowed here, since a
         # singular factor is then refused by its root rather than giving infinite noise.
-        _native.check_options(lam, sigma, 1.0, -0.25, max_std)
+        _native.check_options(lam, sigma, 1.0, -0.25, max_std, relative)
         if not (math.isfinite(damping) and damping >= 0):
             raise ValueError(f"damping must be finite and >= 0, got {damping}")
         device = check_buffers({"params": params}, written=("params",))
@@ -155,7 +178,7 @@ class KroneckerFisher:
         if c == 0.0:
             return self.trace()
         if self.roots is None or self.scrubs % self.refresh_every == 0:
-            self.refresh_(damping, None if max_std is None else math.sqrt(max_std / c))
+            self.refresh_(damping, None if max_std is None else math.sqrt(max_std / c), relative)
         self.scrubs += 1
         assert self.roots is not None
         seeds = ([_native.next_seed() for _ in self.layers] if seed is None else

@@ -23,6 +23,7 @@ from torch import nn
 
 __all__ = [
     "COLUMNS",
+    "SCRUB_COLUMNS",
     "MetricsLog",
     "dormant_fraction",
     "gaussian_kl",
@@ -42,7 +43,10 @@ COLUMNS = (
     "alpha", "critic_loss", "actor_loss",
     "time_env", "time_update", "time_fisher", "time_scrub", "time_eval", "time_diagnostics",
     "time_total", "resets", "lam",
+    *(f"scrub_{k}_{net}" for k in ("capped", "std_p10", "std_p50", "std_p90", "energy")
+      for net in ("critic", "actor")),
 )
+SCRUB_COLUMNS = tuple(c for c in COLUMNS if c.startswith("scrub_"))
 TIME_COLUMNS = tuple(c for c in COLUMNS if c.startswith("time_"))
 
 
@@ -192,13 +196,15 @@ def _fmt(value: float) -> str:
 
 
 def _tb_name(column: str) -> str:
-    """Namespaced, stable TensorBoard keys: train/, eval/, fisher/, plasticity/, time/."""
+    """Namespaced, stable TensorBoard keys: train/, eval/, fisher/, plasticity/, scrub/, time/."""
     if column.startswith("time_"):
         return f"time/{column[5:]}"
     if column.startswith(("trace_", "kl_", "policy_kl")):
         return f"fisher/{column}" if column.startswith("trace_") else f"plasticity/{column}"
     if column.startswith("dormant"):
         return f"plasticity/{column}"
+    if column.startswith("scrub_"):
+        return f"scrub/{column[6:]}"
     if column == "eval_return":
         return "eval/return"
     return f"train/{column}"

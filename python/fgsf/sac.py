@@ -35,6 +35,17 @@ class UpdateResult:
     # The layers' inputs and per-sample output gradients behind those Fishers (for K-FAC).
     critic_layers: list[LayerGrad] | None = None
     actor_layers: list[LayerGrad] | None = None
+    # Σ‖Δθ‖² of this update's optimiser step, per network (float64).
+    critic_step_sq: float = 0.0
+    actor_step_sq: float = 0.0
+
+
+@torch.no_grad()
+def _step(optimizer: torch.optim.Optimizer, flat: FlatParameters) -> float:
+    """``optimizer.step()``; returns Σ‖Δθ‖² of the step on ``flat``'s network (float64)."""
+    before = flat.params.clone()
+    optimizer.step()
+    return float(before.sub_(flat.params).square_().sum(dtype=torch.float64))
 
 
 class SAC:
@@ -139,7 +150,7 @@ class SAC:
             fisher_seconds += time.perf_counter() - t0
         self.critic_flat.zero_grad()
         critic_loss.backward()
-        self.critic_opt.step()
+        critic_step_sq = _step(self.critic_opt, self.critic_flat)
 
         with self.actor_tape if actor_fisher else contextlib.nullcontext():
             action, logp, u, mean, log_std = self.actor.sample(batch.obs)
@@ -158,7 +169,7 @@ class SAC:
             fisher_seconds += time.perf_counter() - t0
         self.actor_flat.zero_grad()
         actor_loss.backward()
-        self.actor_opt.step()
+        actor_step_sq = _step(self.actor_opt, self.actor_flat)
 
         alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
         self.alpha_opt.zero_grad(set_to_none=False)
@@ -168,8 +179,10 @@ class SAC:
         if update_target:
             with torch.no_grad():
                 self.target_flat.params.lerp_(self.critic_flat.params, self.cfg.tau)
-        return UpdateResult(critic_loss.item(), actor_loss.item(), alpha.item(), cf, af,
-                            fisher_seconds, cl, al)
+        return UpdateResult(critic_loss.item(), actor_loss.item(), alpha.item(), critic_fisher=cf,
+                            actor_fisher=af, fisher_seconds=fisher_seconds, critic_layers=cl,
+                            actor_layers=al, critic_step_sq=critic_step_sq,
+                            actor_step_sq=actor_step_sq)
 
     # --- checkpoints --------------------------------------------------------------------------
 

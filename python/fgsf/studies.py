@@ -15,6 +15,11 @@ same axes::
     [grid]                    # every combination is its own variant
     lam = [5e-6, 5e-7]
 
+    [[arms]]                  # a variant of its own for some methods, beside the grid
+    label = "matched"
+    methods = ["gaussian"]
+    settings = { noise_match = "fgsf" }
+
 Runs of one variant live under ``STUDY/runs/VARIANT/TASK/METHOD/seedN`` (the ``fgsf train``
 layout below ``runs/VARIANT``); VARIANT is ``default`` without a grid, else ``lam=5e-07`` and
 so on. Each run directory is the only record of its run.
@@ -33,7 +38,7 @@ from typing import Any
 
 from fgsf.config import METHODS, TrainConfig
 
-__all__ = ["BUILTIN", "ELEVEN_TASKS", "RUN_AXES", "Run", "Study", "load_study"]
+__all__ = ["BUILTIN", "ELEVEN_TASKS", "RUN_AXES", "Arm", "Run", "Study", "load_study"]
 
 # One standard task per domain of the thesis's Table 4.1, as in Nikishin et al. (2022)'s DMC
 # set where the domain is there (acrobot, cheetah, finger, fish, hopper, humanoid, pendulum,
@@ -67,6 +72,16 @@ class Run:
         return self.config.run_dir()
 
 
+@dataclass(frozen=True)
+class Arm:
+    """A variant outside the grid: ``methods`` with ``settings`` on top of the overrides, on
+    every task and seed (e.g. the noise study's Gaussian noise matched to FGSF's energy)."""
+
+    label: str
+    methods: tuple[str, ...]
+    settings: dict[str, Any] = field(default_factory=dict)
+
+
 @dataclass
 class Study:
     """The axes of a grid; :meth:`runs` expands it under a study directory."""
@@ -78,6 +93,7 @@ class Study:
     steps: int = 1_000_000
     overrides: dict[str, Any] = field(default_factory=dict)
     grid: dict[str, tuple[Any, ...]] = field(default_factory=dict)
+    arms: tuple[Arm, ...] = ()
     description: str = ""
 
     def validate(self) -> None:
@@ -90,7 +106,15 @@ class Study:
             problems.append("tasks must name at least one task")
         if not self.seeds or len(set(self.seeds)) != len(self.seeds):
             problems.append(f"seeds must be distinct and at least one, got {list(self.seeds)}")
-        for where, keys in (("overrides", self.overrides), ("grid", self.grid)):
+        for arm in self.arms:
+            if not arm.methods or any(m not in METHODS for m in arm.methods):
+                problems.append(f"arm {arm.label!r}: methods must be among {', '.join(METHODS)}, "
+                                f"got {list(arm.methods)}")
+        labels = [a.label for a in self.arms]
+        if len(set(labels)) != len(labels) or set(labels) & {v for v, _ in self.variants()}:
+            problems.append(f"arm labels must be distinct and differ from the grid's, got {labels}")
+        arm_settings = [(f"arm {a.label!r}", a.settings) for a in self.arms]
+        for where, keys in (("overrides", self.overrides), ("grid", self.grid), *arm_settings):
             for k in keys:
                 if k not in known:
                     problems.append(f"{where}: {k!r} is not a fgsf train setting")
@@ -119,8 +143,10 @@ class Study:
         """Every run, variant-major then task, method, seed; each config validated."""
         self.validate()
         runs, problems = [], []
-        for label, settings in self.variants():
-            for task, method, seed in itertools.product(self.tasks, self.methods, self.seeds):
+        variants = [(label, settings, self.methods) for label, settings in self.variants()]
+        variants += [(a.label, a.settings, a.methods) for a in self.arms]
+        for label, settings, methods in variants:
+            for task, method, seed in itertools.product(self.tasks, methods, self.seeds):
                 values = {**self.overrides, **settings, "task": task, "method": method,
                           "seed": seed, "steps": self.steps, "out": str(root / "runs" / label)}
                 cfg = _config(values)
@@ -177,8 +203,10 @@ BUILTIN: dict[str, Study] = {
                           grid={"replay_ratio": (2.0, 4.0)},
                           description="§4.3.4: the methods at replay ratios 2 and 4 (the target "
                           "network is updated once per environment step, i.e. every RR updates)"),
-    "noise": Study("noise", ("fgsf", "gaussian"), ELEVEN_TASKS,
-                   description="§4.3.5: Fisher-shaped vs isotropic Gaussian noise"),
+    "noise": Study("noise", ("sac", "fgsf", "gaussian"), ELEVEN_TASKS,
+                   arms=(Arm("noise_match=fgsf", ("gaussian",), {"noise_match": "fgsf"}),),
+                   description="§4.3.5: Fisher-shaped vs isotropic Gaussian noise (the thesis's "
+                   "N(0, 0.001 μ), and noise of FGSF's energy at every scrub), against SAC"),
     "structure": Study("structure", ("fgsf",), STRONG_PB_TASKS,
                        grid={"fisher_structure": ("diag", "kfac"), "lam_schedule": ("constant", "adaptive")},
                        description="beyond the thesis: diagonal vs Kronecker-factored Fisher, "
@@ -198,7 +226,7 @@ def load_study(name_or_path: str) -> Study:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:
         raise ValueError(f"{path}: not valid TOML: {e}") from None
-    allowed = {"name", "methods", "tasks", "seeds", "steps", "overrides", "grid", "description"}
+    allowed = {"name", "methods", "tasks", "seeds", "steps", "overrides", "grid", "arms", "description"}
     unknown = sorted(set(data) - allowed)
     if unknown:
         raise ValueError(f"{path}: unknown keys {unknown}; a study has {sorted(allowed)}")
@@ -209,9 +237,15 @@ def load_study(name_or_path: str) -> Study:
     grid = data.get("grid", {})
     if not isinstance(grid, dict) or not all(isinstance(v, list) for v in grid.values()):
         raise ValueError(f"{path}: [grid] maps each setting to a list of values")
+    arms = data.get("arms", [])
+    if not isinstance(arms, list) or not all(isinstance(a, dict) and {"label", "methods"} <= set(a)
+                                             and set(a) <= {"label", "methods", "settings"} for a in arms):
+        raise ValueError(f"{path}: each [[arms]] has a label, methods and optional settings")
     return Study(name=str(data.get("name", path.stem)), methods=tuple(data["methods"]),
                  tasks=tuple(data["tasks"]),
                  seeds=tuple(range(seeds)) if isinstance(seeds, int) else tuple(seeds),
                  steps=int(data.get("steps", 1_000_000)), overrides=dict(data.get("overrides", {})),
                  grid={k: tuple(v) for k, v in grid.items()},
+                 arms=tuple(Arm(str(a["label"]), tuple(a["methods"]), dict(a.get("settings", {})))
+                            for a in arms),
                  description=str(data.get("description", "")))

@@ -77,6 +77,11 @@ def resolve_device(name: str) -> torch.device:
     return device
 
 
+def _zero_sums() -> dict[str, float]:
+    """What the updates since the last metrics row add up: losses, squared step norms, count."""
+    return dict.fromkeys(("critic_loss", "actor_loss", "step_sq_critic", "step_sq_actor", "n"), 0.0)
+
+
 def _random_state_to_dict(state: Any) -> dict[str, object]:
     name, keys, pos, has_gauss, cached = state
     return {"name": name, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
@@ -111,7 +116,7 @@ class Trainer:
         self.update_credit = 0.0
         self.episode_return, self.last_return, self.last_eval = 0.0, math.nan, math.nan
         self.timers = dict.fromkeys(TIMERS, 0.0)
-        self.loss_sums = {"critic_loss": 0.0, "actor_loss": 0.0, "n": 0.0}
+        self.loss_sums = _zero_sums()
         self.probe: dict[str, torch.Tensor] | None = None
         self.previous: dict[str, Any] = {}
         self._stop_signal: int | None = None
@@ -231,6 +236,8 @@ class Trainer:
             self._check_finite("a parameter", flat.params, name)
         self.loss_sums["critic_loss"] += result.critic_loss
         self.loss_sums["actor_loss"] += result.actor_loss
+        self.loss_sums["step_sq_critic"] += result.critic_step_sq
+        self.loss_sums["step_sq_actor"] += result.actor_step_sq
         self.loss_sums["n"] += 1
 
     def _evaluate(self) -> float:
@@ -282,7 +289,9 @@ class Trainer:
         return row
 
     def _log(self, bar) -> None:  # type: ignore[no-untyped-def]
-        n = self.loss_sums["n"]
+        sums = self.loss_sums
+        n = sums["n"]
+        step_sq = {"critic": sums["step_sq_critic"], "actor": sums["step_sq_actor"]}
         row = {
             "step": self.step, "updates": self.updates, "episode_return": self.last_return,
             "eval_return": self.last_eval, **self._diagnostics(), "alpha": self.agent.alpha,
@@ -290,9 +299,9 @@ class Trainer:
             "actor_loss": self.loss_sums["actor_loss"] / n if n else math.nan,
             **{f"time_{k}": v for k, v in self.timers.items()},
             "time_total": sum(self.timers.values()), "resets": self.resets,
-            "lam": self.intervention.lam,
+            "lam": self.intervention.lam, **self.intervention.scrub_metrics(step_sq),
         }
-        self.loss_sums = {"critic_loss": 0.0, "actor_loss": 0.0, "n": 0.0}
+        self.loss_sums = _zero_sums()
         self.log.write(row)
         bar.set_postfix(ret=f"{row['episode_return']:.1f}", eval=f"{row['eval_return']:.1f}",
                         trF=f"{row['trace_critic']:.3g}", refresh=False)
