@@ -1,6 +1,7 @@
-"""fgsf.scrub_ against the eager torch expression and the in-place-add memory floor.
+"""fgsf.scrub_ against the eager torch expression and the in-place-add memory floor, and the
+relative law (per-segment means) and the statistics pass against the plain absolute scrub.
 
-All three run side by side in one process over the same buffers, interleaved round by round so
+All of them run side by side in one process over the same buffers, interleaved round by round so
 that machine noise hits them alike; each time is the median over rounds.
 
     python benches/bench_scrub.py [--sizes 150000 1000000] [--threads 1 2] [--rounds 30]
@@ -37,14 +38,15 @@ def run(sizes: list[int], threads: list[int], rounds: int) -> None:
     print(f"# {platform.processor() or platform.machine()}, torch {torch.__version__}, "
           f"fgsf kernel {_native.simd_backend()}")
     print("| n | threads | fgsf.scrub_ ns/elem | torch expression ns/elem | add_ floor ns/elem "
-          "| torch / fgsf | fgsf / floor |")
-    print("|---|---|---|---|---|---|---|")
+          "| torch / fgsf | fgsf / floor | relative / absolute | relative + stats / relative |")
+    print("|---|---|---|---|---|---|---|---|---|")
     c = LAM**0.25
     for n in sizes:
         gen = torch.Generator().manual_seed(0)
         params = torch.zeros(n)
         fisher = torch.rand(n, generator=gen) * 1e3
         other = torch.randn(n, generator=gen)
+        segments = [n * k // 6 for k in range(1, 7)]
         for t in threads:
             torch.set_num_threads(t)
             fgsf.set_num_threads(t)
@@ -54,10 +56,15 @@ def run(sizes: list[int], threads: list[int], rounds: int) -> None:
                 "torch": lambda: params.add_(c * (fisher + DAMPING).pow(POWER).clamp(max=MAX_STD)
                                              * torch.randn_like(params)),
                 "floor": lambda: params.add_(other),
+                # Six segments, like a critic's weight and bias tensors.
+                "relative": lambda: fgsf.scrub_(params, fisher, LAM, law="relative", segments=segments),
+                "stats": lambda: fgsf.scrub_(params, fisher, LAM, law="relative", segments=segments,
+                                             stats=True),
             }
             r = median_ns_per_element(fns, n, rounds)
             print(f"| {n:,} | {t} | {r['fgsf']:.2f} | {r['torch']:.2f} | {r['floor']:.2f} "
-                  f"| {r['torch'] / r['fgsf']:.1f}× | {r['fgsf'] / r['floor']:.1f}× |")
+                  f"| {r['torch'] / r['fgsf']:.1f}× | {r['fgsf'] / r['floor']:.1f}× "
+                  f"| {r['relative'] / r['fgsf']:.2f}× | {r['stats'] / r['relative']:.2f}× |")
 
 
 def main() -> None:

@@ -49,11 +49,12 @@ fn noise(c: &mut Criterion) {
         .iter()
         .map(|&x| x as f32)
         .collect();
-    let root_a: Vec<f32> = inverse_fourth_root("A", &factor(cols + 1, 256), cols + 1, 1e-4, None, 0.0)
-        .unwrap()
-        .iter()
-        .map(|&x| x as f32)
-        .collect();
+    let root_a: Vec<f32> =
+        inverse_fourth_root("A", &factor(cols + 1, 256), cols + 1, 1e-4, None, 0.0)
+            .unwrap()
+            .iter()
+            .map(|&x| x as f32)
+            .collect();
     let layer = LinearSlice {
         weight: 0,
         bias: Some(rows * cols),

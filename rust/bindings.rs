@@ -8,8 +8,8 @@
 use crate::chunks::Par;
 use crate::error::KernelError;
 use crate::kfac::{self, LinearSlice};
-use crate::rng::{chunk_key, mix64};
 use crate::law::{Law, ScrubOptions};
+use crate::rng::{chunk_key, mix64};
 use crate::scrub::{self, Average, Request, Scrubbed};
 use numpy::{
     BorrowError, PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2,
@@ -196,7 +196,10 @@ fn options(
         damping,
         power,
         max_std,
-        law: relative.map_or(Law::Absolute, |(floor, samples)| Law::Relative { floor, samples }),
+        law: relative.map_or(Law::Absolute, |(floor, samples)| Law::Relative {
+            floor,
+            samples,
+        }),
     }
 }
 
@@ -261,7 +264,7 @@ fn check_decay(decay: Option<f64>) -> PyResult<()> {
 /// Returns:
 ///     Tr(F) = sum(grads_sq) in float64, and `(capped, energy, histogram)` or None.
 #[pyfunction]
-#[allow(clippy::too_many_arguments)]
+#[allow(clippy::too_many_arguments, clippy::needless_pass_by_value)] // PyO3 extracts by value
 fn scrub_<'py>(
     py: Python<'py>,
     params: Option<&Bound<'py, PyAny>>,
@@ -333,7 +336,7 @@ fn accumulate_(
 /// Returns:
 ///     The new Tr(F) in float64, and the statistics as `scrub_` gives them.
 #[pyfunction]
-#[allow(clippy::too_many_arguments)]
+#[allow(clippy::too_many_arguments, clippy::needless_pass_by_value)] // PyO3 extracts by value
 fn accumulate_scrub_<'py>(
     py: Python<'py>,
     params: &Bound<'py, PyAny>,

@@ -31,6 +31,18 @@ fn factor_error(name: &'static str, reason: String) -> KernelError {
     KernelError::InvalidFactor { name, reason }
 }
 
+/// Checks the scalars of [`inverse_fourth_root`].
+fn check_root_scalars(damping: f64, cap: Option<f64>, floor: f64) -> Result<(), KernelError> {
+    let scalar = crate::law::require;
+    let nonneg = |v: f64| v.is_finite() && v >= 0.0;
+    scalar("damping", damping, nonneg(damping), "finite and >= 0")?;
+    scalar("floor", floor, nonneg(floor), "finite and >= 0")?;
+    if let Some(cap) = cap {
+        scalar("cap", cap, cap.is_finite() && cap > 0.0, "finite and > 0")?;
+    }
+    Ok(())
+}
+
 /// `(M + damping·I)^(-1/4)` of a symmetric positive semi-definite `n × n` matrix, each damped
 /// eigenvalue first raised to at least `floor` (the relative law's floor, 0 for none) and each
 /// root capped at `cap`; row-major (it is symmetric).
@@ -56,29 +68,7 @@ pub fn inverse_fourth_root(
             ),
         ));
     }
-    if !(damping.is_finite() && damping >= 0.0) {
-        return Err(KernelError::InvalidScalar {
-            name: "damping",
-            value: damping,
-            expected: "finite and >= 0",
-        });
-    }
-    if !(floor.is_finite() && floor >= 0.0) {
-        return Err(KernelError::InvalidScalar {
-            name: "floor",
-            value: floor,
-            expected: "finite and >= 0",
-        });
-    }
-    if let Some(cap) = cap {
-        if !(cap.is_finite() && cap > 0.0) {
-            return Err(KernelError::InvalidScalar {
-                name: "cap",
-                value: cap,
-                expected: "finite and > 0",
-            });
-        }
-    }
+    check_root_scalars(damping, cap, floor)?;
     if let Some(i) = m.iter().position(|x| !x.is_finite()) {
         return Err(factor_error(
             name,

@@ -196,10 +196,10 @@ impl NoiseScale {
                 a,
                 b,
                 lo,
-                bound: self.std(self.x(0.0, a, b, lo)),
+                bound: self.std(Self::x(0.0, a, b, lo)),
             };
             if s.len > 0 && !self.is_zero() && self.max_std.is_infinite() {
-                let largest = self.std(self.x(s.min, a, b, lo));
+                let largest = self.std(Self::x(s.min, a, b, lo));
                 let (name, value) = match self.law {
                     Law32::Absolute { damping } => ("damping", f64::from(damping)),
                     Law32::Relative { floor, .. } => ("floor", f64::from(floor)),
@@ -214,7 +214,7 @@ impl NoiseScale {
     }
 
     #[inline(always)]
-    fn x(&self, f: f32, a: f32, b: f32, lo: f32) -> f32 {
+    fn x(f: f32, a: f32, b: f32, lo: f32) -> f32 {
         // For the absolute law a = 1 and lo = 0, so this is exactly F + damping.
         f.mul_add(a, b).max(lo)
     }
@@ -242,7 +242,9 @@ impl NoiseScale {
         let c = self.c;
         // The same expressions as in `std`, so both give the same bits.
         match self.power {
-            Power::InvFourthRoot => self.add_with(seg, params, fisher, noise, |x| c / x.sqrt().sqrt()),
+            Power::InvFourthRoot => {
+                self.add_with(seg, params, fisher, noise, |x| c / x.sqrt().sqrt());
+            }
             Power::InvSqrt => self.add_with(seg, params, fisher, noise, |x| c / x.sqrt()),
             Power::Other(p) => self.add_with(seg, params, fisher, noise, |x| c * x.powf(p)),
         }
@@ -270,27 +272,47 @@ impl NoiseScale {
     #[inline(always)]
     pub fn stds(&self, seg: &Segment, fisher: &[f32], out: &mut [f32]) {
         for (s, &f) in out.iter_mut().zip(fisher) {
-            *s = self.std(self.x(f, seg.a, seg.b, seg.lo));
+            *s = self.std(Self::x(f, seg.a, seg.b, seg.lo));
         }
     }
 }
 
-/// Calls `body(segment, lo, hi)` for each piece `[lo, hi)` (chunk-local indices) of a chunk of
-/// `len` elements starting at `start` in the whole buffer, in order.
-#[inline(always)]
-pub fn for_each_piece(
-    plan: &[Segment],
+/// The pieces `(segment, lo, hi)` (chunk-local `[lo, hi)`) of a chunk of `len` elements that
+/// starts at `start` in the whole buffer, in order. An iterator, not a callback, so the loop
+/// over each piece stays in the caller: compiled with its instruction set (a closure is a
+/// function of its own, and LLVM may leave it outside the AVX2+FMA build).
+pub struct Pieces<'a> {
+    plan: &'a [Segment],
+    next: usize,
     start: usize,
+    lo: usize,
     len: usize,
-    mut body: impl FnMut(&Segment, usize, usize),
-) {
-    let mut j = plan.partition_point(|s| s.end <= start);
-    let mut lo = 0;
-    while lo < len {
-        let seg = &plan[j];
-        let hi = (seg.end - start).min(len);
-        body(seg, lo, hi);
-        lo = hi;
-        j += 1;
+}
+
+#[inline(always)]
+pub fn pieces(plan: &[Segment], start: usize, len: usize) -> Pieces<'_> {
+    let next = plan.partition_point(|s| s.end <= start);
+    Pieces {
+        plan,
+        next,
+        start,
+        lo: 0,
+        len,
+    }
+}
+
+impl<'a> Iterator for Pieces<'a> {
+    type Item = (&'a Segment, usize, usize);
+
+    #[inline(always)]
+    fn next(&mut self) -> Option<Self::Item> {
+        if self.lo >= self.len {
+            return None;
+        }
+        let seg = &self.plan[self.next];
+        let (lo, hi) = (self.lo, (seg.end - self.start).min(self.len));
+        self.next += 1;
+        self.lo = hi;
+        Some((seg, lo, hi))
     }
 }

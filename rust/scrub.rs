@@ -7,7 +7,7 @@
 
 use crate::chunks::{map_chunks, sum_over_chunks, Par};
 use crate::error::KernelError;
-use crate::law::{for_each_piece, require, NoiseScale, ScrubOptions, Segment, Summary};
+use crate::law::{pieces, require, NoiseScale, ScrubOptions, Segment, Summary};
 use crate::rng::{chunk_key, CHUNK};
 use std::sync::{Mutex, PoisonError};
 
@@ -49,7 +49,7 @@ pub struct Request<'a> {
     pub stats: bool,
 }
 
-impl<'a> Request<'a> {
+impl Request<'_> {
     /// One segment, no statistics.
     #[must_use]
     pub fn new(opts: ScrubOptions, seed: u64) -> Self {
@@ -168,13 +168,17 @@ fn segment_lengths(segments: &[usize], len: usize) -> Result<Vec<usize>, KernelE
     let mut lengths = Vec::with_capacity(segments.len());
     for (i, &end) in segments.iter().enumerate() {
         if end < start {
-            return bad(format!("must not decrease, but entry {i} is {end} after {start}"));
+            return bad(format!(
+                "must not decrease, but entry {i} is {end} after {start}"
+            ));
         }
         lengths.push(end - start);
         start = end;
     }
     if start != len {
-        return bad(format!("must end at the buffer's length {len}, got {start}"));
+        return bad(format!(
+            "must end at the buffer's length {len}, got {start}"
+        ));
     }
     Ok(lengths)
 }
@@ -185,15 +189,6 @@ struct Part {
     sum: f64,
     min: f32,
     bad: bool,
-}
-
-fn part_of(values: &[f32]) -> Part {
-    let valid = |v: f32| (0.0..=f32::MAX).contains(&v);
-    Part {
-        sum: lane_sum(values),
-        min: values.iter().fold(f32::INFINITY, |m, &v| m.min(v)),
-        bad: !values.iter().fold(true, |ok, &v| ok & valid(v)),
-    }
 }
 
 /// The [`Summary`] of each segment of the Fisher that `part(range)` describes chunk by chunk
@@ -232,7 +227,7 @@ fn summarize_fisher(
     lengths: &[usize],
     par: Par<'_>,
 ) -> Result<Vec<Summary>, KernelError> {
-    let (summaries, bad) = summarize(lengths, par, |r| part_of(&fisher[r]));
+    let (summaries, bad) = summarize(lengths, par, |r| simd::part_of(&fisher[r]));
     if bad {
         check_entries(name, fisher, Par::Seq)?;
     }
@@ -367,7 +362,7 @@ pub fn accumulate_scrub_with(
         let updated = &mut updated[..r.len()];
         updated.copy_from_slice(&old[r.clone()]);
         simd::accumulate_chunk(updated, &grads_sq[r], w);
-        part_of(updated)
+        simd::part_of(updated)
     });
     let plan = scale.plan(&summaries)?;
     let trace = summaries.iter().map(|s| s.sum).sum();
@@ -432,7 +427,7 @@ fn with_stats(run: impl FnOnce(&SharedHistogram) -> Vec<(f64, u64)>) -> ScrubSta
 /// The chunk kernels, compiled twice: for the baseline target and with AVX2 and FMA, picked at
 /// run time. Both give the same bits (see [`crate::fastmath`]).
 mod simd {
-    use super::{for_each_piece, NoiseScale, Segment, CHUNK, HIST_BINS, HIST_SHIFT};
+    use super::{lane_sum, pieces, NoiseScale, Part, Segment, CHUNK, HIST_BINS, HIST_SHIFT};
     use crate::rng::fill_normal;
 
     #[inline(always)]
@@ -448,15 +443,14 @@ mod simd {
         // depends only on (seed, i).
         let mut noise = [0u32; CHUNK];
         fill_normal(key, &mut noise);
-        for_each_piece(plan, start, params.len(), |seg, lo, hi| {
+        for (seg, lo, hi) in pieces(plan, start, params.len()) {
             scale.add_noise(seg, &mut params[lo..hi], &fisher[lo..hi], &noise[lo..hi]);
-        });
+        }
     }
 
     /// The stds of one chunk, their energy, how many sit at their segment's bound and their
     /// histogram; then, given `params`, the same noise as [`scrub_chunk_body`] added to them.
     #[inline(always)]
-    #[allow(clippy::type_complexity)]
     fn stats_chunk_body(
         params: Option<&mut [f32]>,
         fisher: &[f32],
@@ -465,18 +459,32 @@ mod simd {
         start: usize,
         key: u64,
     ) -> (f64, u64, Box<[u32; HIST_BINS]>) {
+        const WAYS: usize = 4;
         let mut stds = [0f32; CHUNK];
-        let mut hist = Box::new([0u32; HIST_BINS]);
-        let (mut energy, mut capped) = (0f64, 0u64);
-        for_each_piece(plan, start, fisher.len(), |seg, lo, hi| {
+        let mut squares = [0f32; CHUNK];
+        let mut capped = 0u64;
+        for (seg, lo, hi) in pieces(plan, start, fisher.len()) {
             let piece = &mut stds[lo..hi];
             scale.stds(seg, &fisher[lo..hi], piece);
-            for &s in piece.iter() {
-                energy += f64::from(s * s);
-                capped += u64::from(s >= seg.bound);
-                hist[(s.to_bits() >> HIST_SHIFT) as usize] += 1;
+            let bound = seg.bound;
+            capped += piece.iter().map(|&s| u64::from(s >= bound)).sum::<u64>();
+            for (q, &s) in squares[lo..hi].iter_mut().zip(piece.iter()) {
+                *q = s * s;
             }
-        });
+        }
+        let n = fisher.len();
+        // Neighbouring weights often share a std (all of a floor, say): counting them into
+        // WAYS histograms in turn keeps one increment from waiting on the one before.
+        let mut ways = vec![[0u32; HIST_BINS]; WAYS];
+        for (i, &s) in stds[..n].iter().enumerate() {
+            ways[i % WAYS][(s.to_bits() >> HIST_SHIFT) as usize] += 1;
+        }
+        let mut hist = Box::new(ways[0]);
+        for way in &ways[1..] {
+            for (h, &w) in hist.iter_mut().zip(way.iter()) {
+                *h += w;
+            }
+        }
         if let Some(params) = params {
             let mut noise = [0u32; CHUNK];
             fill_normal(key, &mut noise);
@@ -484,7 +492,39 @@ mod simd {
                 *w = s.mul_add(f32::from_bits(e), *w);
             }
         }
-        (energy, capped, hist)
+        (lane_sum(&squares[..n]), capped, hist)
+    }
+
+    /// Sum (as [`lane_sum`] adds it), smallest entry and validity in one pass that vectorises:
+    /// the minimum is taken over the bits, which order non-negative floats as their values (a
+    /// negative or NaN entry makes the part bad, whatever its bits).
+    #[inline(always)]
+    fn part_body(values: &[f32]) -> Part {
+        const WIDTH: usize = 8;
+        let valid = |v: f32| (0.0..=f32::MAX).contains(&v);
+        let (mut acc, mut low, mut ok) = ([0f64; WIDTH], [u32::MAX; WIDTH], true);
+        let blocks = values.chunks_exact(WIDTH);
+        let tail = blocks.remainder();
+        for block in blocks {
+            for k in 0..WIDTH {
+                acc[k] += f64::from(block[k]);
+                low[k] = low[k].min(block[k].to_bits());
+                ok &= valid(block[k]);
+            }
+        }
+        let tail_sum: f64 = tail.iter().map(|&v| f64::from(v)).sum();
+        let tail_low = tail.iter().fold(u32::MAX, |m, v| m.min(v.to_bits()));
+        let ok = tail.iter().fold(ok, |ok, &v| ok & valid(v));
+        let low = low.iter().fold(tail_low, |m, &b| m.min(b));
+        Part {
+            sum: acc.iter().sum::<f64>() + tail_sum,
+            min: if low == u32::MAX {
+                f32::INFINITY
+            } else {
+                f32::from_bits(low)
+            },
+            bad: !ok,
+        }
     }
 
     #[inline(always)]
@@ -523,6 +563,7 @@ mod simd {
     dispatch!(stats_chunk, stats_chunk_avx2, stats_chunk_body,
         (params: Option<&mut [f32]>, fisher: &[f32], scale: &NoiseScale, plan: &[Segment],
          start: usize, key: u64) -> (f64, u64, Box<[u32; HIST_BINS]>));
+    dispatch!(part_of, part_of_avx2, part_body, (values: &[f32]) -> Part);
     dispatch!(accumulate_chunk, accumulate_chunk_avx2, accumulate_chunk_body,
         (fisher: &mut [f32], grads_sq: &[f32], w: f32) -> ());
 }

@@ -336,7 +336,10 @@ fn zero_damping_is_refused_only_where_a_zero_entry_would_get_infinite_noise() {
     fisher[7] = 0.0;
     let before = params.clone();
     let err = scrub(&mut params, &fisher, &uncapped, 0, Par::Seq).unwrap_err();
-    assert!(err.to_string().starts_with("damping must be large enough"), "{err}");
+    assert!(
+        err.to_string().starts_with("damping must be large enough"),
+        "{err}"
+    );
     assert_eq!(params, before);
 }
 

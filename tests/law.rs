@@ -80,7 +80,10 @@ fn relative_std_follows_its_formula_segment_by_segment() {
             (var / (s * s) - 1.0).abs() < 5.0 * (2.0 / M as f64).sqrt(),
             "block {block}: var {var}, std {s}"
         );
-        assert!((s - want[(block % levels.len()) * M]).abs() <= 1e-6 * s, "scale-free");
+        assert!(
+            (s - want[(block % levels.len()) * M]).abs() <= 1e-6 * s,
+            "scale-free"
+        );
     }
     // The floor: F = 0 and F = 1e-4 (below 1e-3 of the mean) get the same, largest std.
     assert_eq!(want[0], want[M]);
@@ -121,7 +124,10 @@ fn statistics_match_a_direct_computation() {
         let energy: f64 = stds.iter().map(|s| s * s).sum();
         assert!((stats.energy / energy - 1.0).abs() < 1e-5, "{opts:?}");
         let largest = stds.iter().copied().fold(0.0, f64::max);
-        let capped = stds.iter().filter(|&&s| s >= largest * (1.0 - 1e-6)).count() as u64;
+        let capped = stds
+            .iter()
+            .filter(|&&s| s >= largest * (1.0 - 1e-6))
+            .count() as u64;
         assert_eq!(stats.capped, capped, "{opts:?}");
         assert_eq!(stats.histogram.len(), HIST_BINS);
         assert_eq!(stats.histogram.iter().sum::<u64>(), fisher.len() as u64);
@@ -135,7 +141,10 @@ fn statistics_match_a_direct_computation() {
             .zip(&stats.histogram)
             .map(|(a, b)| a.abs_diff(*b))
             .sum();
-        assert!(moved <= 2 * fisher.len() as u64 / 1000, "{moved} off their bin");
+        assert!(
+            moved <= 2 * fisher.len() as u64 / 1000,
+            "{moved} off their bin"
+        );
         let sum: f64 = fisher.iter().map(|&f| f64::from(f)).sum();
         assert!((got.trace - sum).abs() <= 1e-9 * sum);
     }
@@ -183,7 +192,10 @@ fn an_all_zero_segment_sits_at_the_floor() {
         stats: true,
         ..Request::new(relative(1e-4, 1e-2, 100.0), 0)
     };
-    let stats = scrub_with(None, &fisher, &req, Par::Seq).unwrap().stats.unwrap();
+    let stats = scrub_with(None, &fisher, &req, Par::Seq)
+        .unwrap()
+        .stats
+        .unwrap();
     let c = (1e-4f64).powf(0.25);
     let floor_std = c * (100.0f64 * 1e-2).powf(-0.25);
     let mean_std = c * 100.0f64.powf(-0.25);
@@ -196,13 +208,37 @@ fn an_all_zero_segment_sits_at_the_floor() {
 fn bad_segments_and_floors_are_refused_and_nothing_changes() {
     let fisher = vec![0.0f32; 10];
     let cases: Vec<(ScrubOptions, Vec<usize>, &str)> = vec![
-        (relative(1e-3, 1e-3, 1e6), vec![4, 3, 10], "segments must not decrease"),
-        (relative(1e-3, 1e-3, 1e6), vec![4, 9], "segments must end at the buffer's length 10"),
-        (relative(1e-3, -1.0, 1e6), vec![], "floor must be finite and >= 0"),
+        (
+            relative(1e-3, 1e-3, 1e6),
+            vec![4, 3, 10],
+            "segments must not decrease",
+        ),
+        (
+            relative(1e-3, 1e-3, 1e6),
+            vec![4, 9],
+            "segments must end at the buffer's length 10",
+        ),
+        (
+            relative(1e-3, -1.0, 1e6),
+            vec![],
+            "floor must be finite and >= 0",
+        ),
         (relative(1e-3, f64::NAN, 1e6), vec![], "floor must be"),
-        (relative(1e-3, 1e-3, 0.0), vec![], "samples must be finite, > 0"),
-        (relative(1e-3, 1e-3, f64::INFINITY), vec![], "samples must be finite, > 0"),
-        (relative(1e-3, 0.0, 1e6), vec![], "floor must be large enough"),
+        (
+            relative(1e-3, 1e-3, 0.0),
+            vec![],
+            "samples must be finite, > 0",
+        ),
+        (
+            relative(1e-3, 1e-3, f64::INFINITY),
+            vec![],
+            "samples must be finite, > 0",
+        ),
+        (
+            relative(1e-3, 0.0, 1e6),
+            vec![],
+            "floor must be large enough",
+        ),
     ];
     for (opts, segments, message) in cases {
         let mut params = vec![0.25f32; 10];
@@ -232,7 +268,13 @@ fn bad_segments_and_floors_are_refused_and_nothing_changes() {
         max_std: Some(0.1),
         ..relative(1e-3, 0.0, 1e6)
     };
-    scrub_with(Some(&mut params), &fisher, &Request::new(capped, 0), Par::Seq).unwrap();
+    scrub_with(
+        Some(&mut params),
+        &fisher,
+        &Request::new(capped, 0),
+        Par::Seq,
+    )
+    .unwrap();
     assert!(params.iter().all(|p| p.is_finite() && *p != 0.0));
 }
 
