@@ -106,6 +106,15 @@ def test_report_numbers_match_the_csvs(finished_study: Path) -> None:
         shown = f"{np.mean(finals):.1f} ± {np.std(finals, ddof=1):.1f} ({min(finals):.1f}–{max(finals):.1f})"
         assert f"| {g['task']} | {g['method']} | 2 | {shown}" in text.replace("**", "")
         assert g["primacy"]["critic"]["of"] == 2
+        capped = [np.mean([float(r["scrub_capped_critic"]) for r in _rows(
+            out / "runs" / g["variant"] / g["task"] / g["method"] / f"seed{seed}" / "metrics.csv")
+            if r["critic_loss"] != "nan"]) for seed in (0, 1)]
+        if g["method"] == "fgsf":
+            assert g["scrub"]["critic"]["capped"]["mean"] == pytest.approx(np.mean(capped), rel=1e-12)
+            assert 0 < g["scrub"]["critic"]["capped"]["mean"] < 0.5
+            assert f"| {g['task']} | fgsf | 2 | critic | {np.mean(capped):.3f}" in text
+        else:
+            assert g["scrub"]["critic"]["capped"]["n"] == 0
     sac = {g["task"]: g["time_total"]["mean"] for g in report["groups"] if g["method"] == "sac"}
     for g in report["groups"]:
         assert g["time_vs_sac"] == pytest.approx(g["time_total"]["mean"] / sac[g["task"]])

@@ -32,6 +32,7 @@ __all__ = [
     "policy_kl",
     "read_metrics",
     "relu_outputs",
+    "scrub_summary",
     "weight_kl",
 ]
 
@@ -135,6 +136,30 @@ def phase_analysis(steps: np.ndarray, trace: np.ndarray, *, window: int = 51, or
             "peak_trace": float(10 ** smooth[peak]), "rise_decades": float(rise),
             "fall_decades": float(fall), "max_slope_per_step": float(slope.max()),
             "min_slope_per_step": float(slope.min())}
+
+
+def scrub_summary(data: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
+    """Per network, the scrub diagnostics over the rows after learning starts (rows with a
+    critic loss): mean fraction at the bound, median p90/p10 spread of the std, mean energy
+    ratio. NaN where the run logged none (methods without noise, runs from before the columns).
+    """
+    learning = np.isfinite(data["critic_loss"]) if "critic_loss" in data else np.zeros(0, bool)
+
+    def over_rows(values: np.ndarray, reduce) -> float:  # type: ignore[no-untyped-def]
+        v = values[learning]
+        v = v[np.isfinite(v)]
+        return float(reduce(v)) if v.size else math.nan
+
+    out = {}
+    for net in ("critic", "actor"):
+        if f"scrub_capped_{net}" not in data:
+            out[net] = dict.fromkeys(("capped", "spread", "energy"), math.nan)
+            continue
+        spread = data[f"scrub_std_p90_{net}"] / data[f"scrub_std_p10_{net}"]
+        out[net] = {"capped": over_rows(data[f"scrub_capped_{net}"], np.mean),
+                    "spread": over_rows(spread, np.median),
+                    "energy": over_rows(data[f"scrub_energy_{net}"], np.mean)}
+    return out
 
 
 def read_metrics(path: Path) -> dict[str, np.ndarray]:

@@ -9,6 +9,9 @@ Written as ``report.md`` (for reading) and ``report.json`` (the same numbers, fo
 - the primacy-bias characterisation per task × method × network: the Savitzky–Golay phase
   analysis of each run's Tr(F) (:func:`fgsf.metrics.phase_analysis`): in how many seeds the
   two-phase pattern is present, and the peak step;
+- the scrub diagnostics of the methods that add noise: per network, the mean fraction of
+  weights at the law's bound, the median p90/p10 spread of the noise std, and the noise energy
+  over the optimiser's (:func:`fgsf.metrics.scrub_summary`), mean over seeds;
 - the time overhead per method (§5.5): mean wall time of the training loop, and its ratio to
   SAC's on the same task and variant.
 
@@ -24,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from fgsf.metrics import phase_analysis
+from fgsf.metrics import phase_analysis, scrub_summary
 from fgsf.results import RunRecord, final_return, group_runs, load_study_dir, steps_to_fraction
 
 __all__ = ["build_report", "write_report"]
@@ -46,6 +49,7 @@ def build_report(root: Path) -> dict[str, Any]:
     for g, runs in groups.items():
         phases = {net: [phase_analysis(r.metrics["step"], r.metrics[f"trace_{net}"]) for r in runs]
                   for net in ("critic", "actor")}
+        scrubs = [scrub_summary(r.metrics) for r in runs]
         rows.append({
             "variant": g.variant, "task": g.task, "method": g.method,
             "seeds": sorted(r.config.seed for r in runs),
@@ -54,6 +58,8 @@ def build_report(root: Path) -> dict[str, Any]:
             "primacy": {net: {"present": sum(bool(p["present"]) for p in ps), "of": len(ps),
                               "peak_step": _stats([_float(p["peak_step"]) for p in ps])}
                         for net, ps in phases.items()},
+            "scrub": {net: {k: _stats([s[net][k] for s in scrubs]) for k in ("capped", "spread", "energy")}
+                      for net in ("critic", "actor")},
             "time_total": _stats([float(r.metrics["time_total"][-1]) for r in runs]),
             "time_fisher_scrub": _stats([float(r.metrics["time_fisher"][-1] + r.metrics["time_scrub"][-1])
                                          for r in runs]),
@@ -136,6 +142,18 @@ def render(report: dict[str, Any]) -> str:
     out += _table([*lead, "network", "present", "peak step"], [
         key(r) + [net, f"{p['present']}/{p['of']}", _steps(p["peak_step"])]
         for r in rows for net, p in r["primacy"].items()])
+    noisy = [r for r in rows if any(r["scrub"][net]["capped"]["n"] for net in ("critic", "actor"))]
+    if noisy:
+        out += ["## Scrub diagnostics", "",
+                "Over the metrics rows after learning starts, per network: the fraction of weights "
+                "whose noise std is the largest the law allows (the cap or the floor), the p90/p10 "
+                "spread of the per-weight std (1: isotropic), and the noise energy Σ‖noise‖² over "
+                "the optimiser's Σ‖Δθ‖²; mean ± std over seeds.", ""]
+        out += _table([*lead, "network", "at bound", "std p90/p10", "energy / steps"], [
+            key(r) + [net, _pm(r["scrub"][net]["capped"], 3, spread=False),
+                      _pm(r["scrub"][net]["spread"], 2, spread=False),
+                      _pm(r["scrub"][net]["energy"], 1, spread=False)]
+            for r in noisy for net in ("critic", "actor") if r["scrub"][net]["capped"]["n"]])
     out += ["## Time overhead", "",
             "Wall time of the training loop (env, updates, Fisher, scrub, evaluation, diagnostics) "
             "in seconds, mean ± std over seeds; its ratio to SAC on the same task; and the part "

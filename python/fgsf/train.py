@@ -42,6 +42,7 @@ from fgsf.metrics import (
     policy_kl,
     read_metrics,
     relu_outputs,
+    scrub_summary,
     weight_kl,
 )
 from fgsf.replay import ReplayBuffer
@@ -352,7 +353,8 @@ class Trainer:
                 signal.signal(s, h)
 
     def summary(self) -> dict[str, object]:
-        """Final evaluation, the primacy-bias phase analysis of both traces, overhead fractions."""
+        """Final evaluation, the primacy-bias phase analysis of both traces, the scrub
+        diagnostics after learning starts, overhead fractions."""
         data = read_metrics(self.log.path)
         total = sum(self.timers.values())
         return {
@@ -361,6 +363,7 @@ class Trainer:
             "final_eval_return": self.last_eval,
             "phases": {net: phase_analysis(data["step"], data[f"trace_{net}"])
                        for net in ("critic", "actor")},
+            "scrub": scrub_summary(data),
             "time_seconds": dict(self.timers, total=total),
             "overhead_fraction": {k: (v / total if total else math.nan) for k, v in self.timers.items()},
             "columns": list(COLUMNS),
