@@ -126,7 +126,8 @@ class DiagonalFisher:
                 _segment_ends(segments), stream, stats)
             self._count += 1
             return _stats(trace, self._fisher.numel(), raw) if stats else trace
-        assert isinstance(params, torch.Tensor)  # not on the CPU, so not numpy
+        # Not on the CPU, so not numpy.
+        assert isinstance(params, torch.Tensor) and isinstance(grads_sq, torch.Tensor)
         # The torch path checks everything before it writes, except what the updated Fisher
         # will hold: check that on a copy first, so an error still changes nothing.
         w = self._batch_weight()

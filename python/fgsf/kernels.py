@@ -332,7 +332,9 @@ def scrub_torch_(
     Same formula, arguments, checks and statistics; its noise comes from torch's generator, so
     it agrees with the Rust kernel in distribution, not bit for bit.
     """
-    buffers = {"grads_sq": grads_sq} if params is None else {"params": params, "grads_sq": grads_sq}
+    buffers: dict[str, Buffer] = {"grads_sq": grads_sq}
+    if params is not None:
+        buffers = {"params": params, **buffers}
     check_buffers(buffers, written=("params",))
     relative = _law_args(law, floor, samples)
     _native.check_options(lam, sigma, damping, power, max_std, relative)
@@ -346,8 +348,8 @@ def scrub_torch_(
         histogram[0] = f.numel()
         return ScrubStats(trace, f.numel(), 0, 0.0, histogram) if stats else trace
     if relative is None:
-        x = f + np.float32(damping)
-        zero_x = torch.full_like(f, float(np.float32(damping)))
+        damping32 = float(np.float32(damping))
+        x, zero_x = f + damping32, torch.full_like(f, damping32)
     else:
         means = torch.stack([s.sum(dtype=torch.float64) / max(1, s.numel())
                              for s in f.split(lengths)]) if lengths else f.new_zeros(0, dtype=torch.float64)
