@@ -15,6 +15,8 @@ from fgsf.metrics import (
     dormant_fraction,
     layer_gaussians,
     phase_analysis,
+    segment_phases,
+    training_segments,
     policy_kl,
     relu_outputs,
     weight_kl,
@@ -90,6 +92,21 @@ def test_phase_analysis_finds_the_primacy_bias_peak():
     assert result["max_slope_per_step"] > 0 > result["min_slope_per_step"]
     for kind in ("rising", "flat"):
         assert phase_analysis(*synthetic(kind))["present"] is False, kind
+
+
+def test_training_segments_skip_the_warm_up_and_split_at_resets():
+    steps = np.arange(1, 13) * 100.0
+    data = {"step": steps, "resets": np.array([0] * 6 + [1] * 4 + [2] * 2, float)}
+    segments = training_segments(data, learning_starts=300)
+    assert [steps[m].tolist() for m in segments] == [[400, 500, 600], [700, 800, 900, 1000], [1100, 1200]]
+    # A rise-and-fall after learning starts is found; the warm-up's rows do not make the peak.
+    trace = np.concatenate([[1e6, 1e6, 1e6], 10 ** np.sin(np.linspace(0, np.pi, 60))])
+    data = {"step": np.arange(1, 64) * 100.0, "resets": np.zeros(63), "trace_critic": trace,
+            "trace_actor": trace}
+    phases = segment_phases(data, learning_starts=300)
+    assert len(phases["critic"]) == 1 and phases["critic"][0]["present"]
+    assert phases["critic"][0]["first_step"] == 400 and phases["critic"][0]["peak_step"] > 2500
+    assert phase_analysis(data["step"], trace)["peak_step"] == 100  # what all rows would say
 
 
 def test_phase_analysis_with_few_points():

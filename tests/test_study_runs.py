@@ -105,7 +105,12 @@ def test_report_numbers_match_the_csvs(finished_study: Path) -> None:
         assert g["time_total"]["mean"] == pytest.approx(np.mean(totals), rel=1e-12)
         shown = f"{np.mean(finals):.1f} ± {np.std(finals, ddof=1):.1f} ({min(finals):.1f}–{max(finals):.1f})"
         assert f"| {g['task']} | {g['method']} | 2 | {shown}" in text.replace("**", "")
-        assert g["primacy"]["critic"]["of"] == 2
+        # One training segment per seed; two with the reset at step 500.
+        assert g["primacy"]["critic"]["of"] == (4 if g["method"] == "reset" else 2)
+        update = [sum(float(_rows(out / "runs" / g["variant"] / g["task"] / g["method"] / f"seed{seed}"
+                                  / "metrics.csv")[-1][c]) for c in ("time_update", "time_fisher", "time_scrub"))
+                  for seed in (0, 1)]
+        assert g["time_update"]["mean"] == pytest.approx(np.mean(update), rel=1e-12)
         capped = [np.mean([float(r["scrub_capped_critic"]) for r in _rows(
             out / "runs" / g["variant"] / g["task"] / g["method"] / f"seed{seed}" / "metrics.csv")
             if r["critic_loss"] != "nan"]) for seed in (0, 1)]
@@ -116,8 +121,15 @@ def test_report_numbers_match_the_csvs(finished_study: Path) -> None:
         else:
             assert g["scrub"]["critic"]["capped"]["n"] == 0
     sac = {g["task"]: g["time_total"]["mean"] for g in report["groups"] if g["method"] == "sac"}
+    sac_update = {g["task"]: g["time_update"]["mean"] for g in report["groups"] if g["method"] == "sac"}
     for g in report["groups"]:
         assert g["time_vs_sac"] == pytest.approx(g["time_total"]["mean"] / sac[g["task"]])
+        assert g["update_time_vs_sac"] == pytest.approx(g["time_update"]["mean"] / sac_update[g["task"]])
+    assert text.startswith(f"# Study `tiny`: {', '.join(sorted(TASKS))}")
+    assert "**Caveat:** as few as 2 seeds and 600 steps" in text
+    assert report["dimensions"]["cartpole-balance"] == {"obs_dim": 5, "act_dim": 1}
+    # Strict JSON: the NaNs of methods without a scrub are nulls.
+    json.loads((out / "report.json").read_text(), parse_constant=lambda c: pytest.fail(f"bare {c}"))
 
 
 def test_every_figure_is_a_valid_image(finished_study: Path) -> None:

@@ -65,7 +65,11 @@ def test_each_method_runs_end_to_end(tiny_config, method):
         assert all(np.isnan(m[c]).all() for c in m if c.startswith("scrub_"))
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["final_eval_return"] == pytest.approx(m["eval_return"][-1])
-    assert set(summary["phases"]) == {"critic", "actor"} and "window" in summary["phases"]["critic"]
+    assert set(summary["phases"]) == {"critic", "actor"}
+    # One segment after learning starts, two with the reset at step 500.
+    segments = summary["phases"]["critic"]
+    assert len(segments) == (2 if method == "reset" else 1) and "window" in segments[0]
+    assert segments[0]["first_step"] == 450  # the first row after learning starts (300)
     assert list((run_dir / "tensorboard").glob("events.out.tfevents.*"))
     assert f"{run_dir}: 900 steps" in result.stdout
 
@@ -187,5 +191,5 @@ def test_trainer_in_process_matches_the_cli(tiny_config, tmp_path):
 def test_a_run_shorter_than_one_log_interval_still_summarises(tiny_config):
     cfg = tiny_config(steps=100)
     summary = Trainer(cfg, progress=False).run()
-    assert summary["steps"] == 100 and summary["phases"]["critic"]["present"] is False
+    assert summary["steps"] == 100 and summary["phases"]["critic"] == []
     assert read_metrics(cfg.run_dir() / "metrics.csv")["step"].size == 0

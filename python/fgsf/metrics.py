@@ -1,7 +1,8 @@
 """The thesis's diagnostics and the run's metrics log.
 
 - Tr(F) of critic and actor (see :meth:`fgsf.sac.SAC.fisher`), and after the run its
-  Savitzky–Golay derivative and phase boundary (:func:`phase_analysis`).
+  Savitzky–Golay derivative and phase boundary (:func:`phase_analysis`), on the rows after
+  learning starts, reset by reset (:func:`segment_phases`).
 - τ-dormant fraction (Sokar et al. 2023): neuron i of a hidden layer scores
   E|h_i| / mean_k E|h_k| on a fixed probe batch and is dormant when the score is ≤ τ; the
   fraction counts dormant neurons over all hidden layers.
@@ -33,6 +34,8 @@ __all__ = [
     "read_metrics",
     "relu_outputs",
     "scrub_summary",
+    "segment_phases",
+    "training_segments",
     "weight_kl",
 ]
 
@@ -136,6 +139,27 @@ def phase_analysis(steps: np.ndarray, trace: np.ndarray, *, window: int = 51, or
             "peak_trace": float(10 ** smooth[peak]), "rise_decades": float(rise),
             "fall_decades": float(fall), "max_slope_per_step": float(slope.max()),
             "min_slope_per_step": float(slope.min())}
+
+
+def training_segments(data: dict[str, np.ndarray], learning_starts: int) -> list[np.ndarray]:
+    """Row masks of a run's training segments: the rows after learning starts, cut at each
+    reset (a reset at step s follows the row of step s, so the next row opens a segment).
+
+    The phase analysis runs on each apart: the random warm-up has no learning to memorise
+    with, and a reset starts the two phases over.
+    """
+    steps = np.asarray(data["step"])
+    resets = np.asarray(data.get("resets", np.zeros_like(steps)))
+    learning = steps > learning_starts
+    return [learning & (resets == k) for k in np.unique(resets[learning])]
+
+
+def segment_phases(data: dict[str, np.ndarray], learning_starts: int) -> dict[str, list[dict[str, object]]]:
+    """:func:`phase_analysis` of each network's trace in each :func:`training_segments`."""
+    segments = training_segments(data, learning_starts)
+    return {net: [{**phase_analysis(data["step"][m], data[f"trace_{net}"][m]),
+                   "first_step": float(data["step"][m][0])} for m in segments]
+            for net in ("critic", "actor")}
 
 
 def scrub_summary(data: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:

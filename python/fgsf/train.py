@@ -38,11 +38,11 @@ from fgsf.metrics import (
     MetricsLog,
     dormant_fraction,
     layer_gaussians,
-    phase_analysis,
     policy_kl,
     read_metrics,
     relu_outputs,
     scrub_summary,
+    segment_phases,
     weight_kl,
 )
 from fgsf.replay import ReplayBuffer
@@ -361,8 +361,7 @@ class Trainer:
             "task": self.cfg.task, "method": self.cfg.method, "seed": self.cfg.seed,
             "steps": self.step, "updates": self.updates, "resets": self.resets,
             "final_eval_return": self.last_eval,
-            "phases": {net: phase_analysis(data["step"], data[f"trace_{net}"])
-                       for net in ("critic", "actor")},
+            "phases": segment_phases(data, self.cfg.learning_starts),
             "scrub": scrub_summary(data),
             "time_seconds": dict(self.timers, total=total),
             "overhead_fraction": {k: (v / total if total else math.nan) for k, v in self.timers.items()},
