@@ -11,7 +11,7 @@ from fgsf import checkpoint
 
 
 def payload(step: int) -> dict[str, object]:
-    return {"format": "fgsf-train-1", "step": step, "weights": torch.full((100,), float(step)),
+    return {"format": checkpoint.FORMAT, "step": step, "weights": torch.full((100,), float(step)),
             "nested": {"list": [1, 2.5, None], "big": 2**70}}
 
 
@@ -49,7 +49,7 @@ class Evil:
 
 def test_pickled_objects_are_refused(tmp_path):
     path = checkpoint.save(tmp_path, 5, payload(5))
-    torch.save({"format": "fgsf-train-1", "evil": Evil()}, path)
+    torch.save({"format": checkpoint.FORMAT, "evil": Evil()}, path)
     # Re-register the file's hash, as a tampered run directory would carry it.
     index = tmp_path / "checkpoints" / "LATEST.json"
     index.write_text(index.read_text().replace(
@@ -64,6 +64,9 @@ def test_missing_and_foreign_checkpoints(tmp_path):
         checkpoint.load_latest(tmp_path)
     checkpoint.save(tmp_path, 1, {"something": "else"})
     with pytest.raises(checkpoint.CheckpointError, match="not a fgsf training checkpoint"):
+        checkpoint.load_latest(tmp_path)
+    checkpoint.save(tmp_path, 2, {"format": "fgsf-train-1"})
+    with pytest.raises(checkpoint.CheckpointError, match="written by another version of fgsf"):
         checkpoint.load_latest(tmp_path)
     (tmp_path / "checkpoints" / "LATEST.json").write_text("{nonsense")
     with pytest.raises(checkpoint.CheckpointError, match="not a valid checkpoint index"):

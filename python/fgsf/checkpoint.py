@@ -21,7 +21,9 @@ import torch
 __all__ = ["FORMAT", "CheckpointError", "has_checkpoint", "latest_step", "load_latest", "save"]
 
 KEEP = 2
-FORMAT = "fgsf-train-1"  # the payload's "format" field; a different one is not ours
+# The payload's "format" field. 2: scrub diagnostics and squared step norms in the loop state,
+# a fresh probe per metrics row; a checkpoint of another format is refused, not misread.
+FORMAT = "fgsf-train-2"
 _INDEX = "LATEST.json"
 
 
@@ -108,6 +110,10 @@ def load_latest(run_dir: Path, map_location: str | torch.device = "cpu") -> dict
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # noqa: BLE001 - any failure to read is reported with the file named
         raise CheckpointError(f"checkpoint {path} cannot be read: {e}{hint}") from e
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+    if not isinstance(payload, dict) or not str(payload.get("format", "")).startswith("fgsf-train-"):
         raise CheckpointError(f"{path} is not a fgsf training checkpoint{hint}")
+    if payload["format"] != FORMAT:
+        raise CheckpointError(f"{path} was written by another version of fgsf (checkpoint format "
+                              f"{payload['format']!r}, this one reads {FORMAT!r}); resume it with "
+                              "that version")
     return payload
