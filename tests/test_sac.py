@@ -92,3 +92,23 @@ def test_state_dict_round_trip():
     torch.set_rng_state(state)
     rb = b.update(batch(5), update_target=True)
     assert ra.critic_loss == rb.critic_loss and torch.equal(a.actor_flat.params, b.actor_flat.params)
+
+
+def test_update_reports_its_own_step_norm_and_weight_kl():
+    """Σ‖Δθ‖² and the layer-Gaussian KL of the optimiser step, against a direct computation."""
+    import copy
+    import math
+
+    from fgsf.metrics import layer_gaussians, weight_kl
+
+    agent = make()
+    before = copy.deepcopy(agent)
+    result = agent.update(batch(), update_target=True, measure_kl=True)
+    for net in ("critic", "actor"):
+        old, new = getattr(before, net), getattr(agent, net)
+        want_kl = weight_kl(layer_gaussians(old), layer_gaussians(new))
+        assert getattr(result, f"{net}_update_kl") == want_kl > 0
+        flat_old = torch.cat([p.detach().reshape(-1) for p in old.parameters()])  # a deep copy's
+        step = getattr(agent, f"{net}_flat").params.double() - flat_old.double()  # are not views
+        assert math.isclose(getattr(result, f"{net}_step_sq"), float(step.square().sum()), rel_tol=1e-6)
+    assert math.isnan(agent.update(batch(1), update_target=True).critic_update_kl)

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from conftest import run_cli
 from fgsf.config import to_flags
@@ -193,3 +194,26 @@ def test_a_run_shorter_than_one_log_interval_still_summarises(tiny_config):
     summary = Trainer(cfg, progress=False).run()
     assert summary["steps"] == 100 and summary["phases"]["critic"] == []
     assert read_metrics(cfg.run_dir() / "metrics.csv")["step"].size == 0
+
+
+def test_the_probe_is_drawn_afresh_from_the_buffer_at_every_row(tiny_config):
+    cfg = tiny_config(steps=600)
+    trainer = Trainer(cfg, progress=False)
+    drawn = []
+    sample = trainer.buffer.sample
+
+    def recording(size, rng, device):  # type: ignore[no-untyped-def]
+        batch = sample(size, rng, device)
+        if rng is trainer.diag_rng and size == cfg.probe_size:
+            drawn.append(batch.obs.clone())
+        return batch
+
+    trainer.buffer.sample = recording  # type: ignore[method-assign]
+    trainer.run()
+    rows = read_metrics(cfg.run_dir() / "metrics.csv")
+    assert len(drawn) == rows["step"].size == 4  # one probe per row, none reused
+    assert all(not torch.equal(a, b) for a, b in zip(drawn, drawn[1:]))
+    # The policy KL compares consecutive rows' actors; the first row has none to compare with.
+    assert np.isnan(rows["policy_kl"][0]) and np.all(rows["policy_kl"][1:] >= 0)
+    learning = rows["step"] > cfg.learning_starts
+    assert np.all(rows["kl_critic"][learning] > 0) and np.all(np.isnan(rows["kl_critic"][~learning]))

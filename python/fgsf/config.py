@@ -91,7 +91,7 @@ class TrainConfig:
     eval_episodes: int = _f(10, "episodes per evaluation, with the mean action")
     log_every: int = _f(1000, "environment steps between two metrics.csv rows")
     checkpoint_every: int = _f(50_000, "environment steps between checkpoints")
-    probe_size: int = _f(1024, "states in the fixed probe batch of the dormant and policy-KL diagnostics")
+    probe_size: int = _f(1024, "states in the probe batch of the dormant and policy-KL diagnostics, drawn afresh from the replay buffer at every metrics row")
     out: str = _f("runs", "root of the run directories (OUT/TASK/METHOD/seedN)")
     device: str = _f("auto", "torch device: auto (cuda when present), cpu, cuda, cuda:1, ...")
     torch_threads: int = _f(2, "torch intra-op threads (the scrub kernel uses as many)")

@@ -4,12 +4,12 @@
   Savitzky–Golay derivative and phase boundary (:func:`phase_analysis`), on the rows after
   learning starts, reset by reset (:func:`segment_phases`).
 - τ-dormant fraction (Sokar et al. 2023): neuron i of a hidden layer scores
-  E|h_i| / mean_k E|h_k| on a fixed probe batch and is dormant when the score is ≤ τ; the
-  fraction counts dormant neurons over all hidden layers.
-- Local update magnitude: Σ over nn.Linear layers of KL(N(μ₀, σ₀²) ‖ N(μ₁, σ₁²)) between
-  Gaussian fits of the layer's weights and biases at the previous log step and now; and the
-  policy KL, the mean over probe states of KL(π_prev(·|s) ‖ π_now(·|s)) between the pre-tanh
-  Gaussians.
+  E|h_i| / mean_k E|h_k| on a probe batch drawn afresh from the replay buffer at each row and
+  is dormant when the score is ≤ τ; the fraction counts dormant neurons over all hidden layers.
+- Update magnitude: Σ over nn.Linear layers of KL(N(μ₀, σ₀²) ‖ N(μ₁, σ₁²)) between Gaussian
+  fits of the layer's weights and biases before and after one optimiser step (the row's last
+  update); and the policy KL, the mean over the probe states of KL(π_prev(·|s) ‖ π_now(·|s))
+  between the pre-tanh Gaussians of the previous row's actor and the current one.
 """
 
 from __future__ import annotations

@@ -8,15 +8,18 @@ Gaussian perturbation is one operation on one buffer.
 from __future__ import annotations
 
 import contextlib
+import math
 import time
 from dataclasses import dataclass
 
 import numpy as np
 import torch
+from torch import nn
 
 from fgsf.config import TrainConfig
 from fgsf.fisher import LayerGrad, LayerTape
 from fgsf.flat import FlatParameters, flatten_parameters
+from fgsf.metrics import layer_gaussians, weight_kl
 from fgsf.networks import Actor, TwinCritic
 from fgsf.replay import Batch
 
@@ -38,14 +41,22 @@ class UpdateResult:
     # Σ‖Δθ‖² of this update's optimiser step, per network (float64).
     critic_step_sq: float = 0.0
     actor_step_sq: float = 0.0
+    # With ``measure_kl``: Σ over layers of the KL between Gaussian fits of the layer's weights
+    # before and after this update's optimiser step (:func:`fgsf.metrics.weight_kl`), else NaN.
+    critic_update_kl: float = math.nan
+    actor_update_kl: float = math.nan
 
 
 @torch.no_grad()
-def _step(optimizer: torch.optim.Optimizer, flat: FlatParameters) -> float:
-    """``optimizer.step()``; returns Σ‖Δθ‖² of the step on ``flat``'s network (float64)."""
+def _step(optimizer: torch.optim.Optimizer, flat: FlatParameters, module: nn.Module,
+          measure_kl: bool) -> tuple[float, float]:
+    """``optimizer.step()``; returns Σ‖Δθ‖² of the step on ``module`` (float64) and, with
+    ``measure_kl``, the KL between its layers' weight distributions before and after (else NaN)."""
     before = flat.params.clone()
+    fits = layer_gaussians(module) if measure_kl else None
     optimizer.step()
-    return float(before.sub_(flat.params).square_().sum(dtype=torch.float64))
+    kl = math.nan if fits is None else weight_kl(fits, layer_gaussians(module))
+    return float(before.sub_(flat.params).square_().sum(dtype=torch.float64)), kl
 
 
 class SAC:
@@ -131,11 +142,12 @@ class SAC:
     # --- one update ---------------------------------------------------------------------------
 
     def update(self, batch: Batch, *, update_target: bool, critic_fisher: bool = False,
-               actor_fisher: bool = False) -> UpdateResult:
+               actor_fisher: bool = False, measure_kl: bool = False) -> UpdateResult:
         """One SAC gradient step on critics, actor and temperature.
 
         With ``critic_fisher``/``actor_fisher`` it also returns that network's diagonal Fisher on
-        this batch, from this update's own forward pass, at the weights just before the step.
+        this batch, from this update's own forward pass, at the weights just before the step;
+        with ``measure_kl`` the weight-distribution KL of each network's optimiser step.
         """
         fisher_seconds = 0.0
         y = self._td_target(batch)
@@ -150,7 +162,7 @@ class SAC:
             fisher_seconds += time.perf_counter() - t0
         self.critic_flat.zero_grad()
         critic_loss.backward()
-        critic_step_sq = _step(self.critic_opt, self.critic_flat)
+        critic_step_sq, critic_kl = _step(self.critic_opt, self.critic_flat, self.critic, measure_kl)
 
         with self.actor_tape if actor_fisher else contextlib.nullcontext():
             action, logp, u, mean, log_std = self.actor.sample(batch.obs)
@@ -169,7 +181,7 @@ class SAC:
             fisher_seconds += time.perf_counter() - t0
         self.actor_flat.zero_grad()
         actor_loss.backward()
-        actor_step_sq = _step(self.actor_opt, self.actor_flat)
+        actor_step_sq, actor_kl = _step(self.actor_opt, self.actor_flat, self.actor, measure_kl)
 
         alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
         self.alpha_opt.zero_grad(set_to_none=False)
@@ -182,7 +194,8 @@ class SAC:
         return UpdateResult(critic_loss.item(), actor_loss.item(), alpha.item(), critic_fisher=cf,
                             actor_fisher=af, fisher_seconds=fisher_seconds, critic_layers=cl,
                             actor_layers=al, critic_step_sq=critic_step_sq,
-                            actor_step_sq=actor_step_sq)
+                            actor_step_sq=actor_step_sq, critic_update_kl=critic_kl,
+                            actor_update_kl=actor_kl)
 
     # --- checkpoints --------------------------------------------------------------------------
 

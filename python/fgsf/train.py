@@ -32,18 +32,17 @@ import fgsf
 from fgsf import checkpoint
 from fgsf.config import TrainConfig
 from fgsf.envs import DMCEnv
+from fgsf.flat import FlatParameters, flatten_parameters
 from fgsf.interventions import make_intervention
 from fgsf.metrics import (
     COLUMNS,
     MetricsLog,
     dormant_fraction,
-    layer_gaussians,
     policy_kl,
     read_metrics,
     relu_outputs,
     scrub_summary,
     segment_phases,
-    weight_kl,
 )
 from fgsf.replay import ReplayBuffer
 from fgsf.sac import SAC, UpdateResult
@@ -53,7 +52,7 @@ __all__ = ["RunInterrupted", "Trainer", "TrainingDiverged", "resolve_device"]
 TIMERS = ("env", "update", "fisher", "scrub", "eval", "diagnostics")
 # Loop state saved and restored as is (plain values, dicts of floats, tensors).
 RESUMED = ("step", "updates", "resets", "evals", "update_credit", "episode_return", "last_return",
-           "last_eval", "timers", "loss_sums", "probe", "previous")
+           "last_eval", "timers", "loss_sums", "previous_actor")
 
 
 class TrainingDiverged(RuntimeError):
@@ -118,9 +117,12 @@ class Trainer:
         self.episode_return, self.last_return, self.last_eval = 0.0, math.nan, math.nan
         self.timers = dict.fromkeys(TIMERS, 0.0)
         self.loss_sums = _zero_sums()
-        self.probe: dict[str, torch.Tensor] | None = None
-        self.previous: dict[str, Any] = {}
+        # The actor's weights at the previous metrics row, for the policy KL between rows.
+        self.previous_actor: torch.Tensor | None = None
+        self.update_kl = {"critic": math.nan, "actor": math.nan}  # of the row's last update
         self._stop_signal: int | None = None
+        self._scratch_actor: torch.nn.Module | None = None  # holds previous_actor's weights
+        self._scratch_flat: FlatParameters | None = None
         if resume:
             self._restore()
         else:
@@ -223,9 +225,13 @@ class Trainer:
         want_critic, want_actor = self.intervention.wants_fisher(self.updates)
         t0 = time.perf_counter()
         batch = self.buffer.sample(self.cfg.batch_size, self.rng, self.device)
+        # The update a metrics row reports: the last one of the row's environment step.
+        logged = self.step % self.cfg.log_every == 0 and self.update_credit < 1.0
         result: UpdateResult = self.agent.update(
             batch, update_target=self.updates % self.target_every == 0,
-            critic_fisher=want_critic, actor_fisher=want_actor)
+            critic_fisher=want_critic, actor_fisher=want_actor, measure_kl=logged)
+        if logged:
+            self.update_kl = {"critic": result.critic_update_kl, "actor": result.actor_update_kl}
         self.timers["update"] += time.perf_counter() - t0 - result.fisher_seconds
         self.timers["fisher"] += result.fisher_seconds
         self._check_finite("loss", result.critic_loss, "critic")
@@ -256,37 +262,44 @@ class Trainer:
             return float(np.mean(returns))
 
     @torch.no_grad()
-    def _plasticity(self) -> dict[str, float]:
+    def _plasticity(self, obs: torch.Tensor, act: torch.Tensor) -> dict[str, float]:
+        """Dormancy on the probe states, the logged update's KLs, and the policy KL between the
+        previous row's actor and the current one on the same probe states."""
         agent = self.agent
-        assert self.probe is not None
-        obs, act = self.probe["obs"], self.probe["action"]
         critic_h, actor_h = relu_outputs(agent.critic, obs, act), relu_outputs(agent.actor, obs)
-        now = {"critic": layer_gaussians(agent.critic), "actor": layer_gaussians(agent.actor),
-               "policy": agent.actor(obs)}
-        prev = self.previous
+        now = agent.actor(obs)
+        kl = math.nan
+        if self.previous_actor is not None:
+            if self._scratch_actor is None:
+                self._scratch_actor = copy.deepcopy(agent.actor)
+                self._scratch_flat = flatten_parameters(self._scratch_actor)
+            assert self._scratch_flat is not None
+            self._scratch_flat.params.copy_(self.previous_actor)
+            kl = policy_kl(self._scratch_actor(obs), now)
+        self.previous_actor = agent.actor_flat.params.detach().clone()
         row = {
             "dormant_critic": dormant_fraction(critic_h, 0.1),
             "dormant_actor": dormant_fraction(actor_h, 0.1),
             "dormant_critic_0025": dormant_fraction(critic_h, 0.025),
             "dormant_actor_0025": dormant_fraction(actor_h, 0.025),
-            "kl_critic": weight_kl(prev["critic"], now["critic"]) if prev else math.nan,
-            "kl_actor": weight_kl(prev["actor"], now["actor"]) if prev else math.nan,
-            "policy_kl": policy_kl(prev["policy"], now["policy"]) if prev else math.nan,
+            "kl_critic": self.update_kl["critic"], "kl_actor": self.update_kl["actor"],
+            "policy_kl": kl,
         }
-        self.previous = now
+        self.update_kl = {"critic": math.nan, "actor": math.nan}
         return row
 
     def _diagnostics(self) -> dict[str, float]:
         cuda = [self.device.index or 0] if self.device.type == "cuda" else []
         with self._timed("diagnostics"), torch.random.fork_rng(devices=cuda):
             # fork_rng: the diagnostics draw torch noise but leave training's stream untouched.
-            if self.probe is None:  # drawn once, at the first log step, then fixed for the run
-                probe = self.buffer.sample(self.cfg.probe_size, self.diag_rng, self.device)
-                self.probe = {"obs": probe.obs, "action": probe.action}
+            # The probe is drawn afresh from the buffer at every row (its own generator, saved
+            # in checkpoints), so dormancy is scored on the data the agent trains on now.
+            probe = self.buffer.sample(self.cfg.probe_size, self.diag_rng, self.device)
             batch = self.buffer.sample(self.cfg.batch_size, self.diag_rng, self.device)
             critic_f, actor_f = self.agent.fisher(batch)
             row = {"trace_critic": float(critic_f.sum(dtype=torch.float64)),
-                   "trace_actor": float(actor_f.sum(dtype=torch.float64)), **self._plasticity()}
+                   "trace_actor": float(actor_f.sum(dtype=torch.float64)),
+                   **self._plasticity(probe.obs, probe.action)}
         return row
 
     def _log(self, bar) -> None:  # type: ignore[no-untyped-def]
