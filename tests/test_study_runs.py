@@ -138,8 +138,8 @@ def test_every_figure_is_a_valid_image(finished_study: Path) -> None:
     out = finished_study / "out"
     result = _cli("plot", str(out))
     assert result.returncode == 0, result.stderr
-    for fig in FIGURES:
-        png, pdf = out / "figures" / f"{fig.name}.png", out / "figures" / f"{fig.name}.pdf"
+    for name in [f.name for f in FIGURES] + ["phase_analysis"]:
+        png, pdf = out / "figures" / f"{name}.png", out / "figures" / f"{name}.pdf"
         image = matplotlib.image.imread(png)
         assert image.shape[0] > 200 and image.shape[1] > 400
         assert image[..., :3].std() > 0.01  # not a blank canvas

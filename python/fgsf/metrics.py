@@ -33,6 +33,7 @@ __all__ = [
     "policy_kl",
     "read_metrics",
     "relu_outputs",
+    "savgol_fit",
     "scrub_summary",
     "segment_phases",
     "training_segments",
@@ -120,25 +121,43 @@ def phase_analysis(steps: np.ndarray, trace: np.ndarray, *, window: int = 51, or
     *present* when the curve rises into the peak and then falls by at least ``margin`` decades
     (0.1: a 21% drop) by the end, with the peak not within the last half window.
     """
-    from scipy.signal import savgol_filter
-
-    ok = np.isfinite(trace) & (trace > 0)
-    steps, log_trace = np.asarray(steps, float)[ok], np.log10(np.asarray(trace, float)[ok])
-    w = min(window, len(log_trace) if len(log_trace) % 2 else len(log_trace) - 1)
-    result: dict[str, object] = {"window": w, "order": order, "margin_decades": margin,
-                                 "points": int(len(log_trace))}
-    if w <= order + 1:
-        return {**result, "present": False, "peak_step": None, "reason": "too few finite points"}
-    spacing = float(np.median(np.diff(steps))) if len(steps) > 1 else 1.0
-    smooth = savgol_filter(log_trace, w, order)
-    slope = savgol_filter(log_trace, w, order, deriv=1, delta=spacing)
+    result: dict[str, object] = {"order": order, "margin_decades": margin}
+    fit = savgol_fit(steps, trace, window=window, order=order)
+    if fit is None:
+        points = int(np.sum(np.isfinite(trace) & (np.asarray(trace) > 0)))
+        w = min(window, points if points % 2 else points - 1)
+        return {**result, "window": w, "points": points, "present": False, "peak_step": None,
+                "reason": "too few finite points"}
+    steps, _, smooth, slope, w = fit
+    result.update(window=w, points=int(len(steps)))
     peak = int(np.argmax(smooth))
     rise, fall = smooth[peak] - smooth[0], smooth[peak] - smooth[-1]
     present = bool(rise >= margin and fall >= margin and peak < len(smooth) - w // 2)
-    return {**result, "present": present, "peak_step": float(steps[peak]),
+    # The phase boundary: where ΔTr(F) turns negative for good (None while it ends positive).
+    rising = np.flatnonzero(slope > 0)
+    boundary = None if not len(rising) or rising[-1] == len(slope) - 1 else float(steps[rising[-1] + 1])
+    return {**result, "present": present, "peak_step": float(steps[peak]), "boundary_step": boundary,
             "peak_trace": float(10 ** smooth[peak]), "rise_decades": float(rise),
             "fall_decades": float(fall), "max_slope_per_step": float(slope.max()),
             "min_slope_per_step": float(slope.min())}
+
+
+def savgol_fit(steps: np.ndarray, trace: np.ndarray, *, window: int = 51, order: int = 2
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int] | None:
+    """The finite positive points of a trace as ``(steps, log10 trace, smoothed, slope per
+    step, window)`` from a Savitzky–Golay filter of ``window`` points (or the largest odd
+    number available) and ``order``; None when there are too few points for the filter."""
+    from scipy.signal import savgol_filter
+
+    ok = np.isfinite(trace) & (np.asarray(trace) > 0)
+    steps, log_trace = np.asarray(steps, float)[ok], np.log10(np.asarray(trace, float)[ok])
+    w = min(window, len(log_trace) if len(log_trace) % 2 else len(log_trace) - 1)
+    if w <= order + 1:
+        return None
+    spacing = float(np.median(np.diff(steps))) if len(steps) > 1 else 1.0
+    smooth = savgol_filter(log_trace, w, order)
+    slope = savgol_filter(log_trace, w, order, deriv=1, delta=spacing)
+    return steps, log_trace, smooth, slope, w
 
 
 def training_segments(data: dict[str, np.ndarray], learning_starts: int) -> list[np.ndarray]:

@@ -4,7 +4,12 @@ Each figure has one panel per task; each curve is one method (and variant) with 
 seeds and min–max shading, as in the thesis. A method keeps its colour in every figure (the
 thesis's: SAC gold, reset teal, FGSF red; Gaussian purple); variants of a grid axis are
 lighter shades of it, and dashed, lighter meaning a larger value (the thesis's convention for λ).
-Traces are averaged in log space (a geometric mean), as they span orders of magnitude.
+Methods are drawn widest first, so a curve that coincides with another still shows under it.
+Traces are averaged in log space (a geometric mean), as they span orders of magnitude. Every
+panel marks learning start (dotted grey) and, for the reset method, each reset (dotted teal);
+returns are on the tasks' 0–1000 scale with the random policy's return dashed. One more figure,
+``phase_analysis``, is the thesis's Fig. 4.1 per task: a run's log Tr(F) with its
+Savitzky–Golay fit, ΔTr(F), and the detected peak.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from fgsf.results import Group, RunRecord, eval_curve, group_runs, load_study_di
 __all__ = ["COLOURS", "FIGURES", "write_figures"]
 
 COLOURS = {"sac": "#c9a227", "reset": "#1b9e9e", "fgsf": "#d62728", "gaussian": "#6a3d9a"}
+WIDTHS = {"sac": 2.6, "reset": 2.1, "fgsf": 1.6, "gaussian": 1.2}  # widest drawn first
 STYLES = ("-", "--", ":", "-.")
 
 
@@ -33,23 +39,29 @@ class Figure:
     ylabel: str
     curve: Callable[[RunRecord], tuple[np.ndarray, np.ndarray]]
     log: bool = False
+    returns: bool = False  # on the 0–1000 scale, with the random policy's return
 
 
-def _column(name: str, scale: float = 1.0) -> Callable[[RunRecord], tuple[np.ndarray, np.ndarray]]:
+def _column(name: str, scale: float = 1.0, *, learning: bool = False
+            ) -> Callable[[RunRecord], tuple[np.ndarray, np.ndarray]]:
+    """A metrics column over steps (with ``learning``, the rows after learning starts only)."""
     def curve(r: RunRecord) -> tuple[np.ndarray, np.ndarray]:
-        return r.metrics["step"], r.metrics[name] * scale
+        keep = r.metrics["step"] > (r.config.learning_starts if learning else -1)
+        return r.metrics["step"][keep], r.metrics[name][keep] * scale
 
     return curve
 
 
 FIGURES = (
-    Figure("learning_curves", "Evaluation return", "return (mean over evaluation episodes)", eval_curve),
-    Figure("fisher_trace_actor", "Actor Fisher trace Tr(F)", "Tr(F) (log scale)", _column("trace_actor"), log=True),
+    Figure("learning_curves", "Evaluation return", "return (mean over evaluation episodes)", eval_curve,
+           returns=True),
+    Figure("fisher_trace_actor", "Actor Fisher trace Tr(F)", "Tr(F) (log scale)",
+           _column("trace_actor", learning=True), log=True),
     Figure("fisher_trace_critic", "Critic Fisher trace Tr(F)", "Tr(F) (log scale)", _column("trace_critic"), log=True),
-    Figure("update_kl_critic", "Critic update magnitude (local delta)", "KL between log steps (nats)",
-           _column("kl_critic")),
-    Figure("update_kl_actor", "Actor update magnitude (local delta)", "KL between log steps (nats)",
-           _column("kl_actor")),
+    Figure("update_kl_critic", "Critic update magnitude", "KL of one optimiser step (nats, log)",
+           _column("kl_critic"), log=True),
+    Figure("update_kl_actor", "Actor update magnitude", "KL of one optimiser step (nats, log)",
+           _column("kl_actor"), log=True),
     Figure("dormant_critic", "Dormant critic neurons (τ = 0.1)", "dormant neurons (%)",
            _column("dormant_critic", 100.0)),
     Figure("dormant_actor", "Dormant actor neurons (τ = 0.1)", "dormant neurons (%)",
@@ -95,8 +107,105 @@ def _aggregate(runs: list[RunRecord], fig: Figure) -> tuple[np.ndarray, np.ndarr
     return steps, mean, low, high
 
 
+def _random_return(runs: list[RunRecord]) -> float:
+    """Mean return of the training episodes that ended during the random warm-up."""
+    values = [r.metrics["episode_return"][(r.metrics["step"] <= r.config.learning_starts)] for r in runs]
+    flat = np.concatenate(values) if values else np.zeros(0)
+    flat = flat[np.isfinite(flat)]
+    return float(flat.mean()) if flat.size else math.nan
+
+
+def _thousands(ax) -> None:  # type: ignore[no-untyped-def]
+    from matplotlib.ticker import FuncFormatter
+
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}"))
+    ax.set_xlabel("environment steps (thousands)")
+
+
+def _markers(ax, runs: list[RunRecord]) -> None:  # type: ignore[no-untyped-def]
+    """Learning start, and the resets of the reset method's runs."""
+    starts = {r.config.learning_starts for r in runs}
+    for x in starts:
+        ax.axvline(x, color="0.5", ls=":", lw=1.0, zorder=0)
+    for r in runs:
+        if r.config.method == "reset":
+            for x in range(r.config.reset_every, r.config.steps, r.config.reset_every):
+                ax.axvline(x, color=COLOURS["reset"], ls=":", lw=1.0, zorder=0)
+
+
+def _legend_and_title(figure, axes, n_tasks: int, title: str) -> None:  # type: ignore[no-untyped-def]
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    for ax in axes.flat[1:n_tasks]:
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            if lab not in labels:
+                handles.append(h)
+                labels.append(lab)
+    figure.suptitle(title, fontsize=10, wrap=True)
+    if labels:
+        figure.legend(handles, labels, loc="lower center", ncol=min(len(labels), 4), frameon=False,
+                      fontsize=8)
+    figure.tight_layout(rect=(0, 0.05 + 0.04 * math.ceil(len(labels) / 4), 1, 0.93))
+
+
+def _save(figure, out: Path, name: str) -> list[Path]:  # type: ignore[no-untyped-def]
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for ext in ("png", "pdf"):
+        path = out / f"{name}.{ext}"
+        figure.savefig(path, dpi=130)
+        paths.append(path)
+    plt.close(figure)
+    return paths
+
+
+def _phase_figure(groups: dict[Group, list[RunRecord]], tasks: list[str], study: str, out: Path) -> list[Path]:
+    """Thesis Fig. 4.1 per task: the first SAC run's (else the first run's) critic log Tr(F)
+    after learning starts with its Savitzky–Golay fit and peak, and ΔTr(F) below."""
+    import matplotlib.pyplot as plt
+
+    from fgsf.metrics import phase_analysis, savgol_fit
+
+    figure, axes = plt.subplots(2, len(tasks), figsize=(4.2 * len(tasks), 5.6), squeeze=False,
+                                sharex="col")
+    for col, task in enumerate(tasks):
+        candidates = [runs for g, runs in groups.items() if g.task == task]
+        sac = [runs for g, runs in groups.items() if g.task == task and g.method == "sac"]
+        run = (sac or candidates)[0][0]
+        m = run.metrics
+        keep = m["step"] > run.config.learning_starts
+        fit = savgol_fit(m["step"][keep], m["trace_critic"][keep])
+        top, bottom = axes[0, col], axes[1, col]
+        title = f"{task} ({run.config.method}, seed {run.config.seed})"
+        if fit is not None:
+            steps, log_trace, smooth, slope, w = fit
+            top.plot(steps, log_trace, ".", ms=3, color="0.55", label="log10 Tr(F) critic")
+            top.plot(steps, smooth, color=COLOURS[run.config.method], lw=1.6,
+                     label=f"Savitzky–Golay fit ({w} points, order 2)")
+            bottom.plot(steps, slope * 1000, color=COLOURS[run.config.method], lw=1.4)
+            result = phase_analysis(m["step"][keep], m["trace_critic"][keep])
+            title += ": rise and fall " + ("present" if result["present"] else "absent")
+            for key, style, label in (("peak_step", "--", "peak of the fit"),
+                                      ("boundary_step", ":", "phase boundary (ΔTr(F) < 0 from here)")):
+                if result.get(key) is not None:
+                    for ax in (top, bottom):
+                        ax.axvline(float(result[key]), color="k", ls=style, lw=1.0,  # type: ignore[arg-type]
+                                   label=label if ax is top else None)
+        top.set_title(title, fontsize=9)
+        bottom.axhline(0, color="0.5", lw=0.8)
+        top.set_ylabel("log10 Tr(F)")
+        bottom.set_ylabel("ΔTr(F) (decades / 1k steps)")
+        for ax in (top, bottom):
+            ax.grid(alpha=0.3)
+        _thousands(bottom)
+    _legend_and_title(figure, axes, len(tasks), f"The critic's Fisher trace and its phases: study {study} "
+                      "(cf. thesis Fig. 4.1)")
+    return _save(figure, out, "phase_analysis")
+
+
 def write_figures(root: Path, out: Path) -> list[Path]:
-    """Every figure of :data:`FIGURES` for the study in ``root``, into ``out``; their paths."""
+    """Every figure of :data:`FIGURES` and the phase figure for the study in ``root``, into
+    ``out``; their paths."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -114,38 +223,33 @@ def write_figures(root: Path, out: Path) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     written = []
     for fig in FIGURES:
-        figure, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows + 0.9), squeeze=False)
+        figure, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows + 1.2), squeeze=False)
         for ax, task in zip(axes.flat, tasks):
-            for g, runs in groups.items():
-                if g.task != task:
-                    continue
+            here = {g: runs for g, runs in groups.items() if g.task == task}
+            for g, runs in sorted(here.items(), key=lambda kv: -WIDTHS[kv[0].method]):
                 steps, mean, low, high = _aggregate(runs, fig)
                 style = _style(g, variants)
-                ax.plot(steps, mean, label=f"{g.label(len(variants))} ({len(runs)} seeds)", lw=1.4, **style)
-                ax.fill_between(steps, low, high, color=style["color"], alpha=0.18, lw=0)
-            ax.set_title(task)
-            ax.set_xlabel("environment steps")
-            ax.set_ylabel(fig.ylabel)
-            ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
+                ax.plot(steps, mean, label=f"{g.label(len(variants))} ({len(runs)} seeds)",
+                        lw=WIDTHS[g.method], **style)
+                ax.fill_between(steps, low, high, color=style["color"], alpha=0.15, lw=0)
+            _markers(ax, [r for runs in here.values() for r in runs])
+            if fig.returns:
+                ax.set_ylim(0, 1000)
+                rnd = _random_return([r for runs in here.values() for r in runs])
+                if math.isfinite(rnd):
+                    ax.axhline(rnd, color="0.3", ls="--", lw=1.0, label="random policy")
+            ax.set_title(task, fontsize=10)
+            ax.set_ylabel(fig.ylabel, fontsize=9)
+            _thousands(ax)
             if fig.log:
                 ax.set_yscale("log")
             ax.grid(alpha=0.3)
         for ax in axes.flat[len(tasks):]:
             ax.set_visible(False)
-        handles, labels = axes.flat[0].get_legend_handles_labels()
-        for ax in axes.flat[1 : len(tasks)]:
-            for h, lab in zip(*ax.get_legend_handles_labels()):
-                if lab not in labels:
-                    handles.append(h)
-                    labels.append(lab)
         thesis = THESIS.get(study, {}).get(fig.name)
         title = f"{fig.title}: study {study}" + (f" (cf. thesis Fig. {thesis})" if thesis else "")
-        figure.suptitle(title + "; mean over seeds, shaded min–max")
-        figure.legend(handles, labels, loc="lower center", ncol=min(len(labels), 4), frameon=False)
-        figure.tight_layout(rect=(0, 0.07 + 0.02 * math.ceil(len(labels) / 4), 1, 1))
-        for ext in ("png", "pdf"):
-            path = out / f"{fig.name}.{ext}"
-            figure.savefig(path, dpi=130)
-            written.append(path)
-        plt.close(figure)
+        _legend_and_title(figure, axes, len(tasks), title + "\nmean over seeds, shaded min–max; "
+                          "dotted: learning start, resets")
+        written += _save(figure, out, fig.name)
+    written += _phase_figure(groups, tasks, study, out)
     return written
