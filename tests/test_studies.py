@@ -100,4 +100,7 @@ def test_the_readme_study_file_is_valid(tmp_path: Path) -> None:
     block = readme.split("```toml\n", 1)[1].split("```", 1)[0]
     (tmp_path / "readme.toml").write_text(block)
     runs = load_study(str(tmp_path / "readme.toml")).runs(tmp_path)
-    assert len(runs) == 1 * 2 * 3 * 2 and {r.config.learning_starts for r in runs} == {2000}
+    # fgsf × 2 tasks × 3 seeds × 2 λ, and the arm: gaussian × 2 tasks × 3 seeds.
+    assert len(runs) == 1 * 2 * 3 * 2 + 2 * 3 and {r.config.learning_starts for r in runs} == {2000}
+    arm = [r for r in runs if r.variant == "matched"]
+    assert len(arm) == 6 and {(r.config.method, r.config.noise_match) for r in arm} == {("gaussian", "fgsf")}
