@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 from pathlib import Path
 
 import pytest
@@ -104,3 +105,23 @@ def test_the_readme_study_file_is_valid(tmp_path: Path) -> None:
     assert len(runs) == 1 * 2 * 3 * 2 + 2 * 3 and {r.config.learning_starts for r in runs} == {2000}
     arm = [r for r in runs if r.variant == "matched"]
     assert len(arm) == 6 and {(r.config.method, r.config.noise_match) for r in arm} == {("gaussian", "fgsf")}
+
+
+def test_bad_arms_are_refused_with_their_label(tmp_path: Path) -> None:
+    from fgsf.studies import Arm
+
+    base = Study("s", ("fgsf",), ("cartpole-balance",), seeds=(0,))
+    cases = [
+        (Arm("x", ("nope",)), "arm 'x': methods must be among"),
+        (Arm("default", ("gaussian",)), "arm labels must be distinct and differ from the grid's"),
+        (Arm("x", ("gaussian",), {"not_a_setting": 1}), "arm 'x': 'not_a_setting' is not a fgsf train setting"),
+        (Arm("x", ("gaussian",), {"seed": 3}), "arm 'x': 'seed' is a study axis"),
+    ]
+    for arm, message in cases:
+        study = dataclasses.replace(base, arms=(arm,))
+        with pytest.raises(ValueError, match=re.escape(message)):
+            study.runs(tmp_path)
+    bad = tmp_path / "bad.toml"
+    bad.write_text('methods = ["fgsf"]\ntasks = ["cartpole-balance"]\n[[arms]]\nlabel = "x"\n')
+    with pytest.raises(ValueError, match="each \\[\\[arms\\]\\] has a label, methods"):
+        load_study(str(bad))
