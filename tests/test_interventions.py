@@ -75,9 +75,12 @@ def test_fgsf_noise_is_the_fisher_shaped_scrub():
     delta = agent.critic_flat.params - before
     twin = before.clone()
     fgsf.manual_seed(9)
-    fgsf.scrub_(twin, result.critic_fisher, cfg.lam, damping=cfg.damping, max_std=cfg.max_std)
+    # The harness's default law: relative, per weight and bias tensor of the critic.
+    fgsf.scrub_(twin, result.critic_fisher, cfg.lam, segments=agent.critic_flat.segments(),
+                **cfg.law_options())
     assert torch.equal(agent.critic_flat.params, twin)
     assert float(delta.abs().max()) <= 0.05 * 6  # capped std: no draw beyond 6 sigma here
+    assert intervention.last["critic"]["capped"] < 1  # the Fisher, not the cap, sets most stds
 
 
 def test_kfac_scrub_is_the_kronecker_fisher_scrub_at_the_scheduled_lambda():
@@ -95,11 +98,11 @@ def test_kfac_scrub_is_the_kronecker_fisher_scrub_at_the_scheduled_lambda():
         twin = before.clone()
         twin_kf.update_(result.critic_layers)
         fgsf.manual_seed(i)
-        trace = twin_kf.scrub_(twin, intervention.lam, damping=cfg.damping, max_std=cfg.max_std)
+        trace = twin_kf.scrub_(twin, intervention.lam, **cfg.law_options())
         assert torch.equal(agent.critic_flat.params, twin)
     assert intervention.schedule.seen == 2 and intervention.schedule.history[-1] == math.log10(trace)
     state = intervention.state_dict()
-    assert set(state) == {"schedule", "kfac"} and set(state["kfac"]) == {"critic"}
+    assert set(state) == {"last", "energy", "schedule", "kfac"} and set(state["kfac"]) == {"critic"}
 
 
 def test_kfac_samples_its_factors_every_kfac_every_scrubs_and_scrubs_every_time():
