@@ -348,18 +348,20 @@ def scrub_torch_(
         histogram[0] = f.numel()
         return ScrubStats(trace, f.numel(), 0, 0.0, histogram) if stats else trace
     if relative is None:
-        damping32 = float(np.float32(damping))
-        x, zero_x = f + damping32, torch.full_like(f, damping32)
+        zero_x = float(np.float32(damping))
+        x = f + zero_x
     else:
         means = torch.stack([s.sum(dtype=torch.float64) / max(1, s.numel())
                              for s in f.split(lengths)]) if lengths else f.new_zeros(0, dtype=torch.float64)
         a = torch.where(means > 0, samples / means.clamp(min=1e-300), 0.0).clamp(max=3.4e38).float()
         a = a.repeat_interleave(torch.tensor(lengths, device=f.device))
-        lo = float(np.float32(samples * floor))
-        x = torch.maximum(f * a, torch.tensor(lo, device=f.device))
-        zero_x = torch.full_like(f, lo)
+        zero_x = float(np.float32(samples * floor))
+        x = torch.maximum(f * a, torch.tensor(zero_x, device=f.device))
     cap = math.inf if max_std is None else max_std
-    std, bound = (c * x.pow(power)).clamp_(max=cap), (c * zero_x.pow(power)).clamp_(max=cap)
+    std = (c * x.pow(power)).clamp_(max=cap)
+    # The largest std the law allows, the same for every element: that of a zero Fisher entry,
+    # computed by the same float32 operations so that ``std >= bound`` is exact.
+    bound = (c * torch.tensor(zero_x, device=f.device).pow(power)).clamp_(max=cap)
     if max_std is None and not bool(torch.isfinite(std).all()):
         name, value = ("damping", damping) if relative is None else ("floor", floor)
         raise ValueError(f"{name} must be large enough that the noise std of the smallest Fisher "
