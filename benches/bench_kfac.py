@@ -52,8 +52,11 @@ def main() -> None:
         ours, theirs = _native.kfac_root(m, 1e-4), numpy_root(m, 1e-4)
         t_ours = median_seconds(lambda: _native.kfac_root(m, 1e-4), args.repeats)
         t_np = median_seconds(lambda: numpy_root(m, 1e-4), args.repeats)
-        print(f"| {n} | {1e3 * t_ours:.2f} | {1e3 * t_np:.2f} | {t_np / t_ours:.2f}× | "
-              f"{np.abs(ours - theirs).max():.1e} |", flush=True)
+        print(
+            f"| {n} | {1e3 * t_ours:.2f} | {1e3 * t_np:.2f} | {t_np / t_ours:.2f}× | "
+            f"{np.abs(ours - theirs).max():.1e} |",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

@@ -35,10 +35,14 @@ def median_ns_per_element(fns: dict, n: int, rounds: int) -> dict[str, float]:
 
 
 def run(sizes: list[int], threads: list[int], rounds: int) -> None:
-    print(f"# {platform.processor() or platform.machine()}, torch {torch.__version__}, "
-          f"fgsf kernel {_native.simd_backend()}")
-    print("| n | threads | fgsf.scrub_ ns/elem | torch expression ns/elem | add_ floor ns/elem "
-          "| torch / fgsf | fgsf / floor | relative / absolute | relative + stats / relative |")
+    print(
+        f"# {platform.processor() or platform.machine()}, torch {torch.__version__}, "
+        f"fgsf kernel {_native.simd_backend()}"
+    )
+    print(
+        "| n | threads | fgsf.scrub_ ns/elem | torch expression ns/elem | add_ floor ns/elem "
+        "| torch / fgsf | fgsf / floor | relative / absolute | relative + stats / relative |"
+    )
     print("|---|---|---|---|---|---|---|---|---|")
     c = LAM**0.25
     for n in sizes:
@@ -51,24 +55,33 @@ def run(sizes: list[int], threads: list[int], rounds: int) -> None:
             torch.set_num_threads(t)
             fgsf.set_num_threads(t)
             fns = {
-                "fgsf": lambda: fgsf.scrub_(params, fisher, LAM, damping=DAMPING, power=POWER,
-                                            max_std=MAX_STD),
-                "torch": lambda: params.add_(c * (fisher + DAMPING).pow(POWER).clamp(max=MAX_STD)
-                                             * torch.randn_like(params)),
+                "fgsf": lambda: fgsf.scrub_(
+                    params, fisher, LAM, damping=DAMPING, power=POWER, max_std=MAX_STD
+                ),
+                "torch": lambda: params.add_(
+                    c * (fisher + DAMPING).pow(POWER).clamp(max=MAX_STD) * torch.randn_like(params)
+                ),
                 "floor": lambda: params.add_(other),
                 # Six segments, like a critic's weight and bias tensors.
-                "relative": lambda: fgsf.scrub_(params, fisher, LAM, law="relative", segments=segments),
-                "stats": lambda: fgsf.scrub_(params, fisher, LAM, law="relative", segments=segments,
-                                             stats=True),
+                "relative": lambda: fgsf.scrub_(
+                    params, fisher, LAM, law="relative", segments=segments
+                ),
+                "stats": lambda: fgsf.scrub_(
+                    params, fisher, LAM, law="relative", segments=segments, stats=True
+                ),
             }
             r = median_ns_per_element(fns, n, rounds)
-            print(f"| {n:,} | {t} | {r['fgsf']:.2f} | {r['torch']:.2f} | {r['floor']:.2f} "
-                  f"| {r['torch'] / r['fgsf']:.1f}× | {r['fgsf'] / r['floor']:.1f}× "
-                  f"| {r['relative'] / r['fgsf']:.2f}× | {r['stats'] / r['relative']:.2f}× |")
+            print(
+                f"| {n:,} | {t} | {r['fgsf']:.2f} | {r['torch']:.2f} | {r['floor']:.2f} "
+                f"| {r['torch'] / r['fgsf']:.1f}× | {r['fgsf'] / r['floor']:.1f}× "
+                f"| {r['relative'] / r['fgsf']:.2f}× | {r['stats'] / r['relative']:.2f}× |"
+            )
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--sizes", type=int, nargs="+", default=[150_000, 1_000_000])
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--rounds", type=int, default=30)

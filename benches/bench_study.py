@@ -16,18 +16,32 @@ import tempfile
 import time
 from pathlib import Path
 
-from fgsf.runner import LocalBackend, run_study
-from fgsf.studies import Study
+from fgsf.study.runner import LocalBackend, run_study
+from fgsf.study.spec import Study
 
 
 def _timed(root: Path, seeds: int, steps: int, task: str) -> float:
-    study = Study("bench", ("sac",), (task,), seeds=tuple(range(seeds)), steps=steps,
-                  overrides={"learning_starts": 1000, "eval_every": steps, "eval_episodes": 1,
-                             "log_every": 500, "checkpoint_every": steps, "torch_threads": 1,
-                             "tensorboard": False})
+    study = Study(
+        "bench",
+        ("sac",),
+        (task,),
+        seeds=tuple(range(seeds)),
+        steps=steps,
+        overrides={
+            "learning_starts": 1000,
+            "eval_every": steps,
+            "eval_episodes": 1,
+            "log_every": 500,
+            "checkpoint_every": steps,
+            "torch_threads": 1,
+            "tensorboard": False,
+        },
+    )
     runs = study.runs(root)
     t0 = time.perf_counter()
-    failed = run_study(runs, root, LocalBackend(seeds, threads=1), progress=False, on_event=lambda _: None)
+    failed = run_study(
+        runs, root, LocalBackend(seeds, threads=1), progress=False, on_event=lambda _: None
+    )
     assert not failed, failed
     return time.perf_counter() - t0
 
@@ -44,12 +58,21 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.rounds):
             single.append(args.steps / _timed(Path(tmp) / f"single{r}", 1, args.steps, args.task))
-            parallel.append(n * args.steps / _timed(Path(tmp) / f"parallel{r}", n, args.steps, args.task))
-            print(f"round {r}: one run {single[-1]:.1f} steps/s; {n} workers {parallel[-1]:.1f} steps/s "
-                  f"in all; ratio {parallel[-1] / (n * single[-1]):.3f}", flush=True)
+            parallel.append(
+                n * args.steps / _timed(Path(tmp) / f"parallel{r}", n, args.steps, args.task)
+            )
+            print(
+                f"round {r}: one run {single[-1]:.1f} steps/s; "
+                f"{n} workers {parallel[-1]:.1f} steps/s in all; "
+                f"ratio {parallel[-1] / (n * single[-1]):.3f}",
+                flush=True,
+            )
     one, all_ = sum(single) / len(single), sum(parallel) / len(parallel)
-    print(f"{args.task}, {args.steps} steps per run, hidden 256, batch 256: one run {one:.1f} steps/s, "
-          f"{n} workers {all_:.1f} steps/s = {all_ / (n * one):.3f} × {n} × one run (target ≥ 0.8)")
+    print(
+        f"{args.task}, {args.steps} steps per run, hidden 256, batch 256: "
+        f"one run {one:.1f} steps/s, {n} workers {all_:.1f} steps/s = "
+        f"{all_ / (n * one):.3f} × {n} × one run (target ≥ 0.8)"
+    )
 
 
 if __name__ == "__main__":

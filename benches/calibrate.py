@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fgsf.metrics import read_metrics
+from fgsf.rl.metrics import read_metrics
 
 
 def run_dir(out: Path, task: str, arm: str, seed: int) -> Path:
@@ -37,17 +37,40 @@ def train(out: Path, task: str, arm: str, seed: int, args: argparse.Namespace) -
     if (d / "config.json").exists():
         cmd = ["--resume", str(d)]
     else:
-        cmd = ["--task", task, "--method", "sac" if arm == "sac" else "fgsf", "--steps", str(args.steps),
-               "--seed", str(seed), "--torch-threads", "1", "--log-every", "1000",
-               "--eval-every", "10000", "--eval-episodes", "5", "--checkpoint-every", "5000",
-               "--no-tensorboard", "--out", str(out / arm)]
+        cmd = [
+            "--task",
+            task,
+            "--method",
+            "sac" if arm == "sac" else "fgsf",
+            "--steps",
+            str(args.steps),
+            "--seed",
+            str(seed),
+            "--torch-threads",
+            "1",
+            "--log-every",
+            "1000",
+            "--eval-every",
+            "10000",
+            "--eval-episodes",
+            "5",
+            "--checkpoint-every",
+            "5000",
+            "--no-tensorboard",
+            "--out",
+            str(out / arm),
+        ]
         if arm != "sac":
             cmd += ["--lam", arm.split("=", 1)[1], *args.extra]
     log = out / "logs" / f"{task}-{arm}-seed{seed}.log"
     log.parent.mkdir(parents=True, exist_ok=True)
     with log.open("a") as f:
-        return subprocess.run([sys.executable, "-m", "fgsf.cli", "train", *cmd], stdout=f,
-                              stderr=subprocess.STDOUT, check=False).returncode
+        return subprocess.run(
+            [sys.executable, "-m", "fgsf.cli", "train", *cmd],
+            stdout=f,
+            stderr=subprocess.STDOUT,
+            check=False,
+        ).returncode
 
 
 def after_start(d: Path) -> dict[str, np.ndarray] | None:
@@ -64,17 +87,37 @@ def fmt(x: float) -> str:
 
 
 def summarize(out: Path, args: argparse.Namespace, arms: list[str]) -> None:
-    print("| task | arm | seeds | rows | capped critic / actor (max) | p90/p10 critic / actor (min) "
-          "| energy critic (mean) | critic loss × SAC | Tr(F) critic × SAC | Tr(F) actor × SAC "
-          "| eval return | diverged |")
+    print(
+        "| task | arm | seeds | rows | capped critic / actor (max) | p90/p10 critic / actor (min) "
+        "| energy critic (mean) | critic loss × SAC | Tr(F) critic × SAC | Tr(F) actor × SAC "
+        "| eval return | diverged |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for task in args.tasks:
         for arm in arms:
-            rows, figures = 0, {k: [] for k in ("cap_c", "cap_a", "spread_c", "spread_a", "energy",
-                                                "loss", "tc", "ta", "ret")}
+            rows, figures = (
+                0,
+                {
+                    k: []
+                    for k in (
+                        "cap_c",
+                        "cap_a",
+                        "spread_c",
+                        "spread_a",
+                        "energy",
+                        "loss",
+                        "tc",
+                        "ta",
+                        "ret",
+                    )
+                },
+            )
             seeds, diverged = 0, 0
             for seed in args.seeds:
-                d, base = after_start(run_dir(out, task, arm, seed)), after_start(run_dir(out, task, "sac", seed))
+                d, base = (
+                    after_start(run_dir(out, task, arm, seed)),
+                    after_start(run_dir(out, task, "sac", seed)),
+                )
                 if d is None or base is None:
                     continue
                 seeds += 1
@@ -85,32 +128,46 @@ def summarize(out: Path, args: argparse.Namespace, arms: list[str]) -> None:
                 if arm != "sac":
                     figures["cap_c"].append(np.nanmax(d["scrub_capped_critic"]))
                     figures["cap_a"].append(np.nanmax(d["scrub_capped_actor"]))
-                    figures["spread_c"].append(np.nanmin(d["scrub_std_p90_critic"] / d["scrub_std_p10_critic"]))
-                    figures["spread_a"].append(np.nanmin(d["scrub_std_p90_actor"] / d["scrub_std_p10_actor"]))
+                    figures["spread_c"].append(
+                        np.nanmin(d["scrub_std_p90_critic"] / d["scrub_std_p10_critic"])
+                    )
+                    figures["spread_a"].append(
+                        np.nanmin(d["scrub_std_p90_actor"] / d["scrub_std_p10_actor"])
+                    )
                     figures["energy"].append(np.nanmean(d["scrub_energy_critic"]))
                 # Ratios of the means over the rows both runs have, then the worst seed.
-                figures["loss"].append(np.mean(d["critic_loss"][:n]) / np.mean(base["critic_loss"][:n]))
-                figures["tc"].append(np.mean(d["trace_critic"][:n]) / np.mean(base["trace_critic"][:n]))
-                figures["ta"].append(np.mean(d["trace_actor"][:n]) / np.mean(base["trace_actor"][:n]))
+                figures["loss"].append(
+                    np.mean(d["critic_loss"][:n]) / np.mean(base["critic_loss"][:n])
+                )
+                figures["tc"].append(
+                    np.mean(d["trace_critic"][:n]) / np.mean(base["trace_critic"][:n])
+                )
+                figures["ta"].append(
+                    np.mean(d["trace_actor"][:n]) / np.mean(base["trace_actor"][:n])
+                )
                 figures["ret"].append(d["eval_return"][n - 1])
             if not seeds:
                 print(f"| {task} | {arm} | 0 | | | | | | | | | |")
                 continue
             worst = lambda k, f=max: fmt(f(figures[k])) if figures[k] else "–"  # noqa: E731
-            print(f"| {task} | {arm} | {seeds} | {rows} | {worst('cap_c')} / {worst('cap_a')} | "
-                  f"{worst('spread_c', min)} / {worst('spread_a', min)} | "
-                  f"{fmt(np.mean(figures['energy'])) if figures['energy'] else '–'} | "
-                  f"{fmt(min(figures['loss']))}–{fmt(max(figures['loss']))} | "
-                  f"{fmt(min(figures['tc']))}–{fmt(max(figures['tc']))} | "
-                  f"{fmt(min(figures['ta']))}–{fmt(max(figures['ta']))} | "
-                  f"{' / '.join(fmt(r) for r in figures['ret'])} | {diverged} |")
+            print(
+                f"| {task} | {arm} | {seeds} | {rows} | {worst('cap_c')} / {worst('cap_a')} | "
+                f"{worst('spread_c', min)} / {worst('spread_a', min)} | "
+                f"{fmt(np.mean(figures['energy'])) if figures['energy'] else '–'} | "
+                f"{fmt(min(figures['loss']))}–{fmt(max(figures['loss']))} | "
+                f"{fmt(min(figures['tc']))}–{fmt(max(figures['tc']))} | "
+                f"{fmt(min(figures['ta']))}–{fmt(max(figures['ta']))} | "
+                f"{' / '.join(fmt(r) for r in figures['ret'])} | {diverged} |"
+            )
 
 
 def main() -> None:
     argv = sys.argv[1:]
-    extra = argv[argv.index("--") + 1:] if "--" in argv else []
-    argv = argv[:argv.index("--")] if "--" in argv else argv
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    extra = argv[argv.index("--") + 1 :] if "--" in argv else []
+    argv = argv[: argv.index("--")] if "--" in argv else argv
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--out", required=True, type=Path)
     parser.add_argument("--tasks", nargs="+", default=["cheetah-run", "quadruped-run"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])

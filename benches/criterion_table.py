@@ -1,6 +1,6 @@
 """Prints the criterion results of `cargo bench --bench scrub` as a table of ns per element.
 
-    python benches/criterion_table.py [target/criterion]
+python benches/criterion_table.py [target/criterion]
 """
 
 from __future__ import annotations

@@ -27,7 +27,10 @@ LAWS = [
     ("relative, floor 1e-3, samples 1e6", {"law": "relative", "floor": 1e-3, "samples": 1e6}),
     ("relative, floor 1e-2, samples 1e6", {"law": "relative", "floor": 1e-2, "samples": 1e6}),
     ("relative, floor 1e-3, samples 3e6", {"law": "relative", "floor": 1e-3, "samples": 3e6}),
-    ("relative, floor 1e-3, samples 1e7 (chosen)", {"law": "relative", "floor": 1e-3, "samples": 1e7}),
+    (
+        "relative, floor 1e-3, samples 1e7 (chosen)",
+        {"law": "relative", "floor": 1e-3, "samples": 1e7},
+    ),
     ("relative, floor 1e-4, samples 1e7", {"law": "relative", "floor": 1e-4, "samples": 1e7}),
 ]
 
@@ -36,48 +39,72 @@ def snapshots(task: str, out: Path) -> Path:
     path = out / f"{task}.npz"
     if path.exists():
         return path
-    from fgsf.config import TrainConfig
-    from fgsf.train import Trainer
+    from fgsf.rl.config import TrainConfig
+    from fgsf.rl.train import Trainer
 
     steps, starts = TASKS[task]
-    cfg = TrainConfig(task=task, method="sac", steps=steps, learning_starts=starts, torch_threads=1,
-                      out=str(out / "runs"), tensorboard=False, eval_every=10**9, log_every=10**9,
-                      checkpoint_every=10**9)
+    cfg = TrainConfig(
+        task=task,
+        method="sac",
+        steps=steps,
+        learning_starts=starts,
+        torch_threads=1,
+        out=str(out / "runs"),
+        tensorboard=False,
+        eval_every=10**9,
+        log_every=10**9,
+        checkpoint_every=10**9,
+    )
     trainer, rng, saved = Trainer(cfg, progress=False), np.random.default_rng(5), {}
-    while trainer.step < steps:
+    st = trainer.state
+    while st.step < steps:
         trainer._env_step()
-        if trainer.step > starts:
-            trainer._update()
-            if trainer.step % 2000 == 0:
-                critic, actor = trainer.agent.fisher(trainer.buffer.sample(256, rng, trainer.device))
-                saved[f"critic_{trainer.step}"], saved[f"actor_{trainer.step}"] = critic.numpy(), actor.numpy()
-    saved["critic_segments"] = np.array(trainer.agent.critic_flat.segments())
-    saved["actor_segments"] = np.array(trainer.agent.actor_flat.segments())
+        if st.step > starts:
+            trainer._update(logged=False)
+            if st.step % 2000 == 0:
+                critic, actor = trainer.agent.fisher(
+                    trainer.buffer.sample(256, rng, trainer.device)
+                )
+                saved[f"critic_{st.step}"], saved[f"actor_{st.step}"] = (
+                    critic.numpy(),
+                    actor.numpy(),
+                )
+    saved["critic_segments"] = np.array(trainer.agent.critic.flat.segments())
+    saved["actor_segments"] = np.array(trainer.agent.actor.flat.segments())
     out.mkdir(parents=True, exist_ok=True)
     np.savez(path, **saved)
     return path
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
-    print("| task | network (step) | law | at bound | std p10 / p50 / p90 | p90/p10 | RMS std "
-          "| energy 5e-6 / 5e-9 |")
+    print(
+        "| task | network (step) | law | at bound | std p10 / p50 / p90 | p90/p10 | RMS std "
+        "| energy 5e-6 / 5e-9 |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for task in TASKS:
         data = np.load(snapshots(task, args.out))
         for net in ("critic", "actor"):
-            last = max((k for k in data if k.startswith(net + "_") and k.split("_")[1].isdigit()),
-                       key=lambda k: int(k.split("_")[1]))
+            last = max(
+                (k for k in data if k.startswith(net + "_") and k.split("_")[1].isdigit()),
+                key=lambda k: int(k.split("_")[1]),
+            )
             f, segments = data[last], data[f"{net}_segments"].tolist()
             for label, kw in LAWS:
                 kw = {**kw, "segments": segments} if kw.get("law") == "relative" else kw
                 lo, mid, hi = (fgsf.scrub_stats(f, lam, **kw) for lam in (5e-9, 5e-7, 5e-6))
                 q = [mid.std_quantile(p) for p in (0.1, 0.5, 0.9)]
-                print(f"| {task} | {net} ({last.split('_')[1]}) | {label} | {mid.capped_fraction:.3f} | "
-                      f"{q[0]:.2g} / {q[1]:.2g} / {q[2]:.2g} | {q[2] / q[0]:.2f} | "
-                      f"{np.sqrt(mid.energy / mid.numel):.2g} | {hi.energy / lo.energy:.1f} |")
+                print(
+                    f"| {task} | {net} ({last.split('_')[1]}) | {label} | "
+                    f"{mid.capped_fraction:.3f} | "
+                    f"{q[0]:.2g} / {q[1]:.2g} / {q[2]:.2g} | {q[2] / q[0]:.2f} | "
+                    f"{np.sqrt(mid.energy / mid.numel):.2g} | {hi.energy / lo.energy:.1f} |"
+                )
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fgsf.envs import DMCEnv
+from fgsf.rl.envs import DMCEnv
 
 
 def make_sb3_sac(task: str, seed: int, learning_starts: int):  # type: ignore[no-untyped-def]
@@ -17,7 +17,9 @@ def make_sb3_sac(task: str, seed: int, learning_starts: int):  # type: ignore[no
     class DMCGym(gym.Env):
         def __init__(self) -> None:
             self.env = DMCEnv(task, seed)
-            self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.env.obs_dim,), np.float32)
+            self.observation_space = gym.spaces.Box(
+                -np.inf, np.inf, (self.env.obs_dim,), np.float32
+            )
             self.action_space = gym.spaces.Box(-1.0, 1.0, (self.env.act_dim,), np.float32)
 
         def reset(self, *, seed=None, options=None):  # type: ignore[no-untyped-def]
@@ -27,7 +29,19 @@ def make_sb3_sac(task: str, seed: int, learning_starts: int):  # type: ignore[no
             s = self.env.step(action)
             return s.obs, s.reward, s.terminated, s.truncated, {}
 
-    return SAC("MlpPolicy", DMCGym(), learning_rate=3e-4, buffer_size=1_000_000,
-               learning_starts=learning_starts, batch_size=256, tau=0.005, gamma=0.99,
-               train_freq=1, gradient_steps=1, policy_kwargs={"net_arch": [256, 256]},
-               seed=seed, device="cpu", verbose=0)
+    return SAC(
+        "MlpPolicy",
+        DMCGym(),
+        learning_rate=3e-4,
+        buffer_size=1_000_000,
+        learning_starts=learning_starts,
+        batch_size=256,
+        tau=0.005,
+        gamma=0.99,
+        train_freq=1,
+        gradient_steps=1,
+        policy_kwargs={"net_arch": [256, 256]},
+        seed=seed,
+        device="cpu",
+        verbose=0,
+    )

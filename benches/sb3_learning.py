@@ -28,7 +28,7 @@ IMPLS = ("fgsf", "sb3")
 def _sb3_curve(args: argparse.Namespace, seed: int) -> list[tuple[int, float]]:
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from fgsf.envs import DMCEnv
+    from fgsf.rl.envs import DMCEnv
     from sb3_gym import make_sb3_sac
 
     eval_env, curve = DMCEnv(args.task, seed + 1), []
@@ -52,16 +52,26 @@ def _sb3_curve(args: argparse.Namespace, seed: int) -> list[tuple[int, float]]:
 
 
 def _fgsf_curve(args: argparse.Namespace, seed: int) -> list[tuple[int, float]]:
-    from fgsf.config import TrainConfig
-    from fgsf.results import RunRecord, eval_curve
-    from fgsf.metrics import read_metrics
-    from fgsf.train import Trainer
+    from fgsf.rl.config import TrainConfig
+    from fgsf.rl.metrics import read_metrics
+    from fgsf.rl.train import Trainer
+    from fgsf.study.results import RunRecord, eval_curve
 
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = TrainConfig(task=args.task, method="sac", seed=seed, steps=args.steps,
-                          learning_starts=args.learning_starts, eval_every=args.eval_every,
-                          eval_episodes=args.eval_episodes, log_every=args.eval_every,
-                          checkpoint_every=10**9, torch_threads=1, tensorboard=False, out=tmp)
+        cfg = TrainConfig(
+            task=args.task,
+            method="sac",
+            seed=seed,
+            steps=args.steps,
+            learning_starts=args.learning_starts,
+            eval_every=args.eval_every,
+            eval_episodes=args.eval_episodes,
+            log_every=args.eval_every,
+            checkpoint_every=10**9,
+            torch_threads=1,
+            tensorboard=False,
+            out=tmp,
+        )
         Trainer(cfg, progress=False).run()
         record = RunRecord("", cfg, read_metrics(cfg.run_dir() / "metrics.csv"), True)
         steps, returns = eval_curve(record)
@@ -81,7 +91,9 @@ def _run(job: tuple[argparse.Namespace, str, int]) -> Path:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--task", default="walker-stand")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
@@ -92,15 +104,25 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=2)
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    jobs = [(args, impl, seed) for seed in args.seeds for impl in IMPLS
-            if not (args.out / f"{impl}-seed{seed}.json").exists()]
+    jobs = [
+        (args, impl, seed)
+        for seed in args.seeds
+        for impl in IMPLS
+        if not (args.out / f"{impl}-seed{seed}.json").exists()
+    ]
     with ProcessPoolExecutor(args.jobs) as pool:
         for path in pool.map(_run, jobs):
             print(f"wrote {path}", file=sys.stderr, flush=True)
-    curves = {impl: [json.loads((args.out / f"{impl}-seed{s}.json").read_text())["curve"] for s in args.seeds]
-              for impl in IMPLS}
+    curves = {
+        impl: [
+            json.loads((args.out / f"{impl}-seed{s}.json").read_text())["curve"] for s in args.seeds
+        ]
+        for impl in IMPLS
+    }
     steps = [s for s, _ in curves["fgsf"][0]]
-    print(f"# {args.task}, {args.steps} steps, seeds {args.seeds}: evaluation return per seed (mean)")
+    print(
+        f"# {args.task}, {args.steps} steps, seeds {args.seeds}: evaluation return per seed (mean)"
+    )
     print("| step | " + " | ".join(IMPLS) + " |")
     print("|---|" + "---|" * len(IMPLS))
     for i, step in enumerate(steps):

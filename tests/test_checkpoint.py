@@ -7,12 +7,16 @@ import pickle
 import pytest
 import torch
 
-from fgsf import checkpoint
+from fgsf.rl import checkpoint
 
 
 def payload(step: int) -> dict[str, object]:
-    return {"format": checkpoint.FORMAT, "step": step, "weights": torch.full((100,), float(step)),
-            "nested": {"list": [1, 2.5, None], "big": 2**70}}
+    return {
+        "format": checkpoint.FORMAT,
+        "step": step,
+        "weights": torch.full((100,), float(step)),
+        "nested": {"list": [1, 2.5, None], "big": 2**70},
+    }
 
 
 def test_round_trip_and_only_the_newest_two_kept(tmp_path):
@@ -36,7 +40,10 @@ def test_damaged_checkpoint_is_named_and_the_previous_one_survives(tmp_path, dam
     else:
         data[len(data) // 2] ^= 0xFF
     newest.write_bytes(bytes(data))
-    with pytest.raises(checkpoint.CheckpointError, match=rf"{newest.name} is corrupted.*step_000000010.pt \(step 10\) is intact"):
+    with pytest.raises(
+        checkpoint.CheckpointError,
+        match=rf"{newest.name} is corrupted.*step_000000010.pt \(step 10\) is intact",
+    ):
         checkpoint.load_latest(tmp_path)
     newest.unlink()  # what the message says to do: the previous checkpoint then loads
     assert checkpoint.load_latest(tmp_path)["step"] == 10
@@ -52,8 +59,11 @@ def test_pickled_objects_are_refused(tmp_path):
     torch.save({"format": checkpoint.FORMAT, "evil": Evil()}, path)
     # Re-register the file's hash, as a tampered run directory would carry it.
     index = tmp_path / "checkpoints" / "LATEST.json"
-    index.write_text(index.read_text().replace(
-        index.read_text().split('"sha256": "')[1].split('"')[0], checkpoint._sha256(path)))
+    index.write_text(
+        index.read_text().replace(
+            index.read_text().split('"sha256": "')[1].split('"')[0], checkpoint._sha256(path)
+        )
+    )
     with pytest.raises(checkpoint.CheckpointError, match="cannot be read"):
         checkpoint.load_latest(tmp_path)
     assert pickle.loads(pickle.dumps(1)) == 1

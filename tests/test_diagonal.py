@@ -68,7 +68,9 @@ def test_bad_batch_changes_nothing():
     bad = torch.ones(100)
     bad[17] = float("nan")
     params = torch.zeros(100)
-    with pytest.raises(ValueError, match="grads_sq must be finite and non-negative, got nan at flat index 17"):
+    with pytest.raises(
+        ValueError, match="grads_sq must be finite and non-negative, got nan at flat index 17"
+    ):
         fisher.update_(bad)
     with pytest.raises(ValueError, match="flat index 17"):
         fisher.update_scrub_(bad, params, 1e-3)

@@ -5,14 +5,25 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fgsf.envs import DMCEnv, task_names
+from fgsf.rl.envs import DMCEnv, task_names
 
 
 def test_task_names_cover_the_thesis_domains():
     names = task_names()
-    for task in ("cheetah-run", "walker-walk", "quadruped-run", "humanoid-run", "hopper-hop",
-                 "finger-spin", "reacher-hard", "pendulum-swingup", "acrobot-swingup",
-                 "swimmer-swimmer6", "fish-swim", "cartpole-balance"):
+    for task in (
+        "cheetah-run",
+        "walker-walk",
+        "quadruped-run",
+        "humanoid-run",
+        "hopper-hop",
+        "finger-spin",
+        "reacher-hard",
+        "pendulum-swingup",
+        "acrobot-swingup",
+        "swimmer-swimmer6",
+        "fish-swim",
+        "cartpole-balance",
+    ):
         assert task in names
 
 
@@ -21,8 +32,10 @@ def test_unknown_task_lists_the_valid_ones():
         DMCEnv("cheetah-fly", 0)
 
 
-@pytest.mark.parametrize("task,obs_dim,act_dim", [("cheetah-run", 17, 6), ("reacher-hard", 6, 2),
-                                                   ("quadruped-run", 78, 12)])
+@pytest.mark.parametrize(
+    "task,obs_dim,act_dim",
+    [("cheetah-run", 17, 6), ("reacher-hard", 6, 2), ("quadruped-run", 78, 12)],
+)
 def test_flat_observations_and_actions(task, obs_dim, act_dim):
     env = DMCEnv(task, 0)
     assert (env.obs_dim, env.act_dim) == (obs_dim, act_dim)

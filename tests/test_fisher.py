@@ -6,10 +6,10 @@ import pytest
 import torch
 from torch import nn
 
-from fgsf.config import TrainConfig
 from fgsf.fisher import LayerTape, sum_grad_squared
-from fgsf.replay import Batch
-from fgsf.sac import SAC
+from fgsf.rl.config import TrainConfig
+from fgsf.rl.replay import Batch
+from fgsf.rl.sac import SAC
 
 
 def reference(model: nn.Module, inputs: tuple, per_sample_loss) -> torch.Tensor:
@@ -18,7 +18,9 @@ def reference(model: nn.Module, inputs: tuple, per_sample_loss) -> torch.Tensor:
     losses = per_sample_loss(model(*inputs))
     total = [torch.zeros_like(p) for p in params]
     for i in range(losses.shape[0]):
-        for t, g in zip(total, torch.autograd.grad(losses[i], params, retain_graph=True), strict=True):
+        for t, g in zip(
+            total, torch.autograd.grad(losses[i], params, retain_graph=True), strict=True
+        ):
             t += g.square()
     return torch.cat([t.reshape(-1) for t in total])
 
@@ -50,12 +52,24 @@ class StateAction(nn.Module):
         return self.net(torch.cat([s, a], -1))
 
 
-@pytest.mark.parametrize("make,inputs", [
-    (lambda: nn.Sequential(nn.Linear(5, 16), nn.ReLU(), nn.LayerNorm(16), nn.Linear(16, 3)), (5,)),
-    (lambda: nn.Sequential(nn.Linear(5, 8), nn.Tanh(), nn.Linear(8, 8, bias=False), nn.Linear(8, 3)), (5,)),
-    (StateAction, (4, 3)),
-    (Custom, (5,)),
-], ids=["linear-layernorm", "no-bias", "two-inputs", "fallback"])
+@pytest.mark.parametrize(
+    "make,inputs",
+    [
+        (
+            lambda: nn.Sequential(nn.Linear(5, 16), nn.ReLU(), nn.LayerNorm(16), nn.Linear(16, 3)),
+            (5,),
+        ),
+        (
+            lambda: nn.Sequential(
+                nn.Linear(5, 8), nn.Tanh(), nn.Linear(8, 8, bias=False), nn.Linear(8, 3)
+            ),
+            (5,),
+        ),
+        (StateAction, (4, 3)),
+        (Custom, (5,)),
+    ],
+    ids=["linear-layernorm", "no-bias", "two-inputs", "fallback"],
+)
 def test_matches_per_sample_gradients(make, inputs):
     torch.manual_seed(0)
     model = make()
@@ -85,23 +99,29 @@ def test_tape_refuses_what_its_rule_does_not_cover():
 def test_sac_critic_and_actor_fisher_match_their_definitions(kind):
     torch.manual_seed(3)
     cfg = TrainConfig(hidden=(16, 16), fisher=kind)
-    agent = SAC(5, 2, cfg, torch.device("cpu"))
+    agent = SAC(5, 2, cfg.agent_config(), torch.device("cpu"))
     B = 32
-    batch = Batch(torch.randn(B, 5), torch.rand(B, 2) * 2 - 1, torch.randn(B), torch.randn(B, 5),
-                  torch.zeros(B))
+    batch = Batch(
+        torch.randn(B, 5),
+        torch.rand(B, 2) * 2 - 1,
+        torch.randn(B),
+        torch.randn(B, 5),
+        torch.zeros(B),
+    )
     rng_state = torch.get_rng_state()
     critic_f, actor_f = agent.fisher(batch)
     torch.set_rng_state(rng_state)
     # Replay the same draws in the same order: the TD target's next actions, the actor's
     # sampled actions, then the critic's output gradients.
     y = agent._td_target(batch)
-    q1, q2 = agent.critic(batch.obs, batch.action)
-    _, _, u, _, _ = agent.actor.sample(batch.obs)
+    critic, actor = agent.critic.module, agent.actor.module
+    q1, q2 = critic(batch.obs, batch.action)
+    _, _, u, _, _ = actor.sample(batch.obs)
     g1, g2 = agent._critic_output_grads(q1, q2, y, kind)
-    want = reference(agent.critic, (batch.obs, batch.action),
-                     lambda out: out[0] * g1 + out[1] * g2) / B
+    want = reference(critic, (batch.obs, batch.action), lambda out: out[0] * g1 + out[1] * g2) / B
     assert_close(critic_f, want)
 
-    want_actor = reference(agent.actor, (batch.obs,),
-                           lambda out: agent.actor.gaussian_log_prob(u.detach(), *out)) / B
+    want_actor = (
+        reference(actor, (batch.obs,), lambda out: actor.gaussian_log_prob(u.detach(), *out)) / B
+    )
     assert_close(actor_f, want_actor)

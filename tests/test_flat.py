@@ -11,8 +11,14 @@ import fgsf
 
 def mlp(seed: int = 0) -> nn.Module:
     torch.manual_seed(seed)
-    return nn.Sequential(nn.Linear(11, 64), nn.ReLU(), nn.LayerNorm(64), nn.Linear(64, 64),
-                         nn.Tanh(), nn.Linear(64, 3))
+    return nn.Sequential(
+        nn.Linear(11, 64),
+        nn.ReLU(),
+        nn.LayerNorm(64),
+        nn.Linear(64, 64),
+        nn.Tanh(),
+        nn.Linear(64, 3),
+    )
 
 
 def batch(seed: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -70,7 +76,9 @@ def test_state_dict_round_trip_keeps_the_views():
     source, net = mlp(1), mlp(2)
     flat = fgsf.flatten_parameters(net)
     net.load_state_dict(source.state_dict())
-    assert torch.equal(flat.params, torch.cat([p.detach().reshape(-1) for p in source.parameters()]))
+    assert torch.equal(
+        flat.params, torch.cat([p.detach().reshape(-1) for p in source.parameters()])
+    )
     restored = mlp(3)
     restored.load_state_dict(net.state_dict())
     x, _ = batch(0)
@@ -91,7 +99,9 @@ def test_replaced_gradients_fail_loudly():
     opt = torch.optim.Adam(net.parameters())
     opt.zero_grad()  # set_to_none=True by default: the .grad views are dropped
     loss(net, 0).backward()
-    with pytest.raises(RuntimeError, match=r"'0.weight'.*\.grad is no longer a view.*set_to_none=False"):
+    with pytest.raises(
+        RuntimeError, match=r"'0.weight'.*\.grad is no longer a view.*set_to_none=False"
+    ):
         _ = flat.grads
     opt.zero_grad(set_to_none=False)
 

@@ -1,4 +1,4 @@
-"""The interquartile mean and its bootstrap interval (fgsf.intervals)."""
+"""The interquartile mean and its bootstrap interval (fgsf.study.intervals)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from fgsf.intervals import bootstrap_interval, iqm
+from fgsf.study.intervals import bootstrap_interval, iqm
 
 
 def test_iqm_is_the_mean_of_the_middle_half():
@@ -31,6 +31,8 @@ def test_interval_covers_the_centre_about_as_often_as_it_claims():
     # under-covers a little at n = 10 (measured: 89.8% here for a nominal 95%); the binomial
     # standard error over 400 trials is 1.5%, so [0.85, 0.99] fails only if the interval is wrong.
     rng = np.random.default_rng(11)
-    covered = [bootstrap_interval(list(rng.standard_normal(10)), reps=2000, seed=i) for i in range(400)]
+    covered = [
+        bootstrap_interval(list(rng.standard_normal(10)), reps=2000, seed=i) for i in range(400)
+    ]
     rate = np.mean([c["low"] <= 0.0 <= c["high"] for c in covered])
     assert 0.85 <= rate <= 0.99, rate

@@ -6,10 +6,10 @@ import math
 
 import torch
 
-from fgsf.config import TrainConfig
-from fgsf.interventions import make_intervention
-from fgsf.replay import Batch
-from fgsf.sac import SAC
+from fgsf.rl.config import TrainConfig
+from fgsf.rl.methods import make_intervention
+from fgsf.rl.replay import Batch
+from fgsf.rl.sac import SAC, FisherRequest
 
 CPU = torch.device("cpu")
 
@@ -17,21 +17,26 @@ CPU = torch.device("cpu")
 def setup(**cfg: object) -> tuple[SAC, object, TrainConfig]:
     torch.manual_seed(0)
     config = TrainConfig(hidden=(32, 32), **cfg)
-    return SAC(6, 2, config, CPU), make_intervention(config), config
+    return SAC(6, 2, config.agent_config(), CPU), make_intervention(config), config
 
 
 def batch(seed: int) -> Batch:
     g = torch.Generator().manual_seed(seed)
-    return Batch(torch.randn(64, 6, generator=g), torch.rand(64, 2, generator=g) * 2 - 1,
-                 torch.randn(64, generator=g), torch.randn(64, 6, generator=g), torch.zeros(64))
+    return Batch(
+        torch.randn(64, 6, generator=g),
+        torch.rand(64, 2, generator=g) * 2 - 1,
+        torch.randn(64, generator=g),
+        torch.randn(64, 6, generator=g),
+        torch.zeros(64),
+    )
 
 
 def run_updates(agent: SAC, intervention, n: int) -> list[list[str]]:
     changed = []
     for i in range(1, n + 1):
-        want_c, want_a = intervention.wants_fisher(i)
-        result = agent.update(batch(i), update_target=True, critic_fisher=want_c, actor_fisher=want_a)
-        changed.append(intervention.after_update(agent, result, i))
+        result = agent.update(batch(i), update_target=True, fisher=intervention.wants_fisher(i))
+        fishers = intervention.fisher(agent, result)
+        changed.append(intervention.after_update(agent, result, fishers, i))
     return changed
 
 
@@ -44,18 +49,22 @@ def test_sac_does_nothing():
 def test_reset_builds_a_brand_new_agent_on_schedule():
     agent, intervention, _ = setup(method="reset", reset_every=100)
     run_updates(agent, intervention, 3)
-    old = (agent.actor_flat.params.clone(), agent.critic_flat.params.clone(), agent.alpha)
+    old = (agent.actor.flat.params.clone(), agent.critic.flat.params.clone(), agent.alpha)
     assert not intervention.after_env_step(agent, 99)
     assert intervention.after_env_step(agent, 100)
-    assert not torch.equal(agent.actor_flat.params, old[0])
-    assert not torch.equal(agent.critic_flat.params, old[1])
-    assert torch.equal(agent.critic_flat.params, agent.target_flat.params)
+    assert not torch.equal(agent.actor.flat.params, old[0])
+    assert not torch.equal(agent.critic.flat.params, old[1])
+    assert torch.equal(agent.critic.flat.params, agent.critic.target_flat.params)
     assert agent.alpha == 1.0 and old[2] != 1.0
-    assert agent.critic_opt.state_dict()["state"] == {}  # optimiser state is gone too
+    assert agent.critic.optimizer.state_dict()["state"] == {}  # optimiser state is gone too
 
 
 def test_fgsf_scrubs_every_n_updates_only_the_chosen_networks():
-    for scrub, networks in (("both", ["critic", "actor"]), ("critic", ["critic"]), ("actor", ["actor"])):
+    for scrub, networks in (
+        ("both", ["critic", "actor"]),
+        ("critic", ["critic"]),
+        ("actor", ["actor"]),
+    ):
         agent, intervention, _ = setup(method="fgsf", scrub=scrub, scrub_every=5, max_std=0.01)
         changed = run_updates(agent, intervention, 10)
         assert [i + 1 for i, c in enumerate(changed) if c] == [5, 10]
@@ -65,20 +74,24 @@ def test_fgsf_scrubs_every_n_updates_only_the_chosen_networks():
 
 
 def test_fgsf_noise_is_the_fisher_shaped_scrub():
-    agent, intervention, cfg = setup(method="fgsf", scrub="critic", scrub_every=1, max_std=0.05, lam=1e-3)
+    agent, intervention, cfg = setup(
+        method="fgsf", scrub="critic", scrub_every=1, max_std=0.05, lam=1e-3
+    )
     import fgsf
 
-    result = agent.update(batch(0), update_target=True, critic_fisher=True)
-    before = agent.critic_flat.params.clone()
+    result = agent.update(batch(0), update_target=True, fisher=FisherRequest(critic=True))
+    fishers = intervention.fisher(agent, result)
+    before = agent.critic.flat.params.clone()
     fgsf.manual_seed(9)
-    intervention.after_update(agent, result, 1)
-    delta = agent.critic_flat.params - before
+    intervention.after_update(agent, result, fishers, 1)
+    delta = agent.critic.flat.params - before
     twin = before.clone()
     fgsf.manual_seed(9)
     # The harness's default law: relative, per weight and bias tensor of the critic.
-    fgsf.scrub_(twin, result.critic_fisher, cfg.lam, segments=agent.critic_flat.segments(),
-                **cfg.law_options())
-    assert torch.equal(agent.critic_flat.params, twin)
+    fgsf.scrub_(
+        twin, fishers["critic"], cfg.lam, segments=agent.critic.flat.segments(), **cfg.law_options()
+    )
+    assert torch.equal(agent.critic.flat.params, twin)
     assert float(delta.abs().max()) <= 0.05 * 6  # capped std: no draw beyond 6 sigma here
     assert intervention.last["critic"]["capped"] < 1  # the Fisher, not the cap, sets most stds
 
@@ -87,26 +100,38 @@ def test_kfac_scrub_is_the_kronecker_fisher_scrub_at_the_scheduled_lambda():
     import fgsf
     from fgsf.kronecker import KroneckerFisher
 
-    agent, intervention, cfg = setup(method="fgsf", scrub="critic", scrub_every=1, fisher_structure="kfac",
-                                     lam=1e-4, lam_schedule="adaptive", kfac_every=1)
-    twin_kf = KroneckerFisher(agent.critic, decay=cfg.kfac_decay)
+    agent, intervention, cfg = setup(
+        method="fgsf",
+        scrub="critic",
+        scrub_every=1,
+        fisher_structure="kfac",
+        lam=1e-4,
+        lam_schedule="adaptive",
+        kfac_every=1,
+    )
+    twin_kf = KroneckerFisher(agent.critic.module, decay=cfg.kfac_decay)
     for i in (1, 2):
-        result = agent.update(batch(i), update_target=True, critic_fisher=True)
-        before = agent.critic_flat.params.clone()
+        result = agent.update(batch(i), update_target=True, fisher=FisherRequest(critic=True))
+        before = agent.critic.flat.params.clone()
         fgsf.manual_seed(i)
-        assert intervention.after_update(agent, result, i) == ["critic"]
+        assert intervention.fisher(agent, result) == {}  # K-FAC takes the layers themselves
+        assert intervention.after_update(agent, result, {}, i) == ["critic"]
         twin = before.clone()
-        twin_kf.update_(result.critic_layers)
+        twin_kf.update_(result.critic.layers)
         fgsf.manual_seed(i)
         trace = twin_kf.scrub_(twin, intervention.lam, **cfg.law_options())
-        assert torch.equal(agent.critic_flat.params, twin)
-    assert intervention.schedule.seen == 2 and intervention.schedule.history[-1] == math.log10(trace)
+        assert torch.equal(agent.critic.flat.params, twin)
+    assert intervention.schedule.seen == 2 and intervention.schedule.history[-1] == math.log10(
+        trace
+    )
     state = intervention.state_dict()
     assert set(state) == {"last", "energy", "schedule", "kfac"} and set(state["kfac"]) == {"critic"}
 
 
 def test_kfac_samples_its_factors_every_kfac_every_scrubs_and_scrubs_every_time():
-    agent, intervention, _ = setup(method="fgsf", scrub_every=2, fisher_structure="kfac", kfac_every=3)
+    agent, intervention, _ = setup(
+        method="fgsf", scrub_every=2, fisher_structure="kfac", kfac_every=3
+    )
     wanted = [i for i in range(1, 21) if intervention.wants_fisher(i) != (False, False)]
     assert wanted == [2, 8, 14, 20]  # scrubs 1, 4, 7, 10 of those at updates 2, 4, ..., 20
     changed = run_updates(agent, intervention, 20)
@@ -117,16 +142,16 @@ def test_kfac_samples_its_factors_every_kfac_every_scrubs_and_scrubs_every_time(
 def test_gaussian_variance_follows_the_parameter_mean():
     agent, intervention, _ = setup(method="gaussian", scrub="critic", scrub_every=1)
     result = agent.update(batch(0), update_target=True)
-    before = agent.critic_flat.params.clone()
-    intervention.after_update(agent, result, 1)
-    delta = agent.critic_flat.params - before
+    before = agent.critic.flat.params.clone()
+    intervention.after_update(agent, result, {}, 1)
+    delta = agent.critic.flat.params - before
     want_std = math.sqrt(0.001 * abs(float(before.mean(dtype=torch.float64))))
     n = delta.numel()
     # The sample std of n normal draws is within 5 standard errors (std / sqrt(2n)).
     assert abs(float(delta.std()) - want_std) < 5 * want_std / math.sqrt(2 * n)
 
     agent, intervention, _ = setup(method="gaussian", noise_std=0.02, scrub="actor", scrub_every=1)
-    before = agent.actor_flat.params.clone()
-    intervention.after_update(agent, agent.update(batch(0), update_target=True), 1)
-    delta = agent.actor_flat.params - before
+    before = agent.actor.flat.params.clone()
+    intervention.after_update(agent, agent.update(batch(0), update_target=True), {}, 1)
+    delta = agent.actor.flat.params - before
     assert abs(float(delta.std()) - 0.02) < 5 * 0.02 / math.sqrt(2 * delta.numel()) + 1e-3

@@ -6,7 +6,6 @@ for correct noise); seeds are fixed, so every run checks the same draws.
 
 from __future__ import annotations
 
-import hashlib
 import os
 import subprocess
 import sys
@@ -41,8 +40,9 @@ def check_moments(noise: np.ndarray, std: np.ndarray) -> None:
     assert np.all(np.abs(var / std**2 - 1) < 5 * np.sqrt(2 / M)), (var, std**2)
 
 
-@pytest.mark.parametrize("kwargs", [{}, {"sigma": 2.0, "damping": 1e-4}, {"power": -0.5},
-                                    {"max_std": 0.01}])
+@pytest.mark.parametrize(
+    "kwargs", [{}, {"sigma": 2.0, "damping": 1e-4}, {"power": -0.5}, {"max_std": 0.01}]
+)
 def test_noise_follows_the_fisher(kwargs):
     lam = 5e-7
     params = torch.zeros(len(LEVELS) * M)
@@ -67,7 +67,8 @@ def test_torch_path_agrees_in_distribution():
 def test_returns_float64_trace():
     g = torch.rand(10_001) * 1e6
     assert fgsf.scrub_(torch.zeros_like(g), g, 1e-9, seed=0) == pytest.approx(
-        float(g.double().sum()), rel=1e-13)
+        float(g.double().sum()), rel=1e-13
+    )
 
 
 def test_zero_lam_is_bit_for_bit_identity():
@@ -121,8 +122,13 @@ def test_bit_identical_for_any_thread_count():
     digests = set()
     for rayon, torch_threads in [(1, 1), (2, 1), (2, 2), (1, 2)]:
         env = {**os.environ, "RAYON_NUM_THREADS": str(rayon)}
-        out = subprocess.run([sys.executable, "-c", DIGEST_SCRIPT, str(torch_threads)], env=env,
-                             check=True, capture_output=True, text=True)
+        out = subprocess.run(
+            [sys.executable, "-c", DIGEST_SCRIPT, str(torch_threads)],
+            env=env,
+            check=True,
+            capture_output=True,
+            text=True,
+        )
         digests.add(out.stdout.strip())
     assert len(digests) == 1, digests
 
@@ -143,43 +149,119 @@ def test_set_num_threads_in_process():
 
 # --- bad input: a clear error naming the argument, and params untouched -------------------
 
+
 def _storage_views():
     buf = torch.ones(20)
     return buf[:10], buf[5:15]
 
 
-BAD = [
-    ("numel", lambda: (torch.zeros(10), torch.ones(11)), {}, ValueError, "grads_sq has 11"),
-    ("dtype", lambda: (torch.zeros(10), torch.ones(10, dtype=torch.float64)), {}, TypeError,
-     "grads_sq must be float32"),
-    ("params dtype", lambda: (torch.zeros(10, dtype=torch.float16), torch.ones(10)), {}, TypeError,
-     "params must be float32"),
-    ("numpy float64", lambda: (np.zeros(10), np.ones(10, np.float32)), {}, TypeError, "params must be float32"),
-    ("non-contiguous", lambda: (torch.zeros(20)[::2], torch.ones(10)), {}, ValueError,
-     "params must be contiguous"),
-    ("same tensor", lambda: (lambda t: (t, t))(torch.ones(10)), {}, ValueError, "share memory"),
-    ("two views", _storage_views, {}, ValueError, "share memory"),
-    ("read-only", lambda: ((lambda a: (a.setflags(write=False), a)[1])(np.zeros(10, np.float32)),
-                           np.ones(10, np.float32)), {}, ValueError, "params is read-only"),
-    ("device", lambda: (torch.zeros(10), torch.ones(10, device="meta")), {}, ValueError,
-     "grads_sq is on meta"),
-    ("type", lambda: ([0.0] * 10, torch.ones(10)), {}, TypeError, "params must be a torch.Tensor"),
-    ("nan entry", lambda: (torch.zeros(10), torch.tensor([1.0] * 9 + [float("nan")])), {}, ValueError,
-     "grads_sq must be finite and non-negative, got nan at flat index 9"),
-    ("inf entry", lambda: (torch.zeros(10), torch.tensor([float("inf")] + [1.0] * 9)), {}, ValueError,
-     "at flat index 0"),
-    ("negative entry", lambda: (torch.zeros(10), torch.tensor([1.0] * 4 + [-1e-3] + [1.0] * 5)), {},
-     ValueError, "got -0.001"),
-] + [
-    (f"{name}={value}", lambda: (torch.zeros(10), torch.ones(10)), {name: value}, ValueError, name)
-    for name, value in [("lam", -1.0), ("lam", float("nan")), ("lam", float("inf")),
-                        ("sigma", -1.0), ("sigma", float("nan")), ("sigma", float("inf")),
-                        ("damping", -1e-8), ("damping", float("nan")), ("damping", float("inf")),
-                        ("max_std", 0.0), ("max_std", -0.1), ("power", 1.0)]
-] + [
-    ("lam type", lambda: (torch.zeros(10), torch.ones(10)), {"lam": "big"}, TypeError, "lam"),
-    ("seed type", lambda: (torch.zeros(10), torch.ones(10)), {"seed": 1.5}, TypeError, "seed"),
-]
+BAD = (
+    [
+        ("numel", lambda: (torch.zeros(10), torch.ones(11)), {}, ValueError, "grads_sq has 11"),
+        (
+            "dtype",
+            lambda: (torch.zeros(10), torch.ones(10, dtype=torch.float64)),
+            {},
+            TypeError,
+            "grads_sq must be float32",
+        ),
+        (
+            "params dtype",
+            lambda: (torch.zeros(10, dtype=torch.float16), torch.ones(10)),
+            {},
+            TypeError,
+            "params must be float32",
+        ),
+        (
+            "numpy float64",
+            lambda: (np.zeros(10), np.ones(10, np.float32)),
+            {},
+            TypeError,
+            "params must be float32",
+        ),
+        (
+            "non-contiguous",
+            lambda: (torch.zeros(20)[::2], torch.ones(10)),
+            {},
+            ValueError,
+            "params must be contiguous",
+        ),
+        ("same tensor", lambda: (lambda t: (t, t))(torch.ones(10)), {}, ValueError, "share memory"),
+        ("two views", _storage_views, {}, ValueError, "share memory"),
+        (
+            "read-only",
+            lambda: (
+                (lambda a: (a.setflags(write=False), a)[1])(np.zeros(10, np.float32)),
+                np.ones(10, np.float32),
+            ),
+            {},
+            ValueError,
+            "params is read-only",
+        ),
+        (
+            "device",
+            lambda: (torch.zeros(10), torch.ones(10, device="meta")),
+            {},
+            ValueError,
+            "grads_sq is on meta",
+        ),
+        (
+            "type",
+            lambda: ([0.0] * 10, torch.ones(10)),
+            {},
+            TypeError,
+            "params must be a torch.Tensor",
+        ),
+        (
+            "nan entry",
+            lambda: (torch.zeros(10), torch.tensor([1.0] * 9 + [float("nan")])),
+            {},
+            ValueError,
+            "grads_sq must be finite and non-negative, got nan at flat index 9",
+        ),
+        (
+            "inf entry",
+            lambda: (torch.zeros(10), torch.tensor([float("inf")] + [1.0] * 9)),
+            {},
+            ValueError,
+            "at flat index 0",
+        ),
+        (
+            "negative entry",
+            lambda: (torch.zeros(10), torch.tensor([1.0] * 4 + [-1e-3] + [1.0] * 5)),
+            {},
+            ValueError,
+            "got -0.001",
+        ),
+    ]
+    + [
+        (
+            f"{name}={value}",
+            lambda: (torch.zeros(10), torch.ones(10)),
+            {name: value},
+            ValueError,
+            name,
+        )
+        for name, value in [
+            ("lam", -1.0),
+            ("lam", float("nan")),
+            ("lam", float("inf")),
+            ("sigma", -1.0),
+            ("sigma", float("nan")),
+            ("sigma", float("inf")),
+            ("damping", -1e-8),
+            ("damping", float("nan")),
+            ("damping", float("inf")),
+            ("max_std", 0.0),
+            ("max_std", -0.1),
+            ("power", 1.0),
+        ]
+    ]
+    + [
+        ("lam type", lambda: (torch.zeros(10), torch.ones(10)), {"lam": "big"}, TypeError, "lam"),
+        ("seed type", lambda: (torch.zeros(10), torch.ones(10)), {"seed": 1.5}, TypeError, "seed"),
+    ]
+)
 
 
 def _cases():
@@ -195,8 +277,11 @@ def _cases():
 @pytest.mark.parametrize("make,kwargs,exc,message,path", list(_cases()))
 def test_bad_input_is_refused_and_params_untouched(make, kwargs, exc, message, path):
     params, grads_sq = make()
-    before = params.clone() if isinstance(params, torch.Tensor) else (
-        params.copy() if isinstance(params, np.ndarray) else list(params))
+    before = (
+        params.clone()
+        if isinstance(params, torch.Tensor)
+        else (params.copy() if isinstance(params, np.ndarray) else list(params))
+    )
     kwargs = {"lam": 1e-3, "seed": 0, **kwargs}
     scrub = fgsf.scrub_ if path == "native" else scrub_torch_
     with pytest.raises(exc, match=message.replace("(", r"\(")):
@@ -215,14 +300,29 @@ def test_native_module_refuses_bad_arrays_itself():
     with pytest.raises(ValueError, match="share memory"):
         _native.scrub_(buf[:10], buf[5:15], 1e-3, 1.0, 1e-8, -0.25, None, None, [], 0, False)
     with pytest.raises(TypeError, match="params must be a 1-D float32"):
-        _native.scrub_(np.zeros(10), np.zeros(10, np.float32), 1e-3, 1.0, 1e-8, -0.25, None, None, [], 0, False)
+        _native.scrub_(
+            np.zeros(10), np.zeros(10, np.float32), 1e-3, 1.0, 1e-8, -0.25, None, None, [], 0, False
+        )
     ro = np.zeros(10, np.float32)
     ro.setflags(write=False)
     with pytest.raises(ValueError, match="read-only"):
-        _native.scrub_(ro, np.ones(10, np.float32), 1e-3, 1.0, 1e-8, -0.25, None, None, [], 0, False)
+        _native.scrub_(
+            ro, np.ones(10, np.float32), 1e-3, 1.0, 1e-8, -0.25, None, None, [], 0, False
+        )
     with pytest.raises(ValueError, match="contiguous"):
-        _native.scrub_(np.zeros(20, np.float32)[::2], np.ones(10, np.float32), 1e-3, 1.0, 1e-8,
-                       -0.25, None, None, [], 0, False)
+        _native.scrub_(
+            np.zeros(20, np.float32)[::2],
+            np.ones(10, np.float32),
+            1e-3,
+            1.0,
+            1e-8,
+            -0.25,
+            None,
+            None,
+            [],
+            0,
+            False,
+        )
 
 
 def test_gil_is_released_during_a_long_scrub():

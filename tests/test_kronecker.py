@@ -50,11 +50,15 @@ def test_factors_and_trace_identity() -> None:
 def test_root_matches_numpy_eigh() -> None:
     _, _, a, _ = _layer_and_factors(rows=4, cols=16)
     w, v = np.linalg.eigh(a + 1e-3 * np.eye(len(a)))
-    np.testing.assert_allclose(_native.kfac_root(a, 1e-3), (v * w**-0.25) @ v.T, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(
+        _native.kfac_root(a, 1e-3), (v * w**-0.25) @ v.T, rtol=1e-9, atol=1e-12
+    )
 
 
 @pytest.mark.parametrize("damping", [0.0, 1e-2])
-def test_noise_covariance_is_c2_times_the_inverse_square_root_of_the_kronecker_fisher(damping: float) -> None:
+def test_noise_covariance_is_c2_times_the_inverse_square_root_of_the_kronecker_fisher(
+    damping: float,
+) -> None:
     model, kf, a, g = _layer_and_factors()
     lam, sigma = 1e-4, 2.0
     c = (lam * sigma**2) ** 0.25
@@ -64,12 +68,14 @@ def test_noise_covariance_is_c2_times_the_inverse_square_root_of_the_kronecker_f
     fisher = np.kron(a + gamma_a * np.eye(len(a)), g + gamma_g * np.eye(len(g)))
     want = c**2 * _inv_sqrt(fisher)
     got = _noise_covariance(model, kf, lam, sigma=sigma, damping=damping)
-    # Sample covariance of 20000 Gaussian draws: each entry within a few σ_ij √(2/n) ≈ 1% of the scale.
+    # Sample covariance of 20000 Gaussian draws: each entry within a few σ_ij √(2/n) ≈ 1% of
+    # the scale.
     assert np.abs(got - want).max() < 0.04 * np.abs(want).max()
 
 
-def _noise_covariance(model: nn.Module, kf: KroneckerFisher, lam: float, n: int = 20_000,
-                      **options: object) -> np.ndarray:
+def _noise_covariance(
+    model: nn.Module, kf: KroneckerFisher, lam: float, n: int = 20_000, **options: object
+) -> np.ndarray:
     """The sample covariance of vec([W b]) over n scrubs of a 3×4 layer from zero weights."""
     params = fgsf.flatten_parameters(model).params
     samples = np.empty((n, 15))
@@ -89,7 +95,9 @@ def test_relative_law_normalises_and_floors_each_factor() -> None:
         w, v = np.linalg.eigh(m * math.sqrt(n_samples) / (np.trace(m) / len(m)))
         return (v * np.maximum(w, math.sqrt(n_samples * floor))) @ v.T
 
-    assert np.linalg.eigvalsh(a / (np.trace(a) / len(a))).min() < math.sqrt(floor)  # the floor binds
+    assert np.linalg.eigvalsh(a / (np.trace(a) / len(a))).min() < math.sqrt(
+        floor
+    )  # the floor binds
     want = lam**0.5 * _inv_sqrt(np.kron(normalised(a), normalised(g)))
     got = _noise_covariance(model, kf, lam, law="relative", floor=floor, samples=n_samples)
     assert np.abs(got - want).max() < 0.04 * np.abs(want).max()
@@ -108,7 +116,10 @@ def test_the_cap_bounds_every_direction() -> None:
     assert kf.roots is not None
     c = lam**0.25
     for rg, ra in kf.roots:
-        top = np.linalg.eigvalsh(rg.double().numpy()).max() * np.linalg.eigvalsh(ra.double().numpy()).max()
+        top = (
+            np.linalg.eigvalsh(rg.double().numpy()).max()
+            * np.linalg.eigvalsh(ra.double().numpy()).max()
+        )
         assert c * top <= max_std * (1 + 1e-5)
 
 
@@ -155,11 +166,17 @@ def test_ema_factors() -> None:
     np.testing.assert_allclose(ema.A[0].numpy(), expected, rtol=1e-12)
 
 
-@pytest.mark.parametrize("corrupt, message", [
-    (lambda kf: kf.A[0].copy_(-torch.eye(5)), "factor A: factor must be positive semi-definite"),
-    (lambda kf: kf.G[0].fill_(math.nan), "factor G: factor must be finite"),
-    (lambda kf: kf.G[0].__setitem__((0, 1), 5.0), "factor G: factor must be symmetric"),
-])
+@pytest.mark.parametrize(
+    "corrupt, message",
+    [
+        (
+            lambda kf: kf.A[0].copy_(-torch.eye(5)),
+            "factor A: factor must be positive semi-definite",
+        ),
+        (lambda kf: kf.G[0].fill_(math.nan), "factor G: factor must be finite"),
+        (lambda kf: kf.G[0].__setitem__((0, 1), 5.0), "factor G: factor must be symmetric"),
+    ],
+)
 def test_bad_factors_are_errors_and_leave_the_weights_alone(corrupt, message: str) -> None:  # type: ignore[no-untyped-def]
     model, kf, _, _ = _layer_and_factors()
     params = fgsf.flatten_parameters(model).params

@@ -8,6 +8,7 @@ with probability above 1 - 1e-6 (fixed seeds).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -15,10 +16,10 @@ import pytest
 import torch
 
 import fgsf
-from fgsf.config import TrainConfig
-from fgsf.interventions import make_intervention
 from fgsf.kernels import scrub_torch_
-from fgsf.sac import SAC, UpdateResult
+from fgsf.rl.config import TrainConfig
+from fgsf.rl.methods import make_intervention
+from fgsf.rl.sac import SAC, NetworkUpdate, UpdateResult
 
 BIN = 2 ** (1 / 16)
 
@@ -27,13 +28,21 @@ def critic_like_fisher(seed: int = 0, n: int = 50_000) -> tuple[np.ndarray, list
     """Heavy-tailed entries over decades, 5% exact zeros, in four layers of different scales."""
     rng = np.random.default_rng(seed)
     ends = [2_000, 2_100, 40_000, n]
-    f = (rng.lognormal(-5, 2.5, n) * np.repeat([1.0, 30.0, 1e-2, 1e3], np.diff([0, *ends]))).astype(np.float32)
+    f = (rng.lognormal(-5, 2.5, n) * np.repeat([1.0, 30.0, 1e-2, 1e3], np.diff([0, *ends]))).astype(
+        np.float32
+    )
     f[rng.random(n) < 0.05] = 0
     return f, ends
 
 
-def relative_stds(f: np.ndarray, ends: list[int], lam: float, floor: float, samples: float,
-                  max_std: float | None = None) -> np.ndarray:
+def relative_stds(
+    f: np.ndarray,
+    ends: list[int],
+    lam: float,
+    floor: float,
+    samples: float,
+    max_std: float | None = None,
+) -> np.ndarray:
     out = []
     for seg in np.split(f.astype(np.float64), ends[:-1]):
         rel = seg / seg.mean() if seg.mean() > 0 else np.zeros_like(seg)
@@ -87,7 +96,8 @@ def test_scrub_with_stats_adds_the_same_noise_and_the_stds_it_reports() -> None:
     at_floor = stds >= stds.max() * (1 - 1e-6)
     m = at_floor.sum()
     assert np.mean(plain[at_floor].astype(np.float64) ** 2) / stds.max() ** 2 == pytest.approx(
-        1, abs=5 * math.sqrt(2 / m))
+        1, abs=5 * math.sqrt(2 / m)
+    )
     z = plain / stds
     assert np.var(z) == pytest.approx(1, abs=5 * math.sqrt(2 / z.size))
     assert stats.energy == pytest.approx(np.sum(stds**2), rel=1e-5)
@@ -103,17 +113,22 @@ def test_scrub_stats_writes_nothing_and_draws_no_stream() -> None:
     np.testing.assert_array_equal(f, before)
 
 
-@pytest.mark.parametrize(("kw", "message"), [
-    ({"law": "sqrt"}, "law must be one of absolute, relative"),
-    ({"law": "relative", "floor": -1.0}, "floor must be finite and >= 0"),
-    ({"law": "relative", "samples": 0.0}, "samples must be finite, > 0"),
-    ({"law": "relative", "segments": [10, 5, 20]}, "segments must not decrease"),
-    ({"law": "relative", "segments": [10]}, "segments must end at the buffer's length 20"),
-    ({"law": "relative", "floor": 0.0}, "floor must be large enough"),
-    ({"damping": 0.0}, "damping must be large enough"),
-])
+@pytest.mark.parametrize(
+    ("kw", "message"),
+    [
+        ({"law": "sqrt"}, "law must be one of absolute, relative"),
+        ({"law": "relative", "floor": -1.0}, "floor must be finite and >= 0"),
+        ({"law": "relative", "samples": 0.0}, "samples must be finite, > 0"),
+        ({"law": "relative", "segments": [10, 5, 20]}, "segments must not decrease"),
+        ({"law": "relative", "segments": [10]}, "segments must end at the buffer's length 20"),
+        ({"law": "relative", "floor": 0.0}, "floor must be large enough"),
+        ({"damping": 0.0}, "damping must be large enough"),
+    ],
+)
 @pytest.mark.parametrize("path", ["native", "torch"])
-def test_bad_law_arguments_are_refused_and_nothing_changes(kw: dict, message: str, path: str) -> None:
+def test_bad_law_arguments_are_refused_and_nothing_changes(
+    kw: dict, message: str, path: str
+) -> None:
     f = np.ones(20, np.float32)
     f[3] = 0.0  # a zero entry: infinite noise where nothing bounds it
     params = torch.full((20,), 0.5)
@@ -138,25 +153,28 @@ def test_diagonal_fisher_scrubs_with_the_relative_law_from_the_updated_estimate(
     assert_stats_match(stats, relative_stds(updated, ends, 5e-7, 1e-3, 1e6), updated)
 
 
-def _agent_and_result(cfg: TrainConfig) -> tuple[SAC, UpdateResult]:
+def _agent_and_result(cfg: TrainConfig) -> tuple[SAC, UpdateResult, dict[str, torch.Tensor]]:
     torch.manual_seed(0)
-    agent = SAC(5, 2, cfg, torch.device("cpu"))
+    agent = SAC(5, 2, cfg.agent_config(), torch.device("cpu"))
     rng = np.random.default_rng(0)
-    fishers = [torch.from_numpy(rng.lognormal(-5, 2, flat.numel).astype(np.float32))
-               for flat in (agent.critic_flat, agent.actor_flat)]
-    return agent, UpdateResult(0.0, 0.0, 1.0, critic_fisher=fishers[0], actor_fisher=fishers[1],
-                               critic_step_sq=2.0, actor_step_sq=0.5)
+    fishers = {
+        name: torch.from_numpy(rng.lognormal(-5, 2, net.flat.numel).astype(np.float32))
+        for name, net in agent.networks.items()
+    }
+    return agent, UpdateResult(NetworkUpdate(0.0, 2.0), NetworkUpdate(0.0, 0.5), 1.0), fishers
 
 
 def test_scrub_metrics_are_the_last_scrubs_figures_and_the_energy_ratio() -> None:
     cfg = TrainConfig(method="fgsf", hidden=(32, 32), scrub_every=1)
-    agent, result = _agent_and_result(cfg)
+    agent, result, fishers = _agent_and_result(cfg)
     fisherscrub = make_intervention(cfg)
     for update in (1, 2):
-        fisherscrub.after_update(agent, result, update)
+        fisherscrub.after_update(agent, result, fishers, update)
     row = fisherscrub.scrub_metrics({"critic": 4.0, "actor": 1.0})
-    for net, fisher, flat, step_sq in (("critic", result.critic_fisher, agent.critic_flat, 4.0),
-                                       ("actor", result.actor_fisher, agent.actor_flat, 1.0)):
+    for net, fisher, flat, step_sq in (
+        ("critic", fishers["critic"], agent.critic.flat, 4.0),
+        ("actor", fishers["actor"], agent.actor.flat, 1.0),
+    ):
         assert fisher is not None
         stds = relative_stds(fisher.numpy(), flat.segments(), cfg.lam, cfg.floor, cfg.samples)
         assert row[f"scrub_capped_{net}"] == pytest.approx(np.mean(stds >= stds.max() * (1 - 1e-6)))
@@ -165,27 +183,31 @@ def test_scrub_metrics_are_the_last_scrubs_figures_and_the_energy_ratio() -> Non
             assert want / BIN <= row[f"scrub_std_p{q}_{net}"] <= want * BIN
         # Two scrubs since the last row, over the optimiser's Σ‖Δθ‖² of the same updates.
         assert row[f"scrub_energy_{net}"] == pytest.approx(2 * np.sum(stds**2) / step_sq, rel=1e-5)
-    assert math.isnan(make_intervention(TrainConfig(method="sac")).scrub_metrics(
-        {"critic": 1.0, "actor": 1.0})["scrub_energy_critic"])
+    assert math.isnan(
+        make_intervention(TrainConfig(method="sac")).scrub_metrics({"critic": 1.0, "actor": 1.0})[
+            "scrub_energy_critic"
+        ]
+    )
 
 
 def test_matched_gaussian_adds_exactly_the_energy_fgsf_would() -> None:
     cfg = TrainConfig(method="gaussian", noise_match="fgsf", hidden=(32, 32), scrub_every=1)
-    agent, result = _agent_and_result(cfg)
+    agent, result, fishers = _agent_and_result(cfg)
     control = make_intervention(cfg)
     assert control.wants_fisher(1) == (True, True) and control.wants_fisher(2) == (True, True)
-    before = agent.critic_flat.params.clone()
-    control.after_update(agent, result, 1)
+    before = agent.critic.flat.params.clone()
+    control.after_update(agent, result, fishers, 1)
     fgsf_cfg = TrainConfig(method="fgsf", hidden=(32, 32), scrub_every=1)
     fisherscrub = make_intervention(fgsf_cfg)
-    agent2, _ = _agent_and_result(fgsf_cfg)
-    fisherscrub.after_update(agent2, result, 1)
+    agent2, _, _ = _agent_and_result(fgsf_cfg)
+    fisherscrub.after_update(agent2, result, fishers, 1)
     for net in ("critic", "actor"):
         assert control.energy[net] == pytest.approx(fisherscrub.energy[net], rel=1e-6)
         assert control.last[net]["capped"] == 1.0  # isotropic: every weight at the one std
-    noise = (agent.critic_flat.params - before).double()
-    assert float(noise.square().sum()) == pytest.approx(control.energy["critic"],
-                                                        rel=5 * math.sqrt(2 / noise.numel()))
+    noise = (agent.critic.flat.params - before).double()
+    assert float(noise.square().sum()) == pytest.approx(
+        control.energy["critic"], rel=5 * math.sqrt(2 / noise.numel())
+    )
     with pytest.raises(ValueError, match="noise-std must be none with --noise-match fgsf"):
         TrainConfig(method="gaussian", noise_match="fgsf", noise_std=0.1).validate()
 
@@ -194,3 +216,20 @@ def test_old_configs_keep_the_absolute_law() -> None:
     old = TrainConfig(method="fgsf", max_std=1e-3).to_json().replace('"law": "relative",', "")
     assert TrainConfig.from_json(old).law == "absolute"
     assert TrainConfig().law == "relative" and TrainConfig().max_std is None
+
+
+def test_the_law_keywords_are_one_record() -> None:
+    """Every scrub call reads its law through ScrubOptions: the defaults given explicitly scrub
+    bit for bit as the implicit ones, and an unknown keyword is refused by name, untouched."""
+    rng = np.random.default_rng(1)
+    f = rng.lognormal(-5, 2, 500).astype(np.float32)
+    implicit, explicit = np.zeros(500, np.float32), np.zeros(500, np.float32)
+    fgsf.scrub_(implicit, f, 1e-4, seed=3)
+    defaults = dataclasses.asdict(fgsf.ScrubOptions())
+    fgsf.scrub_(explicit, f, 1e-4, seed=3, **defaults)
+    assert np.array_equal(implicit, explicit) and implicit.any()
+    with pytest.raises(TypeError, match="bogus"):
+        fgsf.scrub_(explicit, f, 1e-4, bogus=1.0)
+    assert np.array_equal(implicit, explicit)
+    with pytest.raises(ValueError, match="law must be one of absolute, relative"):
+        fgsf.ScrubOptions(law="sqrt")

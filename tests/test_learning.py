@@ -11,18 +11,29 @@ from __future__ import annotations
 
 import numpy as np
 
-from fgsf.config import TrainConfig
-from fgsf.metrics import read_metrics
-from fgsf.train import Trainer
+from fgsf.rl.config import TrainConfig
+from fgsf.rl.metrics import read_metrics
+from fgsf.rl.train import Trainer
 
 THRESHOLD = 700.0
 
 
 def test_sac_learns_cartpole_balance(tmp_path):
-    cfg = TrainConfig(task="cartpole-balance", method="sac", steps=20_000, learning_starts=1000,
-                      hidden=(64, 64), batch_size=256, eval_every=2500, eval_episodes=5,
-                      log_every=2500, checkpoint_every=100_000, torch_threads=1,
-                      tensorboard=False, out=str(tmp_path))
+    cfg = TrainConfig(
+        task="cartpole-balance",
+        method="sac",
+        steps=20_000,
+        learning_starts=1000,
+        hidden=(64, 64),
+        batch_size=256,
+        eval_every=2500,
+        eval_episodes=5,
+        log_every=2500,
+        checkpoint_every=100_000,
+        torch_threads=1,
+        tensorboard=False,
+        out=str(tmp_path),
+    )
     Trainer(cfg, progress=False).run()
     evals = read_metrics(cfg.run_dir() / "metrics.csv")["eval_return"]
     assert np.nanmax(evals) >= THRESHOLD, evals

@@ -9,22 +9,23 @@ import pytest
 import torch
 from torch import nn
 
-from fgsf.metrics import (
+from fgsf.rl.metrics import (
     COLUMNS,
     MetricsLog,
     dormant_fraction,
     layer_gaussians,
     phase_analysis,
-    segment_phases,
-    training_segments,
     policy_kl,
     relu_outputs,
+    segment_phases,
+    training_segments,
     weight_kl,
 )
 
 
 def test_dormant_fraction_by_hand():
-    # Layer 1: mean |h| per neuron = [1, 1, 1, 0.05] → scores [1.29, 1.29, 1.29, 0.065]: one dormant.
+    # Layer 1: mean |h| per neuron = [1, 1, 1, 0.05] → scores [1.29, 1.29, 1.29, 0.065]:
+    # one dormant.
     h1 = torch.tensor([[1.0, -1.0, 1.0, 0.05], [1.0, 1.0, -1.0, -0.05]])
     # Layer 2: all equal → none dormant.
     h2 = torch.ones(2, 6)
@@ -75,7 +76,7 @@ def synthetic(kind: str) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(0)
     noise = 10 ** rng.normal(0, 0.03, len(x))
     if kind == "rise-fall":  # memorisation to a peak at 30% of training, then reorganisation
-        log_tr = 5 + 1.5 * np.exp(-((x - 0.3) / 0.12) ** 2) - 0.5 * x
+        log_tr = 5 + 1.5 * np.exp(-(((x - 0.3) / 0.12) ** 2)) - 0.5 * x
     elif kind == "rising":
         log_tr = 5 + 1.5 * x
     else:  # flat
@@ -98,11 +99,19 @@ def test_training_segments_skip_the_warm_up_and_split_at_resets():
     steps = np.arange(1, 13) * 100.0
     data = {"step": steps, "resets": np.array([0] * 6 + [1] * 4 + [2] * 2, float)}
     segments = training_segments(data, learning_starts=300)
-    assert [steps[m].tolist() for m in segments] == [[400, 500, 600], [700, 800, 900, 1000], [1100, 1200]]
+    assert [steps[m].tolist() for m in segments] == [
+        [400, 500, 600],
+        [700, 800, 900, 1000],
+        [1100, 1200],
+    ]
     # A rise-and-fall after learning starts is found; the warm-up's rows do not make the peak.
     trace = np.concatenate([[1e6, 1e6, 1e6], 10 ** np.sin(np.linspace(0, np.pi, 60))])
-    data = {"step": np.arange(1, 64) * 100.0, "resets": np.zeros(63), "trace_critic": trace,
-            "trace_actor": trace}
+    data = {
+        "step": np.arange(1, 64) * 100.0,
+        "resets": np.zeros(63),
+        "trace_critic": trace,
+        "trace_actor": trace,
+    }
     phases = segment_phases(data, learning_starts=300)
     assert len(phases["critic"]) == 1 and phases["critic"][0]["present"]
     assert phases["critic"][0]["first_step"] == 400 and phases["critic"][0]["peak_step"] > 2500
@@ -127,7 +136,11 @@ def test_metrics_log_truncates_to_the_checkpointed_position(tmp_path):
     again.write(row(30))
     again.close()
     lines = (tmp_path / "metrics.csv").read_text().splitlines()
-    assert lines[0] == ",".join(COLUMNS) and [ln.split(",")[0] for ln in lines[1:]] == ["1", "2", "30"]
+    assert lines[0] == ",".join(COLUMNS) and [ln.split(",")[0] for ln in lines[1:]] == [
+        "1",
+        "2",
+        "30",
+    ]
     with pytest.raises(ValueError, match="has 3 rows but the checkpoint expects 5"):
         MetricsLog(tmp_path, rows=5, tensorboard=False)
     log = MetricsLog(tmp_path, tensorboard=False)

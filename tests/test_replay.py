@@ -6,20 +6,29 @@ import numpy as np
 import pytest
 import torch
 
-from fgsf.replay import ReplayBuffer
+from fgsf.rl.replay import ReplayBuffer
 
 
 def fill(buf: ReplayBuffer, n: int, start: int = 0) -> None:
     for i in range(start, start + n):
-        buf.add(np.full(3, i, np.float32), np.full(2, -i, np.float32), float(i),
-                np.full(3, i + 1, np.float32), i % 7 == 0)
+        buf.add(
+            np.full(3, i, np.float32),
+            np.full(2, -i, np.float32),
+            float(i),
+            np.full(3, i + 1, np.float32),
+            i % 7 == 0,
+        )
 
 
 def test_sample_returns_consistent_transitions():
     buf = ReplayBuffer(100, 3, 2)
     fill(buf, 50)
     batch = buf.sample(256, np.random.default_rng(0), torch.device("cpu"))
-    assert batch.obs.shape == (256, 3) and batch.action.shape == (256, 2) and batch.reward.shape == (256,)
+    assert (
+        batch.obs.shape == (256, 3)
+        and batch.action.shape == (256, 2)
+        and batch.reward.shape == (256,)
+    )
     i = batch.reward
     assert torch.equal(batch.obs[:, 0], i) and torch.equal(batch.action[:, 0], -i)
     assert torch.equal(batch.next_obs[:, 0], i + 1)

@@ -6,38 +6,49 @@ import io
 
 import torch
 
-from fgsf.config import TrainConfig
-from fgsf.replay import Batch
-from fgsf.sac import SAC
+from fgsf.rl.config import TrainConfig
+from fgsf.rl.replay import Batch
+from fgsf.rl.sac import SAC, FisherRequest
 
 CPU = torch.device("cpu")
 
 
 def make(seed: int = 0) -> SAC:
     torch.manual_seed(seed)
-    return SAC(6, 2, TrainConfig(hidden=(32, 32)), CPU)
+    return SAC(6, 2, TrainConfig(hidden=(32, 32)).agent_config(), CPU)
 
 
 def batch(seed: int = 0, b: int = 64) -> Batch:
     g = torch.Generator().manual_seed(seed)
-    return Batch(torch.randn(b, 6, generator=g), torch.rand(b, 2, generator=g) * 2 - 1,
-                 torch.randn(b, generator=g), torch.randn(b, 6, generator=g), torch.zeros(b))
+    return Batch(
+        torch.randn(b, 6, generator=g),
+        torch.rand(b, 2, generator=g) * 2 - 1,
+        torch.randn(b, generator=g),
+        torch.randn(b, 6, generator=g),
+        torch.zeros(b),
+    )
 
 
 def test_update_moves_every_network_and_polyak_follows_exactly():
     agent = make()
-    before = {k: f.params.clone() for k, f in
-              {"actor": agent.actor_flat, "critic": agent.critic_flat, "target": agent.target_flat}.items()}
+    before = {
+        k: f.params.clone()
+        for k, f in {
+            "actor": agent.actor.flat,
+            "critic": agent.critic.flat,
+            "target": agent.critic.target_flat,
+        }.items()
+    }
     assert torch.equal(before["critic"], before["target"])
     agent.update(batch(), update_target=True)
     tau = agent.cfg.tau
-    assert not torch.equal(agent.actor_flat.params, before["actor"])
-    assert not torch.equal(agent.critic_flat.params, before["critic"])
-    want = before["target"] + tau * (agent.critic_flat.params - before["target"])
-    torch.testing.assert_close(agent.target_flat.params, want, rtol=0, atol=1e-7)
-    target_now = agent.target_flat.params.clone()
+    assert not torch.equal(agent.actor.flat.params, before["actor"])
+    assert not torch.equal(agent.critic.flat.params, before["critic"])
+    want = before["target"] + tau * (agent.critic.flat.params - before["target"])
+    torch.testing.assert_close(agent.critic.target_flat.params, want, rtol=0, atol=1e-7)
+    target_now = agent.critic.target_flat.params.clone()
     agent.update(batch(1), update_target=False)
-    assert torch.equal(agent.target_flat.params, target_now)
+    assert torch.equal(agent.critic.target_flat.params, target_now)
 
 
 def test_temperature_falls_when_entropy_exceeds_its_target():
@@ -52,29 +63,34 @@ def test_same_seed_same_updates():
     a, b = make(3), make(3)
     for s in range(3):
         state = torch.get_rng_state()  # one global stream: replay it for the twin
-        ra = a.update(batch(s), update_target=True, critic_fisher=True, actor_fisher=True)
+        ra = a.update(batch(s), update_target=True, fisher=FisherRequest(True, True))
         torch.set_rng_state(state)
-        rb = b.update(batch(s), update_target=True, critic_fisher=True, actor_fisher=True)
-        assert (ra.critic_loss, ra.actor_loss) == (rb.critic_loss, rb.actor_loss)
-        assert torch.equal(ra.critic_fisher, rb.critic_fisher)
-    assert torch.equal(a.critic_flat.params, b.critic_flat.params)
+        rb = b.update(batch(s), update_target=True, fisher=FisherRequest(True, True))
+        assert (ra.critic.loss, ra.actor.loss) == (rb.critic.loss, rb.actor.loss)
+        assert torch.equal(
+            a.critic.diagonal_fisher(ra.critic.layers), b.critic.diagonal_fisher(rb.critic.layers)
+        )
+    assert torch.equal(a.critic.flat.params, b.critic.flat.params)
 
 
 def test_update_fisher_is_that_of_the_batch_before_the_step():
     # The Gauss-Newton kind draws nothing, so the update's critic Fisher must equal the one
     # computed on its own from the same weights and batch.
     torch.manual_seed(4)
-    agent = SAC(6, 2, TrainConfig(hidden=(32, 32), fisher="exact"), CPU)
-    twin = SAC(6, 2, TrainConfig(hidden=(32, 32), fisher="exact"), CPU)
+    cfg = TrainConfig(hidden=(32, 32), fisher="exact").agent_config()
+    agent, twin = SAC(6, 2, cfg, CPU), SAC(6, 2, cfg, CPU)
     twin.load_state_dict(agent.state_dict())
     b = batch(2)
-    result = agent.update(b, update_target=True, critic_fisher=True, actor_fisher=True)
+    result = agent.update(b, update_target=True, fisher=FisherRequest(True, True))
     critic_f, _ = twin.fisher(b)
-    torch.testing.assert_close(result.critic_fisher, critic_f, rtol=1e-6, atol=0)
-    assert result.actor_fisher.shape == (agent.actor_flat.numel,)
-    assert float(result.actor_fisher.sum()) > 0
+    torch.testing.assert_close(
+        agent.critic.diagonal_fisher(result.critic.layers), critic_f, rtol=1e-6, atol=0
+    )
+    actor_f = agent.actor.diagonal_fisher(result.actor.layers)
+    assert actor_f.shape == (agent.actor.flat.numel,)
+    assert float(actor_f.sum()) > 0
     plain = agent.update(b, update_target=True)
-    assert plain.critic_fisher is None and plain.actor_fisher is None
+    assert plain.critic.layers is None and plain.actor.layers is None
 
 
 def test_state_dict_round_trip():
@@ -84,14 +100,20 @@ def test_state_dict_round_trip():
     torch.save(a.state_dict(), saved)
     saved.seek(0)
     b.load_state_dict(torch.load(saved, weights_only=True))
-    for x, y in ((a.actor_flat, b.actor_flat), (a.critic_flat, b.critic_flat), (a.target_flat, b.target_flat)):
+    for x, y in (
+        (a.actor.flat, b.actor.flat),
+        (a.critic.flat, b.critic.flat),
+        (a.critic.target_flat, b.critic.target_flat),
+    ):
         assert torch.equal(x.params, y.params)
     assert a.alpha == b.alpha
     state = torch.get_rng_state()
     ra = a.update(batch(5), update_target=True)
     torch.set_rng_state(state)
     rb = b.update(batch(5), update_target=True)
-    assert ra.critic_loss == rb.critic_loss and torch.equal(a.actor_flat.params, b.actor_flat.params)
+    assert ra.critic.loss == rb.critic.loss and torch.equal(
+        a.actor.flat.params, b.actor.flat.params
+    )
 
 
 def test_update_reports_its_own_step_norm_and_weight_kl():
@@ -99,16 +121,16 @@ def test_update_reports_its_own_step_norm_and_weight_kl():
     import copy
     import math
 
-    from fgsf.metrics import layer_gaussians, weight_kl
+    from fgsf.rl.metrics import layer_gaussians, weight_kl
 
     agent = make()
     before = copy.deepcopy(agent)
     result = agent.update(batch(), update_target=True, measure_kl=True)
     for net in ("critic", "actor"):
-        old, new = getattr(before, net), getattr(agent, net)
+        old, new = before.networks[net].module, agent.networks[net].module
         want_kl = weight_kl(layer_gaussians(old), layer_gaussians(new))
-        assert getattr(result, f"{net}_update_kl") == want_kl > 0
+        assert result.networks[net].update_kl == want_kl > 0
         flat_old = torch.cat([p.detach().reshape(-1) for p in old.parameters()])  # a deep copy's
-        step = getattr(agent, f"{net}_flat").params.double() - flat_old.double()  # are not views
-        assert math.isclose(getattr(result, f"{net}_step_sq"), float(step.square().sum()), rel_tol=1e-6)
-    assert math.isnan(agent.update(batch(1), update_target=True).critic_update_kl)
+        step = agent.networks[net].flat.params.double() - flat_old.double()  # are not views
+        assert math.isclose(result.networks[net].step_sq, float(step.square().sum()), rel_tol=1e-6)
+    assert math.isnan(agent.update(batch(1), update_target=True).critic.update_kl)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fgsf.schedule import AdaptiveLambda, ConstantLambda, make_schedule
+from fgsf.rl.schedule import AdaptiveLambda, ConstantLambda, make_schedule
 
 LAM = 5e-7
 

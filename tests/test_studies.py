@@ -8,10 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from fgsf.estimate import estimate
-from fgsf.studies import BUILTIN, ELEVEN_TASKS, RUN_AXES, Study, identity, load_study
-
 from conftest import TINY
+from fgsf.study.estimate import estimate
+from fgsf.study.spec import BUILTIN, ELEVEN_TASKS, RUN_AXES, Study, identity, load_study
 
 SETTINGS = {k: v for k, v in TINY.items() if k not in RUN_AXES}
 
@@ -20,9 +19,15 @@ def test_builtin_studies_expand_to_the_thesis_grids(tmp_path: Path) -> None:
     sizes = {name: len(study.runs(tmp_path)) for name, study in BUILTIN.items()}
     # 11 tasks × 3 methods × 5 seeds; 2 tasks × 2 targets × 5; 2 × 4 λ × 5; 2 × 2 RR × 3 × 5;
     # 11 × (3 methods + the matched Gaussian) × 5
-    assert sizes == {"baseline": 165, "components": 20, "lambda": 40, "replay-ratio": 60, "noise": 220,
-                     "structure": 40,  # 2 tasks × 2 structures × 2 schedules × 5
-                     "priming": 15}  # (3 primed methods + unprimed SAC + matched Gaussian) × 3 seeds
+    assert sizes == {
+        "baseline": 165,
+        "components": 20,
+        "lambda": 40,
+        "replay-ratio": 60,
+        "noise": 220,
+        "structure": 40,  # 2 tasks × 2 structures × 2 schedules × 5
+        "priming": 15,
+    }  # (3 primed methods + unprimed SAC + matched Gaussian) × 3 seeds
     assert len(set(ELEVEN_TASKS)) == 11 and len({t.split("-")[0] for t in ELEVEN_TASKS}) == 11
     lam = BUILTIN["lambda"].runs(tmp_path)
     assert sorted({r.config.lam for r in lam}) == [5e-9, 5e-8, 5e-7, 5e-6]
@@ -33,12 +38,19 @@ def test_builtin_studies_expand_to_the_thesis_grids(tmp_path: Path) -> None:
     assert {r.config.replay_ratio for r in rr} == {2.0, 4.0}
     structure = BUILTIN["structure"].runs(tmp_path)
     assert {(r.config.fisher_structure, r.config.lam_schedule) for r in structure} == {
-        ("diag", "constant"), ("diag", "adaptive"), ("kfac", "constant"), ("kfac", "adaptive")}
+        ("diag", "constant"),
+        ("diag", "adaptive"),
+        ("kfac", "constant"),
+        ("kfac", "adaptive"),
+    }
     assert "fisher_structure=kfac,lam_schedule=adaptive" in {r.variant for r in structure}
     noise = BUILTIN["noise"].runs(tmp_path)
     matched = [r for r in noise if r.config.noise_match == "fgsf"]
     assert {r.config.method for r in matched} == {"gaussian"} and len(matched) == 55
-    assert matched[0].dir == tmp_path / "runs" / "noise_match=fgsf" / matched[0].config.task / "gaussian" / "seed0"
+    assert (
+        matched[0].dir
+        == tmp_path / "runs" / "noise_match=fgsf" / matched[0].config.task / "gaussian" / "seed0"
+    )
     assert {r.config.method for r in noise if r.variant == "default"} == {"sac", "fgsf", "gaussian"}
     priming = {(r.variant, r.config.method): r.config for r in BUILTIN["priming"].runs(tmp_path)}
     assert priming[("prime_updates=0", "sac")].prime_updates == 0
@@ -51,29 +63,50 @@ def test_builtin_studies_expand_to_the_thesis_grids(tmp_path: Path) -> None:
 
 def test_toml_study_with_a_grid(tmp_path: Path) -> None:
     path = tmp_path / "s.toml"
-    path.write_text('methods = ["fgsf"]\ntasks = ["cartpole-balance"]\nseeds = [3, 7]\nsteps = 500\n'
-                    '[overrides]\nhidden = [16, 16]\nmax_std = 0.01\n[grid]\nlam = [1e-6, 1e-7]\n'
-                    'scrub = ["critic", "both"]\n')
+    path.write_text(
+        'methods = ["fgsf"]\ntasks = ["cartpole-balance"]\nseeds = [3, 7]\nsteps = 500\n'
+        "[overrides]\nhidden = [16, 16]\nmax_std = 0.01\n[grid]\nlam = [1e-6, 1e-7]\n"
+        'scrub = ["critic", "both"]\n'
+    )
     study = load_study(str(path))
     runs = study.runs(tmp_path / "out")
     assert study.name == "s" and len(runs) == 2 * 2 * 2
     assert {r.config.seed for r in runs} == {3, 7}
-    assert {r.config.hidden for r in runs} == {(16, 16)} and {r.config.max_std for r in runs} == {0.01}
+    assert {r.config.hidden for r in runs} == {(16, 16)} and {r.config.max_std for r in runs} == {
+        0.01
+    }
     assert "lam=1e-06,scrub=critic" in {r.variant for r in runs}
 
 
-@pytest.mark.parametrize("text, message", [
-    ('methods = ["fgsf"]\ntasks = ["cartpole-balance"]\ncolour = 1\n', "unknown keys ['colour']"),
-    ('tasks = ["cartpole-balance"]\n', "missing ['methods']"),
-    ('methods = ["fgsf"\n', "not valid TOML"),
-    ('methods = ["dqn"]\ntasks = ["cartpole-balance"]\n', "methods must be among"),
-    ('methods = ["sac"]\ntasks = ["cartpole-balance"]\n[overrides]\nlearning_rate = 1\n',
-     "'learning_rate' is not a fgsf train setting"),
-    ('methods = ["sac"]\ntasks = ["cartpole-balance"]\n[overrides]\nseed = 1\n', "'seed' is a study axis"),
-    ('methods = ["sac"]\ntasks = ["cartpole-balance"]\n[grid]\nlam = 1e-6\n', "maps each setting to a list"),
-    ('methods = ["sac"]\ntasks = ["cartpole-spin"]\n', "cartpole-spin/sac/seed0"),
-    ('methods = ["sac"]\ntasks = ["cartpole-balance"]\n[overrides]\nlr = -1\n', "--lr must be > 0"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        (
+            'methods = ["fgsf"]\ntasks = ["cartpole-balance"]\ncolour = 1\n',
+            "unknown keys ['colour']",
+        ),
+        ('tasks = ["cartpole-balance"]\n', "missing ['methods']"),
+        ('methods = ["fgsf"\n', "not valid TOML"),
+        ('methods = ["dqn"]\ntasks = ["cartpole-balance"]\n', "methods must be among"),
+        (
+            'methods = ["sac"]\ntasks = ["cartpole-balance"]\n[overrides]\nlearning_rate = 1\n',
+            "'learning_rate' is not a fgsf train setting",
+        ),
+        (
+            'methods = ["sac"]\ntasks = ["cartpole-balance"]\n[overrides]\nseed = 1\n',
+            "'seed' is a study axis",
+        ),
+        (
+            'methods = ["sac"]\ntasks = ["cartpole-balance"]\n[grid]\nlam = 1e-6\n',
+            "maps each setting to a list",
+        ),
+        ('methods = ["sac"]\ntasks = ["cartpole-spin"]\n', "cartpole-spin/sac/seed0"),
+        (
+            'methods = ["sac"]\ntasks = ["cartpole-balance"]\n[overrides]\nlr = -1\n',
+            "--lr must be > 0",
+        ),
+    ],
+)
 def test_bad_study_files_are_refused_by_name(tmp_path: Path, text: str, message: str) -> None:
     path = tmp_path / "bad.toml"
     path.write_text(text)
@@ -95,8 +128,14 @@ def test_identity_ignores_execution_settings_and_steps() -> None:
 
 
 def test_estimate_scales_with_the_remaining_steps(tmp_path: Path) -> None:
-    study = Study("t", ("sac",), ("cartpole-balance",), seeds=(0, 1), steps=20_000,
-                  overrides={**SETTINGS, "eval_every": 10_000, "learning_starts": 1000})
+    study = Study(
+        "t",
+        ("sac",),
+        ("cartpole-balance",),
+        seeds=(0, 1),
+        steps=20_000,
+        overrides={**SETTINGS, "eval_every": 10_000, "learning_starts": 1000},
+    )
     fresh, halfway = study.runs(tmp_path)
     costs = estimate([fresh, halfway], {halfway.name: 10_000})  # one measurement for both
     full, half = costs[fresh.name], costs[halfway.name]
@@ -105,9 +144,15 @@ def test_estimate_scales_with_the_remaining_steps(tmp_path: Path) -> None:
 
 
 def test_estimate_counts_the_priming_updates_until_priming_is_done(tmp_path: Path) -> None:
-    study = Study("t", ("sac",), ("cartpole-balance",), seeds=(0,), steps=20_000,
-                  overrides={**SETTINGS, "eval_every": 10_000, "learning_starts": 1000},
-                  grid={"prime_updates": (0, 19_000)})
+    study = Study(
+        "t",
+        ("sac",),
+        ("cartpole-balance",),
+        seeds=(0,),
+        steps=20_000,
+        overrides={**SETTINGS, "eval_every": 10_000, "learning_starts": 1000},
+        grid={"prime_updates": (0, 19_000)},
+    )
     plain, primed = study.runs(tmp_path)
     costs = estimate([plain, primed], {})
     # Priming doubles the updates, which cost most of a step: between 1.5× and 2× the time.
@@ -124,17 +169,22 @@ def test_the_readme_study_file_is_valid(tmp_path: Path) -> None:
     # fgsf × 2 tasks × 3 seeds × 2 λ, and the arm: gaussian × 2 tasks × 3 seeds.
     assert len(runs) == 1 * 2 * 3 * 2 + 2 * 3 and {r.config.learning_starts for r in runs} == {2000}
     arm = [r for r in runs if r.variant == "matched"]
-    assert len(arm) == 6 and {(r.config.method, r.config.noise_match) for r in arm} == {("gaussian", "fgsf")}
+    assert len(arm) == 6 and {(r.config.method, r.config.noise_match) for r in arm} == {
+        ("gaussian", "fgsf")
+    }
 
 
 def test_bad_arms_are_refused_with_their_label(tmp_path: Path) -> None:
-    from fgsf.studies import Arm
+    from fgsf.study.spec import Arm
 
     base = Study("s", ("fgsf",), ("cartpole-balance",), seeds=(0,))
     cases = [
         (Arm("x", ("nope",)), "arm 'x': methods must be among"),
         (Arm("default", ("gaussian",)), "arm labels must be distinct and differ from the grid's"),
-        (Arm("x", ("gaussian",), {"not_a_setting": 1}), "arm 'x': 'not_a_setting' is not a fgsf train setting"),
+        (
+            Arm("x", ("gaussian",), {"not_a_setting": 1}),
+            "arm 'x': 'not_a_setting' is not a fgsf train setting",
+        ),
         (Arm("x", ("gaussian",), {"seed": 3}), "arm 'x': 'seed' is a study axis"),
     ]
     for arm, message in cases:

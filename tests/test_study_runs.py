@@ -14,17 +14,22 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fgsf.plots import FIGURES
-
 from conftest import TINY
+from fgsf.study.plots import FIGURES
 
 SETTINGS = {k: v for k, v in TINY.items() if k not in ("task", "steps")}
 TASKS = ("cartpole-balance", "pendulum-swingup")
 METHODS = ("sac", "reset", "fgsf")
 
 
-def _toml(path: Path, *, tasks: tuple[str, ...] = TASKS, methods: tuple[str, ...] = METHODS,
-          seeds: int = 2, steps: int = 600) -> Path:
+def _toml(
+    path: Path,
+    *,
+    tasks: tuple[str, ...] = TASKS,
+    methods: tuple[str, ...] = METHODS,
+    seeds: int = 2,
+    steps: int = 600,
+) -> Path:
     def value(v: object) -> str:
         if isinstance(v, bool):
             return str(v).lower()
@@ -33,19 +38,27 @@ def _toml(path: Path, *, tasks: tuple[str, ...] = TASKS, methods: tuple[str, ...
         return repr(v)
 
     overrides = "\n".join(f"{k} = {value(v)}" for k, v in SETTINGS.items() if k != "torch_threads")
-    path.write_text(f'name = "tiny"\nmethods = {list(methods)!r}\ntasks = {list(tasks)!r}\n'
-                    f"seeds = {seeds}\nsteps = {steps}\n[overrides]\n{overrides}\n".replace("'", '"'))
+    path.write_text(
+        f'name = "tiny"\nmethods = {list(methods)!r}\ntasks = {list(tasks)!r}\n'
+        f"seeds = {seeds}\nsteps = {steps}\n[overrides]\n{overrides}\n".replace("'", '"')
+    )
     return path
 
 
 def _study(*args: str, timeout: float = 600) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "fgsf.cli", "study", *args], capture_output=True,
-                          text=True, timeout=timeout, env={**os.environ, "RAYON_NUM_THREADS": "1"})
+    return subprocess.run(
+        [sys.executable, "-m", "fgsf.cli", "study", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**os.environ, "RAYON_NUM_THREADS": "1"},
+    )
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "fgsf.cli", *args], capture_output=True, text=True,
-                          timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "fgsf.cli", *args], capture_output=True, text=True, timeout=300
+    )
 
 
 def _summaries(root: Path) -> list[Path]:
@@ -53,8 +66,10 @@ def _summaries(root: Path) -> list[Path]:
 
 
 def _attempts(root: Path) -> dict[str, int]:
-    return {p.name: p.read_text().count("\n== ") + p.read_text().startswith("== ")
-            for p in (root / "logs").glob("*.log")}
+    return {
+        p.name: p.read_text().count("\n== ") + p.read_text().startswith("== ")
+        for p in (root / "logs").glob("*.log")
+    }
 
 
 def _rows(path: Path) -> list[dict[str, str]]:
@@ -95,46 +110,99 @@ def test_report_numbers_match_the_csvs(finished_study: Path) -> None:
     for g in report["groups"]:
         finals, areas, totals = [], [], []
         for seed in (0, 1):
-            rows = _rows(out / "runs" / g["variant"] / g["task"] / g["method"] / f"seed{seed}" / "metrics.csv")
-            at = [(int(r["step"]), float(r["eval_return"])) for r in rows if int(r["step"]) % TINY["eval_every"] == 0]
+            rows = _rows(
+                out
+                / "runs"
+                / g["variant"]
+                / g["task"]
+                / g["method"]
+                / f"seed{seed}"
+                / "metrics.csv"
+            )
+            at = [
+                (int(r["step"]), float(r["eval_return"]))
+                for r in rows
+                if int(r["step"]) % TINY["eval_every"] == 0
+            ]
             evals = [e for _, e in at]
             finals.append(evals[-1])
-            areas.append(sum((s1 - s0) * (e0 + e1) / 2 for (s0, e0), (s1, e1) in zip(at, at[1:]))
-                         / (at[-1][0] - at[0][0]))
+            areas.append(
+                sum((s1 - s0) * (e0 + e1) / 2 for (s0, e0), (s1, e1) in zip(at, at[1:]))
+                / (at[-1][0] - at[0][0])
+            )
             totals.append(float(rows[-1]["time_total"]))
         # The intervals: the IQM of 2 seeds is their mean; the bootstrap resamples the 2 seeds.
         resampled = np.random.default_rng(0).integers(0, 2, size=(10_000, 2))
         for name, values in (("final_return_iqm", finals), ("curve_area_iqm", areas)):
             low, high = np.quantile(np.array(values)[resampled].mean(1), [0.025, 0.975])
             assert (g[name]["iqm"], g[name]["low"], g[name]["high"]) == pytest.approx(
-                (np.mean(values), low, high), rel=1e-12)
+                (np.mean(values), low, high), rel=1e-12
+            )
             assert f"{np.mean(values):.1f} [{low:.1f}, {high:.1f}]" in text
         assert g["final_return"]["mean"] == pytest.approx(np.mean(finals), rel=1e-12)
-        assert g["final_return"]["std"] == pytest.approx(np.std(finals, ddof=1), rel=1e-12, abs=1e-12)
+        assert g["final_return"]["std"] == pytest.approx(
+            np.std(finals, ddof=1), rel=1e-12, abs=1e-12
+        )
         assert (g["final_return"]["min"], g["final_return"]["max"]) == (min(finals), max(finals))
         assert g["time_total"]["mean"] == pytest.approx(np.mean(totals), rel=1e-12)
-        shown = f"{np.mean(finals):.1f} ± {np.std(finals, ddof=1):.1f} ({min(finals):.1f}–{max(finals):.1f})"
+        spread = f"({min(finals):.1f}–{max(finals):.1f})"
+        shown = f"{np.mean(finals):.1f} ± {np.std(finals, ddof=1):.1f} {spread}"
         assert f"| {g['task']} | {g['method']} | 2 | {shown}" in text.replace("**", "")
         # One training segment per seed; two with the reset at step 500.
         assert g["primacy"]["critic"]["of"] == (4 if g["method"] == "reset" else 2)
-        update = [sum(float(_rows(out / "runs" / g["variant"] / g["task"] / g["method"] / f"seed{seed}"
-                                  / "metrics.csv")[-1][c]) for c in ("time_update", "time_fisher", "time_scrub"))
-                  for seed in (0, 1)]
+        update = [
+            sum(
+                float(
+                    _rows(
+                        out
+                        / "runs"
+                        / g["variant"]
+                        / g["task"]
+                        / g["method"]
+                        / f"seed{seed}"
+                        / "metrics.csv"
+                    )[-1][c]
+                )
+                for c in ("time_update", "time_fisher", "time_scrub")
+            )
+            for seed in (0, 1)
+        ]
         assert g["time_update"]["mean"] == pytest.approx(np.mean(update), rel=1e-12)
-        capped = [np.mean([float(r["scrub_capped_critic"]) for r in _rows(
-            out / "runs" / g["variant"] / g["task"] / g["method"] / f"seed{seed}" / "metrics.csv")
-            if r["critic_loss"] != "nan"]) for seed in (0, 1)]
+        capped = [
+            np.mean(
+                [
+                    float(r["scrub_capped_critic"])
+                    for r in _rows(
+                        out
+                        / "runs"
+                        / g["variant"]
+                        / g["task"]
+                        / g["method"]
+                        / f"seed{seed}"
+                        / "metrics.csv"
+                    )
+                    if r["critic_loss"] != "nan"
+                ]
+            )
+            for seed in (0, 1)
+        ]
         if g["method"] == "fgsf":
-            assert g["scrub"]["critic"]["capped"]["mean"] == pytest.approx(np.mean(capped), rel=1e-12)
+            assert g["scrub"]["critic"]["capped"]["mean"] == pytest.approx(
+                np.mean(capped), rel=1e-12
+            )
             assert 0 < g["scrub"]["critic"]["capped"]["mean"] < 0.5
             assert f"| {g['task']} | fgsf | 2 | critic | {np.mean(capped):.3f}" in text
         else:
             assert g["scrub"]["critic"]["capped"]["n"] == 0
     sac = {g["task"]: g["time_total"]["mean"] for g in report["groups"] if g["method"] == "sac"}
-    sac_update = {g["task"]: g["time_update"]["mean"] for g in report["groups"] if g["method"] == "sac"}
+    sac_update = {
+        g["task"]: g["time_update"]["mean"] for g in report["groups"] if g["method"] == "sac"
+    }
     for g in report["groups"]:
         assert g["time_vs_sac"] == pytest.approx(g["time_total"]["mean"] / sac[g["task"]])
-        assert g["update_time_vs_sac"] == pytest.approx(g["time_update"]["mean"] / sac_update[g["task"]])
+        assert g["update_time_vs_sac"] == pytest.approx(
+            g["time_update"]["mean"] / sac_update[g["task"]]
+        )
     assert text.startswith(f"# Study `tiny`: {', '.join(sorted(TASKS))}")
     assert "**Caveat:** as few as 2 seeds and 600 steps" in text
     assert report["dimensions"]["cartpole-balance"] == {"obs_dim": 5, "act_dim": 1}
@@ -157,9 +225,18 @@ def test_every_figure_is_a_valid_image(finished_study: Path) -> None:
         assert data.startswith(b"%PDF") and b"%%EOF" in data[-64:] and len(data) > 2000
 
 
-def test_same_study_on_a_local_ray_instance_gives_the_same_runs(finished_study: Path, tmp_path: Path) -> None:
-    result = _study(str(finished_study / "tiny.toml"), "--out", str(tmp_path / "ray"), "--backend", "ray",
-                    "--cpus-per-run", "1")
+def test_same_study_on_a_local_ray_instance_gives_the_same_runs(
+    finished_study: Path, tmp_path: Path
+) -> None:
+    result = _study(
+        str(finished_study / "tiny.toml"),
+        "--out",
+        str(tmp_path / "ray"),
+        "--backend",
+        "ray",
+        "--cpus-per-run",
+        "1",
+    )
     assert result.returncode == 0, result.stderr
     assert len(_summaries(tmp_path / "ray")) == 12
     local = finished_study / "out" / "runs"
@@ -171,7 +248,7 @@ def test_same_study_on_a_local_ray_instance_gives_the_same_runs(finished_study: 
 
 
 def test_a_private_ray_instance_listens_on_loopback_only() -> None:
-    from fgsf.runner import RayBackend
+    from fgsf.study.runner import RayBackend
 
     backend = RayBackend(None, cpus=1, gpus=0, threads=1)
     import ray  # after the backend: it sets Ray's loopback switch before the first import
@@ -194,20 +271,39 @@ def _wait_for(predicate, timeout: float = 240) -> None:  # type: ignore[no-untyp
         time.sleep(0.5)
 
 
-def test_interrupted_and_killed_study_completes_without_redoing_finished_runs(tmp_path: Path) -> None:
+def test_interrupted_and_killed_study_completes_without_redoing_finished_runs(
+    tmp_path: Path,
+) -> None:
     toml = _toml(tmp_path / "t.toml", tasks=("cartpole-balance",), steps=1500)
     out = tmp_path / "out"
-    argv = [sys.executable, "-m", "fgsf.cli", "study", str(toml), "--out", str(out), "--workers", "2"]
+    argv = [
+        sys.executable,
+        "-m",
+        "fgsf.cli",
+        "study",
+        str(toml),
+        "--out",
+        str(out),
+        "--workers",
+        "2",
+    ]
 
     # Ctrl-C: running runs checkpoint, the study exits 130 and says how to continue.
     def logging_unfinished() -> bool:  # a run past its first metrics row, not yet done
-        return any(len(p.read_text().splitlines()) > 1 and not (p.parent / "summary.json").exists()
-                   for p in (out / "runs").glob("*/*/*/seed*/metrics.csv"))
+        return any(
+            len(p.read_text().splitlines()) > 1 and not (p.parent / "summary.json").exists()
+            for p in (out / "runs").glob("*/*/*/seed*/metrics.csv")
+        )
 
     # SIGINT at its default in the child even when this test runs under nohup or in a
     # background job (where it is ignored, and Python would then ignore Ctrl-C too).
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    proc = subprocess.Popen(
+        argv,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     _wait_for(lambda: len(_summaries(out)) >= 2 and logging_unfinished())
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
@@ -244,23 +340,41 @@ def test_a_failing_run_is_retried_reported_and_does_not_stop_the_others(tmp_path
     # Extending the study resumes both runs; seed1's checkpoint is damaged, so it cannot.
     ckpts = sorted((out / "runs/default/cartpole-balance/sac/seed1/checkpoints").glob("*.pt"))
     ckpts[-1].write_bytes(ckpts[-1].read_bytes()[:1000])
-    result = _study(str(toml), "--out", str(out), "--workers", "2", "--steps", "900", "--retries", "1")
+    result = _study(
+        str(toml), "--out", str(out), "--workers", "2", "--steps", "900", "--retries", "1"
+    )
     assert result.returncode == 1
     assert "seed1 failed" in result.stderr and "corrupted or truncated" in result.stderr
-    assert json.loads((out / "runs/default/cartpole-balance/sac/seed0/summary.json").read_text())["steps"] == 900
+    assert (
+        json.loads((out / "runs/default/cartpole-balance/sac/seed0/summary.json").read_text())[
+            "steps"
+        ]
+        == 900
+    )
     failures = [json.loads(line) for line in (out / "failures.jsonl").read_text().splitlines()]
     assert [f["attempt"] for f in failures] == [1, 2] and {f["returncode"] for f in failures} == {2}
 
     # A rerun with a different setting is refused before anything starts.
     attempts = _attempts(out)
     clash = _study(str(toml), "--out", str(out), "--lam", "1e-6")
-    assert clash.returncode == 2 and "holds a different run (lam: on disk 5e-07, study 1e-06)" in clash.stderr
+    assert (
+        clash.returncode == 2
+        and "holds a different run (lam: on disk 5e-07, study 1e-06)" in clash.stderr
+    )
     assert _attempts(out) == attempts
 
 
 def test_dry_run_lists_every_run_with_its_state(finished_study: Path) -> None:
-    result = _study(str(finished_study / "tiny.toml"), "--out", str(finished_study / "out"), "--dry-run",
-                    "--tasks", "cartpole-balance", "--seeds", "3")
+    result = _study(
+        str(finished_study / "tiny.toml"),
+        "--out",
+        str(finished_study / "out"),
+        "--dry-run",
+        "--tasks",
+        "cartpole-balance",
+        "--seeds",
+        "3",
+    )
     assert result.returncode == 0, result.stderr
     lines = result.stdout.splitlines()
     assert sum(" done " in ln for ln in lines) == 6 and sum(" new " in ln for ln in lines) == 3

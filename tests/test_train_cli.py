@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import run_cli
-from fgsf.config import to_flags
-from fgsf.metrics import COLUMNS, TIME_COLUMNS, read_metrics
-from fgsf.train import Trainer
+from conftest import run_cli, start_training, wait_for_checkpoint
+from fgsf.rl.config import to_flags
+from fgsf.rl.metrics import COLUMNS, TIME_COLUMNS, read_metrics
+from fgsf.rl.train import Trainer
 
 
 def metrics_of(run_dir: Path) -> dict[str, np.ndarray]:
@@ -77,21 +77,37 @@ def test_each_method_runs_end_to_end(tiny_config, method):
 
 def test_help_lists_every_flag():
     out = run_cli("train", "--help").stdout
-    for flag in ("--task", "--method", "--replay-ratio", "--lam", "--scrub-every", "--scrub",
-                 "--fisher", "--reset-every", "--checkpoint-every", "--device", "--torch-threads",
-                 "--max-std", "--damping", "--resume"):
+    for flag in (
+        "--task",
+        "--method",
+        "--replay-ratio",
+        "--lam",
+        "--scrub-every",
+        "--scrub",
+        "--fisher",
+        "--reset-every",
+        "--checkpoint-every",
+        "--device",
+        "--torch-threads",
+        "--max-std",
+        "--damping",
+        "--resume",
+    ):
         assert flag in out
 
 
-@pytest.mark.parametrize("flags,message", [
-    (["--task", "cheetah-fly"], "--task must be a dm-control suite task"),
-    (["--steps", "0"], "--steps must be >= 1"),
-    (["--replay-ratio", "-1"], "--replay-ratio must be > 0"),
-    (["--lam", "-1"], "lam must be finite and >= 0"),
-    (["--max-std", "0"], "max_std must be > 0"),
-    (["--gamma", "1.5"], "--gamma must be in [0, 1)"),
-    (["--hidden", "0"], "--hidden must be one or more widths"),
-])
+@pytest.mark.parametrize(
+    "flags,message",
+    [
+        (["--task", "cheetah-fly"], "--task must be a dm-control suite task"),
+        (["--steps", "0"], "--steps must be >= 1"),
+        (["--replay-ratio", "-1"], "--replay-ratio must be > 0"),
+        (["--lam", "-1"], "lam must be finite and >= 0"),
+        (["--max-std", "0"], "max_std must be > 0"),
+        (["--gamma", "1.5"], "--gamma must be in [0, 1)"),
+        (["--hidden", "0"], "--hidden must be one or more widths"),
+    ],
+)
 def test_invalid_values_are_refused_before_any_work(tmp_path, flags, message):
     result = run_cli("train", "--out", str(tmp_path / "runs"), *flags)
     assert result.returncode == 2
@@ -106,20 +122,29 @@ def test_existing_run_is_not_overwritten(tiny_config):
     assert again.returncode == 2 and "already holds a run" in again.stderr
 
 
-@pytest.mark.parametrize("extra", [{}, {"fisher_structure": "kfac", "kfac_every": 3, "lam_schedule": "adaptive",
-                                    "scrub_every": 2}], ids=["diag", "kfac-adaptive"])
-def test_sigkill_at_any_moment_then_resume_equals_an_uninterrupted_run(tiny_config, tmp_path, extra):
+@pytest.mark.parametrize(
+    "extra",
+    [
+        {},
+        {"fisher_structure": "kfac", "kfac_every": 3, "lam_schedule": "adaptive", "scrub_every": 2},
+    ],
+    ids=["diag", "kfac-adaptive"],
+)
+def test_sigkill_at_any_moment_then_resume_equals_an_uninterrupted_run(
+    tiny_config, tmp_path, extra
+):
     straight = tiny_config(method="fgsf", steps=1200, checkpoint_every=200, log_every=100, **extra)
     assert run_cli("train", *to_flags(straight)).returncode == 0
-    killed = tiny_config(method="fgsf", steps=1200, checkpoint_every=200, log_every=100,
-                         out=str(tmp_path / "killed"), **extra)
-    env = {**os.environ, "RAYON_NUM_THREADS": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "fgsf.cli", "train", *to_flags(killed)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
-    index = killed.run_dir() / "checkpoints" / "LATEST.json"
-    deadline = time.monotonic() + 120
-    while not index.exists() and proc.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.05)
+    killed = tiny_config(
+        method="fgsf",
+        steps=1200,
+        checkpoint_every=200,
+        log_every=100,
+        out=str(tmp_path / "killed"),
+        **extra,
+    )
+    proc = start_training(killed)
+    wait_for_checkpoint(killed, proc)
     time.sleep(random.Random(7).uniform(0.0, 1.5))  # a fixed but arbitrary moment after it
     proc.send_signal(signal.SIGKILL)
     proc.wait()
@@ -132,11 +157,18 @@ def test_sigkill_at_any_moment_then_resume_equals_an_uninterrupted_run(tiny_conf
 def test_sigterm_checkpoints_the_current_step(tiny_config):
     cfg = tiny_config(steps=100_000, checkpoint_every=100_000)
     env = {**os.environ, "RAYON_NUM_THREADS": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "fgsf.cli", "train", *to_flags(cfg)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fgsf.cli", "train", *to_flags(cfg)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     metrics = cfg.run_dir() / "metrics.csv"
     deadline = time.monotonic() + 120
-    while (not metrics.exists() or len(metrics.read_text().splitlines()) < 3) and time.monotonic() < deadline:
+    while (
+        not metrics.exists() or len(metrics.read_text().splitlines()) < 3
+    ) and time.monotonic() < deadline:
         time.sleep(0.05)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
@@ -216,4 +248,6 @@ def test_the_probe_is_drawn_afresh_from_the_buffer_at_every_row(tiny_config):
     # The policy KL compares consecutive rows' actors; the first row has none to compare with.
     assert np.isnan(rows["policy_kl"][0]) and np.all(rows["policy_kl"][1:] >= 0)
     learning = rows["step"] > cfg.learning_starts
-    assert np.all(rows["kl_critic"][learning] > 0) and np.all(np.isnan(rows["kl_critic"][~learning]))
+    assert np.all(rows["kl_critic"][learning] > 0) and np.all(
+        np.isnan(rows["kl_critic"][~learning])
+    )

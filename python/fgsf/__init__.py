@@ -6,8 +6,8 @@ The kernel API (all a training loop needs): :func:`scrub_`, :class:`DiagonalFish
 
 from fgsf.diagonal import DiagonalFisher
 from fgsf.flat import FlatParameters, flatten_parameters
-from fgsf.kronecker import KroneckerFisher
 from fgsf.kernels import (
+    ScrubOptions,
     ScrubStats,
     get_num_threads,
     get_rng_state,
@@ -17,6 +17,7 @@ from fgsf.kernels import (
     set_num_threads,
     set_rng_state,
 )
+from fgsf.kronecker import KroneckerFisher
 
 __version__ = "0.1.0"
 
@@ -24,6 +25,7 @@ __all__ = [
     "DiagonalFisher",
     "FlatParameters",
     "KroneckerFisher",
+    "ScrubOptions",
     "ScrubStats",
     "__version__",
     "flatten_parameters",

@@ -1,7 +1,7 @@
 """The ``fgsf`` command.
 
 - ``fgsf train`` runs (or resumes) one training run;
-- ``fgsf study`` runs a grid of them (:mod:`fgsf.studies`, :mod:`fgsf.runner`);
+- ``fgsf study`` runs a grid of them (:mod:`fgsf.study.spec`, :mod:`fgsf.study.runner`);
 - ``fgsf report`` and ``fgsf plot`` turn a study directory into tables and figures.
 """
 
@@ -9,74 +9,83 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
-import signal
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
-from fgsf.config import TrainConfig, add_arguments, from_arguments
+from fgsf.rl import layout
+from fgsf.rl.config import TrainConfig, add_arguments, field_names, from_arguments
+
+if TYPE_CHECKING:  # the study modules load only for the commands that use them
+    from fgsf.study.runner import Backend
+    from fgsf.study.spec import Run, Study
 
 __all__ = ["main"]
 
 
-def _train_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("train", help="train SAC with one intervention on one dm-control task",
-                       description="Train Soft Actor-Critic on a dm-control task with one of the "
-                       "thesis's methods, logging its diagnostics to OUT/TASK/METHOD/seedN.")
-    p.add_argument("--resume", metavar="RUN_DIR", type=Path,
-                   help="continue the run in RUN_DIR from its last checkpoint (only --steps may "
-                   "change, to extend it)")
-    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
-                   help="show a progress bar (default: when stderr is a terminal)")
+def _train_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "train",
+        help="train SAC with one intervention on one dm-control task",
+        description="Train Soft Actor-Critic on a dm-control task with one of the "
+        "thesis's methods, logging its diagnostics to OUT/TASK/METHOD/seedN.",
+    )
+    p.add_argument(
+        "--resume",
+        metavar="RUN_DIR",
+        type=Path,
+        help="continue the run in RUN_DIR from its last checkpoint (only --steps may "
+        "change, to extend it)",
+    )
+    p.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="show a progress bar (default: when stderr is a terminal)",
+    )
     add_arguments(p)
     p.set_defaults(run=_train)
 
 
+def _settings_given(args: argparse.Namespace) -> dict[str, Any]:
+    """The run settings given on the command line: config fields and methods' options."""
+    from fgsf.rl import methods
+
+    options = [o.name for m in methods.names() for o in methods.get(m).options]
+    return {k: getattr(args, k) for k in (*field_names(), *options) if hasattr(args, k)}
+
+
 def _resumed_config(args: argparse.Namespace) -> TrainConfig:
     run_dir: Path = args.resume
-    config_path = run_dir / "config.json"
+    config_path = run_dir / layout.CONFIG
     if not config_path.exists():
-        raise ValueError(f"--resume {run_dir}: no config.json there; not a run directory")
+        raise ValueError(f"--resume {run_dir}: no {layout.CONFIG} there; not a run directory")
     base = TrainConfig.from_json(config_path.read_text())
-    given = {f.name for f in dataclasses.fields(TrainConfig) if hasattr(args, f.name)} - {"steps"}
+    given = set(_settings_given(args)) - {"steps"}
     if given:
-        raise ValueError(f"--resume takes the run's own config; only --steps may be given, not "
-                         f"{', '.join('--' + g.replace('_', '-') for g in sorted(given))}")
+        raise ValueError(
+            f"--resume takes the run's own config; only --steps may be given, not "
+            f"{', '.join('--' + g.replace('_', '-') for g in sorted(given))}"
+        )
     # The run may have moved: its directory is OUT/TASK/METHOD/seedN wherever it now is.
-    cfg = dataclasses.replace(from_arguments(args, base), out=str(run_dir.resolve().parents[2]))
+    cfg = dataclasses.replace(from_arguments(args, base), out=str(layout.out_of(run_dir)))
     if cfg.run_dir().resolve() != run_dir.resolve():
-        raise ValueError(f"--resume {run_dir}: its config names {cfg.task}/{cfg.method}/seed{cfg.seed}")
+        raise ValueError(
+            f"--resume {run_dir}: its config names {cfg.task}/{cfg.method}/seed{cfg.seed}"
+        )
     return cfg
 
 
-PARENT_ENV = "FGSF_PARENT_PID"
-
-
-def _die_with_parent() -> None:
-    """Under ``fgsf study``, SIGTERM on the study's death: it checkpoints and exits, no orphan.
-
-    The study sets ``FGSF_PARENT_PID``; Linux's PR_SET_PDEATHSIG delivers the signal when
-    that parent goes, even by SIGKILL. Elsewhere (or outside a study) this does nothing.
-    """
-    parent = os.environ.get(PARENT_ENV)
-    if not parent or not sys.platform.startswith("linux"):
-        return
-    import ctypes
-
-    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
-    if os.getppid() != int(parent):  # it died before prctl took effect
-        raise SystemExit(f"fgsf train: the study process {parent} is gone; not starting")
-
-
 def _train(args: argparse.Namespace) -> int:
-    from fgsf.checkpoint import CheckpointError
-    from fgsf.train import RunInterrupted, Trainer, TrainingDiverged
+    from fgsf.rl.checkpoint import CheckpointError
+    from fgsf.rl.process import DirectoryLocked, die_with_parent
+    from fgsf.rl.train import RunInterrupted, Trainer, TrainingDiverged
 
-    _die_with_parent()
+    die_with_parent()
     try:
         cfg = _resumed_config(args) if args.resume else from_arguments(args)
         trainer = Trainer(cfg, resume=args.resume is not None, progress=args.progress)
-    except (ValueError, FileExistsError, CheckpointError) as e:
+    except (ValueError, FileExistsError, CheckpointError, DirectoryLocked) as e:
         print(f"fgsf train: error: {e}", file=sys.stderr)
         return 2
     try:
@@ -87,43 +96,67 @@ def _train(args: argparse.Namespace) -> int:
     except TrainingDiverged as e:
         print(f"fgsf train: error: {e}", file=sys.stderr)
         return 1
-    print(f"{cfg.run_dir()}: {summary['steps']} steps, final eval return "
-          f"{summary['final_eval_return']:.1f}")
+    print(
+        f"{cfg.run_dir()}: {summary['steps']} steps, final eval return "
+        f"{summary['final_eval_return']:.1f}"
+    )
     return 0
 
 
-def _study_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    from fgsf.studies import BUILTIN, RUN_AXES
+def _study_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from fgsf.study.spec import BUILTIN, RUN_AXES
 
-    p = sub.add_parser("study", help="run a grid of training runs (resumable), locally or on Ray",
-                       description="Run one of the thesis's studies (" + ", ".join(BUILTIN) + ") or "
-                       "a TOML study file. Rerunning skips finished runs and resumes the others. "
-                       "Any fgsf train flag below overrides that setting in every run.")
+    p = sub.add_parser(
+        "study",
+        help="run a grid of training runs (resumable), locally or on Ray",
+        description="Run one of the thesis's studies (" + ", ".join(BUILTIN) + ") or "
+        "a TOML study file. Rerunning skips finished runs and resumes the others. "
+        "Any fgsf train flag below overrides that setting in every run.",
+    )
     p.add_argument("study", metavar="NAME|FILE.toml", help="built-in study name or a TOML file")
     p.add_argument("--out", type=Path, required=True, help="study directory")
     p.add_argument("--tasks", nargs="+", metavar="TASK", help="replace the study's tasks")
     p.add_argument("--methods", nargs="+", metavar="METHOD", help="replace the study's methods")
     p.add_argument("--seeds", type=int, metavar="N", help="seeds 0..N-1 (default: the study's, 5)")
     p.add_argument("--steps", type=int, metavar="N", help="environment steps per run (default 1e6)")
-    p.add_argument("--dry-run", action="store_true",
-                   help="list the runs with their state, estimated time and memory; run nothing")
-    p.add_argument("--backend", choices=("local", "ray"), default="local",
-                   help="local worker processes, or one Ray task per run (default: local)")
+    p.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="list the runs with their state, estimated time and memory; run nothing",
+    )
+    p.add_argument(
+        "--backend",
+        choices=("local", "ray"),
+        default="local",
+        help="local worker processes, or one Ray task per run (default: local)",
+    )
     p.add_argument("--workers", type=int, help="local: concurrent runs (default: the core count)")
-    p.add_argument("--address", help="ray: address of an existing cluster (default: start a "
-                   "private instance on this machine, on loopback only)")
+    p.add_argument(
+        "--address",
+        help="ray: address of an existing cluster (default: start a "
+        "private instance on this machine, on loopback only)",
+    )
     p.add_argument("--cpus-per-run", type=float, default=1.0, help="ray: CPUs per run (default 1)")
     p.add_argument("--gpus-per-run", type=float, default=0.0, help="ray: GPUs per run (default 0)")
-    p.add_argument("--retries", type=int, default=1,
-                   help="times a failed run is retried, resuming from its checkpoint (default 1)")
-    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
-                   help="show the progress display (default: when stderr is a terminal)")
+    p.add_argument(
+        "--retries",
+        type=int,
+        default=1,
+        help="times a failed run is retried, resuming from its checkpoint (default 1)",
+    )
+    p.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="show the progress display (default: when stderr is a terminal)",
+    )
     add_arguments(p.add_argument_group("fgsf train settings for every run"), skip=RUN_AXES)
     p.set_defaults(run=_study)
 
 
 def _study(args: argparse.Namespace) -> int:
-    from fgsf import runner
+    from fgsf.rl.process import DirectoryLock, DirectoryLocked
+    from fgsf.study import runner
 
     try:
         study, runs, threads = _study_runs(args)
@@ -132,112 +165,118 @@ def _study(args: argparse.Namespace) -> int:
         if args.dry_run:
             _dry_run(runs, args)
             return 0
+        lock = DirectoryLock(args.out, "study directory")  # one study process per --out
         backend = _backend(args, threads)
-    except ValueError as e:
+    except (ValueError, DirectoryLocked) as e:
         print(f"fgsf study: error: {e}", file=sys.stderr)
         return 2
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "study.json").write_text(study.to_json())
-    try:
-        failed = runner.run_study(runs, args.out, backend, retries=args.retries, progress=args.progress)
-    except runner.StudyInterrupted as e:
-        print(f"fgsf study: {e}", file=sys.stderr)
-        return 130
+    with lock:
+        (args.out / "study.json").write_text(study.to_json())
+        try:
+            failed = runner.run_study(
+                runs, args.out, backend, retries=args.retries, progress=args.progress
+            )
+        except runner.StudyInterrupted as e:
+            print(f"fgsf study: {e}", file=sys.stderr)
+            return 130
     for name, outcome in failed.items():
         print(f"fgsf study: {name} failed: {outcome.error}", file=sys.stderr)
-    print(f"{args.out}: {len(runs) - len(failed)}/{len(runs)} runs done; "
-          f"tables: fgsf report {args.out}; figures: fgsf plot {args.out}")
+    print(
+        f"{args.out}: {len(runs) - len(failed)}/{len(runs)} runs done; "
+        f"tables: fgsf report {args.out}; figures: fgsf plot {args.out}"
+    )
     return 1 if failed else 0
 
 
-def _study_runs(args: argparse.Namespace):  # type: ignore[no-untyped-def]
-    from fgsf import runner
-    from fgsf.studies import RUN_AXES, load_study
+def _study_runs(args: argparse.Namespace) -> tuple[Study, list[Run], int]:
+    from fgsf.study.plan import narrow, plan, threads_per_run
+    from fgsf.study.spec import load_study
 
-    study = load_study(args.study)
-    if args.tasks:
-        study.tasks = tuple(args.tasks)
-    if args.methods:
-        study.methods = tuple(args.methods)
-        arms = [dataclasses.replace(a, methods=tuple(m for m in a.methods if m in args.methods))
-                for a in study.arms]
-        study.arms = tuple(a for a in arms if a.methods)
-    if args.seeds is not None:
-        study.seeds = tuple(range(args.seeds))
-    if args.steps is not None:
-        study.steps = args.steps
-    given = {f.name for f in dataclasses.fields(TrainConfig)
-             if hasattr(args, f.name) and f.name not in RUN_AXES}
-    study.overrides.update({k: getattr(args, k) for k in given})
-    for k in given & set(study.grid):
-        del study.grid[k]  # a flag on the command line fixes a grid axis
-    if args.backend == "local":
-        workers = args.workers or runner.usable_cpus()
-        if workers < 1:
-            raise ValueError(f"--workers must be >= 1, got {workers}")
-        threads = max(1, runner.usable_cpus() // workers)
-    else:
-        if args.cpus_per_run <= 0 or args.gpus_per_run < 0:
-            raise ValueError("--cpus-per-run must be > 0 and --gpus-per-run >= 0")
-        threads = max(1, int(args.cpus_per_run))
+    overrides = _settings_given(args)
+    study = narrow(
+        load_study(args.study),
+        tasks=args.tasks,
+        methods=args.methods,
+        seeds=args.seeds,
+        steps=args.steps,
+        overrides=overrides,
+    )
+    threads = threads_per_run(
+        args.backend,
+        workers=args.workers,
+        cpus_per_run=args.cpus_per_run,
+        gpus_per_run=args.gpus_per_run,
+    )
     if args.retries < 0:
         raise ValueError(f"--retries must be >= 0, got {args.retries}")
-    runs = study.runs(args.out.resolve())  # absolute: Ray workers run elsewhere
-    if "torch_threads" not in given:
-        runs = [dataclasses.replace(r, config=dataclasses.replace(r.config, torch_threads=threads))
-                for r in runs]
-    return study, runs, threads
+    return study, plan(study, args.out, None if "torch_threads" in overrides else threads), threads
 
 
-def _backend(args: argparse.Namespace, threads: int):  # type: ignore[no-untyped-def]
-    from fgsf import runner
+def _backend(args: argparse.Namespace, threads: int) -> Backend:
+    from fgsf.study import runner
 
     if args.backend == "ray":
         return runner.RayBackend(args.address, args.cpus_per_run, args.gpus_per_run, threads)
     return runner.LocalBackend(args.workers or runner.usable_cpus(), threads)
 
 
-def _dry_run(runs, args: argparse.Namespace) -> None:  # type: ignore[no-untyped-def]
-    from fgsf import runner
-    from fgsf.estimate import estimate
+def _dry_run(runs: list[Run], args: argparse.Namespace) -> None:
+    from fgsf.study import runner
+    from fgsf.study.estimate import estimate
 
     states = {r.name: runner.inspect(r) for r in runs}
-    costs = estimate([r for r in runs if states[r.name].status != "done"],
-                     {name: s.step for name, s in states.items()})
+    costs = estimate(
+        [r for r in runs if states[r.name].status != "done"],
+        {name: s.step for name, s in states.items()},
+    )
     width = max(len(r.name) for r in runs)
     print(f"{'run':<{width}}  {'state':<16}  {'time left':>9}  {'memory':>8}")
     for r in runs:
         s, c = states[r.name], costs.get(r.name)
         state = s.status if s.status != "resumable" else f"resume @ {s.step}"
-        print(f"{r.name:<{width}}  {state:<16}  {_hours(c.seconds) if c else '-':>9}  "
-              f"{f'{c.bytes / 2**30:.2f} GB' if c else '-':>8}")
+        print(
+            f"{r.name:<{width}}  {state:<16}  {_hours(c.seconds) if c else '-':>9}  "
+            f"{f'{c.bytes / 2**30:.2f} GB' if c else '-':>8}"
+        )
     total = sum(c.seconds for c in costs.values())
     slots = args.workers or runner.usable_cpus() if args.backend == "local" else None
-    print(f"{len(runs)} runs, {len(costs)} to do: {_hours(total)} of run time"
-          + (f", about {_hours(total / min(slots, max(1, len(costs))))} on {slots} workers" if slots else "")
-          + " (measured here on the CPU; see fgsf.estimate)")
+    print(
+        f"{len(runs)} runs, {len(costs)} to do: {_hours(total)} of run time"
+        + (
+            f", about {_hours(total / min(slots, max(1, len(costs))))} on {slots} workers"
+            if slots
+            else ""
+        )
+        + " (measured here on the CPU; see fgsf.study.estimate)"
+    )
 
 
 def _hours(seconds: float) -> str:
     return f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min"
 
 
-def _results_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("report", help="write a study's tables (report.md, report.json)",
-                       description="Tables of final return, steps to 90%%, the primacy-bias "
-                       "characterisation and the time overhead, from the study's run directories.")
+def _results_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "report",
+        help="write a study's tables (report.md, report.json)",
+        description="Tables of final return, steps to 90%%, the primacy-bias "
+        "characterisation and the time overhead, from the study's run directories.",
+    )
     p.add_argument("study_dir", type=Path, metavar="STUDY_DIR")
     p.set_defaults(run=_report)
-    p = sub.add_parser("plot", help="write a study's figures (PNG and PDF)",
-                       description="The thesis's figures from the study's run directories, into "
-                       "STUDY_DIR/figures (or --out).")
+    p = sub.add_parser(
+        "plot",
+        help="write a study's figures (PNG and PDF)",
+        description="The thesis's figures from the study's run directories, into "
+        "STUDY_DIR/figures (or --out).",
+    )
     p.add_argument("study_dir", type=Path, metavar="STUDY_DIR")
     p.add_argument("--out", type=Path, help="folder for the figures (default: STUDY_DIR/figures)")
     p.set_defaults(run=_plot)
 
 
 def _report(args: argparse.Namespace) -> int:
-    from fgsf.report import write_report
+    from fgsf.study.report import write_report
 
     try:
         print(write_report(args.study_dir))
@@ -248,7 +287,7 @@ def _report(args: argparse.Namespace) -> int:
 
 
 def _plot(args: argparse.Namespace) -> int:
-    from fgsf.plots import write_figures
+    from fgsf.study.plots import write_figures
 
     try:
         for path in write_figures(args.study_dir, args.out or args.study_dir / "figures"):
@@ -259,15 +298,41 @@ def _plot(args: argparse.Namespace) -> int:
     return 0
 
 
+# The optional dependencies each command may need, and the extra that installs them.
+EXTRAS = {
+    "dm_control": "rl",
+    "mujoco": "rl",
+    "scipy": "rl",
+    "tensorboard": "rl",
+    "tqdm": "rl",
+    "matplotlib": "study",
+    "ray": "ray",
+}
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="fgsf", description="Fisher-guided selective forgetting "
-                                     "against the primacy bias in deep RL.")
+    parser = argparse.ArgumentParser(
+        prog="fgsf",
+        description="Fisher-guided selective forgetting against the primacy bias in deep RL.",
+    )
     sub = parser.add_subparsers(required=True, metavar="COMMAND")
     _train_parser(sub)
     _study_parser(sub)
     _results_parser(sub)
     args = parser.parse_args(argv)
-    return int(args.run(args))
+    try:
+        return int(args.run(args))
+    except ModuleNotFoundError as e:
+        extra = EXTRAS.get((e.name or "").split(".")[0])
+        if extra is None:
+            raise
+        command = args.run.__name__.lstrip("_")  # _train → train
+        print(
+            f"fgsf {command}: error: {e.name} is not installed; this command needs "
+            f"pip install 'fgsf[{extra}]'",
+            file=sys.stderr,
+        )
+        return 2
 
 
 if __name__ == "__main__":

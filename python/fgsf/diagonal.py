@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Unpack
 
 import torch
 
 from fgsf import _native
 from fgsf.kernels import (
     Buffer,
+    LawKeywords,
+    ScrubOptions,
     ScrubStats,
-    _law_args,
     _segment_ends,
     _stats,
     as_numpy,
@@ -38,8 +39,9 @@ class DiagonalFisher:
         device: where the buffer lives; CPU uses the Rust kernels, anything else torch.
     """
 
-    def __init__(self, numel: int, *, decay: float | None = None,
-                 device: torch.device | str = "cpu") -> None:
+    def __init__(
+        self, numel: int, *, decay: float | None = None, device: torch.device | str = "cpu"
+    ) -> None:
         if isinstance(numel, bool) or not isinstance(numel, int) or numel < 0:
             raise ValueError(f"numel must be an int >= 0, got {numel!r}")
         _native.check_decay(decay)
@@ -74,8 +76,9 @@ class DiagonalFisher:
         """Folds one batch of squared gradients in; returns the new Tr(F)."""
         check_buffers({"fisher": self._fisher, "grads_sq": grads_sq}, written=("fisher",))
         if self._fisher.device.type == "cpu":
-            trace = _native.accumulate_(as_numpy(self._fisher), as_numpy(grads_sq),
-                                        self._count, self._decay)
+            trace = _native.accumulate_(
+                as_numpy(self._fisher), as_numpy(grads_sq), self._count, self._decay
+            )
         else:  # numpy arrays are always on the CPU: a tensor
             assert isinstance(grads_sq, torch.Tensor)
             check_entries_torch("grads_sq", grads_sq)
@@ -85,7 +88,7 @@ class DiagonalFisher:
         self._count += 1
         return trace
 
-    def scrub_(self, params: Buffer, lam: float, **options: Any) -> Any:
+    def scrub_(self, params: Buffer, lam: float, **options: Any) -> Any:  # scrub_'s overloads
         """Scrubs ``params`` from the current estimate (:func:`fgsf.scrub_`'s keywords)."""
         return scrub_(params, self._fisher, lam, **options)
 
@@ -95,16 +98,10 @@ class DiagonalFisher:
         params: Buffer,
         lam: float,
         *,
-        sigma: float = 1.0,
-        damping: float = 1e-8,
-        power: float = -0.25,
-        max_std: float | None = None,
-        law: str = "absolute",
-        floor: float = 1e-3,
-        samples: float = 1e6,
         segments: Sequence[int] | None = None,
         seed: int | None = None,
         stats: bool = False,
+        **law: Unpack[LawKeywords],
     ) -> float | ScrubStats:
         """:meth:`update_` then :meth:`scrub_` (:func:`fgsf.scrub_`'s keywords), in one pass that
         writes the buffers on the CPU.
@@ -114,16 +111,22 @@ class DiagonalFisher:
         """
         buffers = {"params": params, "fisher": self._fisher, "grads_sq": grads_sq}
         device = check_buffers(buffers, written=("params", "fisher"))
-        law_kw: dict[str, Any] = dict(sigma=sigma, damping=damping, power=power, max_std=max_std,
-                                      law=law, floor=floor, samples=samples, segments=segments)
-        relative = _law_args(law, floor, samples)
-        _native.check_options(lam, sigma, damping, power, max_std, relative)
+        options = ScrubOptions(**law)
+        options.check(lam)
         stream = resolve_seed(seed)
         if device.type == "cpu":
             trace, raw = _native.accumulate_scrub_(
-                as_numpy(params), as_numpy(self._fisher), as_numpy(grads_sq), self._count,
-                self._decay, lam, sigma, damping, power, max_std, relative,
-                _segment_ends(segments), stream, stats)
+                as_numpy(params),
+                as_numpy(self._fisher),
+                as_numpy(grads_sq),
+                self._count,
+                self._decay,
+                lam,
+                *options.native(),
+                _segment_ends(segments),
+                stream,
+                stats,
+            )
             self._count += 1
             return _stats(trace, self._fisher.numel(), raw) if stats else trace
         # Not on the CPU, so not numpy.
@@ -133,9 +136,11 @@ class DiagonalFisher:
         w = self._batch_weight()
         check_entries_torch("grads_sq", grads_sq)
         updated = self._fisher * (1.0 - w) + grads_sq.reshape(-1) * w
-        scrub_torch_(None, updated, lam, **law_kw)
+        scrub_torch_(None, updated, lam, segments=segments, **law)
         self.update_(grads_sq)
-        return scrub_torch_(params, self._fisher, lam, seed=stream, stats=stats, **law_kw)
+        return scrub_torch_(
+            params, self._fisher, lam, segments=segments, seed=stream, stats=stats, **law
+        )
 
     def reset_(self) -> None:
         """Forgets every batch: zero buffer, count 0."""
@@ -148,8 +153,14 @@ class DiagonalFisher:
     def load_state_dict(self, state: dict[str, object]) -> None:
         fisher = state["fisher"]
         if not isinstance(fisher, torch.Tensor) or fisher.shape != self._fisher.shape:
-            raise ValueError(f"state['fisher'] must be a tensor of shape {tuple(self._fisher.shape)}")
+            raise ValueError(
+                f"state['fisher'] must be a tensor of shape {tuple(self._fisher.shape)}"
+            )
         if state["decay"] != self._decay:
-            raise ValueError(f"state has decay {state['decay']!r} but this Fisher has {self._decay!r}")
+            raise ValueError(
+                f"state has decay {state['decay']!r} but this Fisher has {self._decay!r}"
+            )
         self._fisher.copy_(fisher)
-        self._count = int(state["count"])  # type: ignore[call-overload]
+        count = state["count"]
+        assert isinstance(count, int), "state['count'] must be an int"
+        self._count = count

@@ -34,8 +34,11 @@ class LayerGrad(NamedTuple):
 
 
 def _has_rule_for_every_parameter(model: nn.Module) -> bool:
-    return all(isinstance(m, _RULES) for m in model.modules()
-               if any(True for _ in m.parameters(recurse=False)))
+    return all(
+        isinstance(m, _RULES)
+        for m in model.modules()
+        if any(True for _ in m.parameters(recurse=False))
+    )
 
 
 class LayerTape:
@@ -48,8 +51,10 @@ class LayerTape:
 
     def __init__(self, model: nn.Module) -> None:
         if not _has_rule_for_every_parameter(model):
-            raise ValueError("LayerTape covers models whose parameters all sit in nn.Linear or "
-                             "nn.LayerNorm; use sum_grad_squared for others")
+            raise ValueError(
+                "LayerTape covers models whose parameters all sit in nn.Linear or "
+                "nn.LayerNorm; use sum_grad_squared for others"
+            )
         self.model = model
         self._records: dict[nn.Linear | nn.LayerNorm, tuple[torch.Tensor, torch.Tensor]] = {}
         self._calls: dict[nn.Linear | nn.LayerNorm, int] = {}
@@ -61,15 +66,23 @@ class LayerTape:
             offset += p.numel()
         self._offsets, self.numel = offsets, offset
 
-    def _hook(self, module: nn.Linear | nn.LayerNorm, inputs: tuple[torch.Tensor, ...], output: torch.Tensor) -> None:
+    def _hook(
+        self,
+        module: nn.Linear | nn.LayerNorm,
+        inputs: tuple[torch.Tensor, ...],
+        output: torch.Tensor,
+    ) -> None:
         self._records[module] = (inputs[0], output)
         self._calls[module] = self._calls.get(module, 0) + 1
 
     def __enter__(self) -> LayerTape:
         self._records.clear()
         self._calls.clear()
-        self._handles = [m.register_forward_hook(self._hook) for m in self.model.modules()
-                         if isinstance(m, _RULES)]
+        self._handles = [
+            m.register_forward_hook(self._hook)
+            for m in self.model.modules()
+            if isinstance(m, _RULES)
+        ]
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -80,24 +93,41 @@ class LayerTape:
     def exact(self) -> bool:
         """True when the closed-form rule holds: each layer ran once, on [batch, features] input."""
         return all(n == 1 for n in self._calls.values()) and all(
-            a.dim() == 2 for a, _ in self._records.values())
+            a.dim() == 2 for a, _ in self._records.values()
+        )
 
-    def layer_grads(self, outputs: Sequence[torch.Tensor], grad_outputs: Sequence[torch.Tensor],
-                    *, retain_graph: bool = True) -> list[LayerGrad]:
+    def layer_grads(
+        self,
+        outputs: Sequence[torch.Tensor],
+        grad_outputs: Sequence[torch.Tensor],
+        *,
+        retain_graph: bool = True,
+    ) -> list[LayerGrad]:
         """Each recorded layer's input rows and per-sample output gradients, where sample i's
         output gradient is row i of ``grad_outputs``; layers the outputs do not reach are left out.
         """
         if not self.exact():
-            raise ValueError("a layer ran more than once or on input that is not [batch, features]; "
-                             "use sum_grad_squared, which falls back to torch.func")
+            raise ValueError(
+                "a layer ran more than once or on input that is not [batch, features]; "
+                "use sum_grad_squared, which falls back to torch.func"
+            )
         modules = list(self._records)
-        deltas = torch.autograd.grad(list(outputs), [self._records[m][1] for m in modules],
-                                     list(grad_outputs), retain_graph=retain_graph, allow_unused=True)
-        return [LayerGrad(m, self._records[m][0].detach(), d) for m, d in zip(modules, deltas, strict=True)
-                if d is not None]
+        deltas = torch.autograd.grad(
+            list(outputs),
+            [self._records[m][1] for m in modules],
+            list(grad_outputs),
+            retain_graph=retain_graph,
+            allow_unused=True,
+        )
+        return [
+            LayerGrad(m, self._records[m][0].detach(), d)
+            for m, d in zip(modules, deltas, strict=True)
+            if d is not None
+        ]
 
     def squares(self, layers: Sequence[LayerGrad]) -> torch.Tensor:
-        """The flat Σ_i (per-sample parameter gradient)² of :meth:`layer_grads` (zeros elsewhere)."""
+        """The flat Σ_i (per-sample parameter gradient)² of :meth:`layer_grads` (zeros
+        elsewhere)."""
         ref = next(iter(self._offsets))
         flat = torch.zeros(self.numel, dtype=ref.dtype, device=ref.device)
         with torch.no_grad():
@@ -114,9 +144,14 @@ class LayerTape:
                         flat[o : o + p.numel()] = value.reshape(-1)
         return flat
 
-    def sum_grad_squared(self, outputs: Sequence[torch.Tensor], grad_outputs: Sequence[torch.Tensor],
-                         *, retain_graph: bool = True) -> torch.Tensor:
-        """Σ_i (∂(Σ_j g_j·y_j)_i/∂θ)², where sample i's output gradient is row i of ``grad_outputs``.
+    def sum_grad_squared(
+        self,
+        outputs: Sequence[torch.Tensor],
+        grad_outputs: Sequence[torch.Tensor],
+        *,
+        retain_graph: bool = True,
+    ) -> torch.Tensor:
+        """Σ_i (∂(Σ_j g_j·y_j)_i/∂θ)², sample i's output gradient being row i of ``grad_outputs``.
 
         With ``outputs = [losses]`` and ones as ``grad_outputs`` this is Σ_i (∂ℓ_i/∂θ)².
         Parameters that the outputs do not reach get zeros.
@@ -124,8 +159,11 @@ class LayerTape:
         return self.squares(self.layer_grads(outputs, grad_outputs, retain_graph=retain_graph))
 
 
-def _sum_grad_squared_func(model: nn.Module, inputs: tuple[torch.Tensor, ...],
-                           per_sample_loss: Callable[[object], torch.Tensor]) -> torch.Tensor:
+def _sum_grad_squared_func(
+    model: nn.Module,
+    inputs: tuple[torch.Tensor, ...],
+    per_sample_loss: Callable[[object], torch.Tensor],
+) -> torch.Tensor:
     """Row i of the Jacobian of the loss vector is ∂ℓ_i/∂θ: one vectorised reverse pass."""
     params = {name: p.detach() for name, p in model.named_parameters()}
 
@@ -136,8 +174,11 @@ def _sum_grad_squared_func(model: nn.Module, inputs: tuple[torch.Tensor, ...],
     return torch.cat([jac[name].square().sum(0).reshape(-1) for name in params])
 
 
-def sum_grad_squared(model: nn.Module, inputs: torch.Tensor | tuple[torch.Tensor, ...],
-                     per_sample_loss: Callable[[object], torch.Tensor]) -> torch.Tensor:
+def sum_grad_squared(
+    model: nn.Module,
+    inputs: torch.Tensor | tuple[torch.Tensor, ...],
+    per_sample_loss: Callable[[object], torch.Tensor],
+) -> torch.Tensor:
     """Σ_i (∂ℓ_i/∂θ)² as one flat tensor in ``model.parameters()`` order.
 
     Args:
@@ -147,7 +188,8 @@ def sum_grad_squared(model: nn.Module, inputs: torch.Tensor | tuple[torch.Tensor
 
     Exact and cheap (one forward, one backward to the layer outputs, one matrix product per
     layer) when every parameter is in ``nn.Linear`` or ``nn.LayerNorm`` applied once to 2-D
-    input; otherwise the Jacobian of the losses from ``torch.func.jacrev`` (memory B × #params). Divide by B for the Fisher.
+    input; otherwise the Jacobian of the losses from ``torch.func.jacrev`` (memory B × #params).
+    Divide by B for the Fisher.
     """
     inputs = inputs if isinstance(inputs, tuple) else (inputs,)
     if _has_rule_for_every_parameter(model):

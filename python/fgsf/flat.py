@@ -38,7 +38,9 @@ class FlatParameters:
             raise ValueError(f"{type(module).__name__} has no parameters to flatten")
         kinds = {(p.dtype, p.device) for _, p in named}
         if len(kinds) > 1:
-            raise ValueError(f"all parameters must share one dtype and device, got {sorted(map(str, kinds))}")
+            raise ValueError(
+                f"all parameters must share one dtype and device, got {sorted(map(str, kinds))}"
+            )
         dtype, device = kinds.pop()
         total = sum(p.numel() for _, p in named)
         self._params = torch.empty(total, dtype=dtype, device=device)
@@ -94,11 +96,15 @@ class FlatParameters:
             t = s.param if field == "data" else s.param.grad
             if t is None or t.data_ptr() != base + s.offset * size or not t.is_contiguous():
                 what = "storage" if field == "data" else ".grad"
-                hint = ("flatten again after module.to()/.half()" if field == "data" else
-                        "zero gradients with FlatParameters.zero_grad() or "
-                        "optimizer.zero_grad(set_to_none=False)")
+                hint = (
+                    "flatten again after module.to()/.half()"
+                    if field == "data"
+                    else "zero gradients with FlatParameters.zero_grad() or "
+                    "optimizer.zero_grad(set_to_none=False)"
+                )
                 raise RuntimeError(
-                    f"parameter {s.name!r}: its {what} is no longer a view of the flat buffer; {hint}"
+                    f"parameter {s.name!r}: its {what} is no longer a view of the flat buffer; "
+                    f"{hint}"
                 )
 
 

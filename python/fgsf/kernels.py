@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal, Union, overload
+from typing import Any, Literal, TypedDict, Union, Unpack, overload
 
 import numpy as np
 import torch
@@ -23,6 +23,8 @@ Buffer = Union[torch.Tensor, np.ndarray]
 __all__ = [
     "LAWS",
     "Buffer",
+    "LawKeywords",
+    "ScrubOptions",
     "ScrubStats",
     "as_numpy",
     "check_buffers",
@@ -106,7 +108,9 @@ def check_buffers(buffers: dict[str, Buffer], written: tuple[str, ...]) -> torch
     """
     for name, x in buffers.items():
         if not isinstance(x, (torch.Tensor, np.ndarray)):
-            raise TypeError(f"{name} must be a torch.Tensor or numpy.ndarray, got {type(x).__name__}")
+            raise TypeError(
+                f"{name} must be a torch.Tensor or numpy.ndarray, got {type(x).__name__}"
+            )
         expected = torch.float32 if isinstance(x, torch.Tensor) else np.dtype(np.float32)
         if x.dtype != expected:
             raise TypeError(f"{name} must be float32, got {x.dtype}")
@@ -175,10 +179,55 @@ class ScrubStats:
         return float(edges[0]) if edges[0] == 0 else float(np.sqrt(edges[0] * np.float64(edges[1])))
 
 
-def _law_args(law: str, floor: float, samples: float) -> tuple[float, float] | None:
-    if law not in LAWS:
-        raise ValueError(f"law must be one of {', '.join(LAWS)}, got {law!r}")
-    return (floor, samples) if law == "relative" else None
+class LawKeywords(TypedDict, total=False):
+    """The keywords of :class:`ScrubOptions`, as the scrub functions take them."""
+
+    sigma: float
+    damping: float
+    power: float
+    max_std: float | None
+    law: str
+    floor: float
+    samples: float
+
+
+@dataclass(frozen=True)
+class ScrubOptions:
+    """The noise law's constants, with the kernel's defaults: every scrub function takes them
+    as keywords (:class:`LawKeywords`) and reads them through this one record."""
+
+    sigma: float = 1.0
+    """Uncertainty of the quadratic approximation, >= 0; the strength is (λσ²)^(1/4)."""
+    damping: float = 1e-8
+    """Absolute law: added to every Fisher entry, >= 0. A zero entry gets the largest noise,
+    ``(lam sigma^2)^(1/4) damping^power``."""
+    power: float = -0.25
+    """Exponent in [-1, 0]; -1/4 is the thesis's, -1/2 what Golatkar's public code does."""
+    max_std: float | None = None
+    """Cap on the per-weight noise std (> 0), or None."""
+    law: str = "absolute"
+    """``"absolute"`` or ``"relative"`` (see :func:`scrub_`)."""
+    floor: float = 1e-3
+    """Relative law: lower bound on ``grads_sq / mean``, >= 0."""
+    samples: float = 1e6
+    """Relative law: the mean Fisher counts as that of this many samples, > 0."""
+
+    def __post_init__(self) -> None:
+        if self.law not in LAWS:
+            raise ValueError(f"law must be one of {', '.join(LAWS)}, got {self.law!r}")
+
+    @property
+    def relative(self) -> tuple[float, float] | None:
+        """``(floor, samples)`` under the relative law, else None (the native kernel's form)."""
+        return (self.floor, self.samples) if self.law == "relative" else None
+
+    def native(self) -> tuple[float, float, float, float | None, tuple[float, float] | None]:
+        """``(sigma, damping, power, max_std, relative)``, as the native kernel takes them."""
+        return self.sigma, self.damping, self.power, self.max_std, self.relative
+
+    def check(self, lam: float) -> None:
+        """``ValueError`` naming the first bad value, before any buffer is touched."""
+        _native.check_options(lam, *self.native())
 
 
 def _segment_ends(segments: Sequence[int] | None) -> list[int]:
@@ -197,30 +246,36 @@ def _stats(trace: float, numel: int, raw: tuple[int, float, np.ndarray] | None) 
 
 
 @overload
-def scrub_(params: Buffer, grads_sq: Buffer, lam: float, *, sigma: float = ..., damping: float = ...,
-           power: float = ..., max_std: float | None = ..., law: str = ..., floor: float = ...,
-           samples: float = ..., segments: Sequence[int] | None = ..., seed: int | None = ...,
-           stats: Literal[False] = ...) -> float: ...
-@overload
-def scrub_(params: Buffer, grads_sq: Buffer, lam: float, *, sigma: float = ..., damping: float = ...,
-           power: float = ..., max_std: float | None = ..., law: str = ..., floor: float = ...,
-           samples: float = ..., segments: Sequence[int] | None = ..., seed: int | None = ...,
-           stats: Literal[True]) -> ScrubStats: ...
 def scrub_(
     params: Buffer,
     grads_sq: Buffer,
     lam: float,
     *,
-    sigma: float = 1.0,
-    damping: float = 1e-8,
-    power: float = -0.25,
-    max_std: float | None = None,
-    law: str = "absolute",
-    floor: float = 1e-3,
-    samples: float = 1e6,
+    segments: Sequence[int] | None = ...,
+    seed: int | None = ...,
+    stats: Literal[False] = ...,
+    **law: Unpack[LawKeywords],
+) -> float: ...
+@overload
+def scrub_(
+    params: Buffer,
+    grads_sq: Buffer,
+    lam: float,
+    *,
+    segments: Sequence[int] | None = ...,
+    seed: int | None = ...,
+    stats: Literal[True],
+    **law: Unpack[LawKeywords],
+) -> ScrubStats: ...
+def scrub_(
+    params: Buffer,
+    grads_sq: Buffer,
+    lam: float,
+    *,
     segments: Sequence[int] | None = None,
     seed: int | None = None,
     stats: bool = False,
+    **law: Unpack[LawKeywords],
 ) -> float | ScrubStats:
     """Adds Fisher-shaped noise to ``params`` in place.
 
@@ -239,14 +294,8 @@ def scrub_(
         grads_sq: float32 diagonal Fisher (e.g. mean squared per-sample gradients), as many
             elements as ``params``, finite and non-negative.
         lam: forgetting strength >= 0; 0 leaves ``params`` bit-for-bit unchanged.
-        sigma: uncertainty of the quadratic approximation, >= 0.
-        damping: absolute law: added to every Fisher entry, >= 0. Parameters with zero Fisher
-            get the largest noise, ``(lam sigma^2)^(1/4) damping^power``.
-        power: exponent in [-1, 0]; -1/4 is the thesis's, -1/2 what Golatkar's public code does.
-        max_std: cap on the per-weight noise std (> 0), or None.
-        law: ``"absolute"`` or ``"relative"``.
-        floor: relative law: lower bound on ``grads_sq / mean``, >= 0.
-        samples: relative law: the mean Fisher counts as that of this many samples, > 0.
+        **law: the law's constants, ``sigma``, ``damping``, ``power``, ``max_std``, ``law``,
+            ``floor``, ``samples``: see :class:`ScrubOptions` for each and its default.
         segments: one past the last element of each segment, the last one ``numel`` (e.g.
             ``FlatParameters.segments()``); None for one segment.
         seed: noise stream; None takes the next one from :func:`manual_seed`'s generator.
@@ -261,15 +310,16 @@ def scrub_(
             noise and is refused.
     """
     device = check_buffers({"params": params, "grads_sq": grads_sq}, written=("params",))
-    relative, ends = _law_args(law, floor, samples), _segment_ends(segments)
+    options, ends = ScrubOptions(**law), _segment_ends(segments)
     stream = resolve_seed(seed)
     if device.type != "cpu":  # numpy arrays are always on the CPU: these are tensors
         assert isinstance(params, torch.Tensor) and isinstance(grads_sq, torch.Tensor)
-        return scrub_torch_(params, grads_sq, lam, sigma=sigma, damping=damping, power=power,
-                            max_std=max_std, law=law, floor=floor, samples=samples,
-                            segments=segments, seed=stream, stats=stats)
-    trace, raw = _native.scrub_(as_numpy(params), as_numpy(grads_sq), lam, sigma, damping, power,
-                                max_std, relative, ends, stream, stats)
+        return scrub_torch_(
+            params, grads_sq, lam, segments=segments, seed=stream, stats=stats, **law
+        )
+    trace, raw = _native.scrub_(
+        as_numpy(params), as_numpy(grads_sq), lam, *options.native(), ends, stream, stats
+    )
     return _stats(trace, _numel(grads_sq), raw) if stats else trace
 
 
@@ -277,26 +327,17 @@ def scrub_stats(
     grads_sq: Buffer,
     lam: float,
     *,
-    sigma: float = 1.0,
-    damping: float = 1e-8,
-    power: float = -0.25,
-    max_std: float | None = None,
-    law: str = "absolute",
-    floor: float = 1e-3,
-    samples: float = 1e6,
     segments: Sequence[int] | None = None,
+    **law: Unpack[LawKeywords],
 ) -> ScrubStats:
     """The :class:`ScrubStats` of the scrub :func:`scrub_` would do with these arguments, without
     doing it: no buffer is written and no noise stream is used."""
     device = check_buffers({"grads_sq": grads_sq}, written=())
-    relative, ends = _law_args(law, floor, samples), _segment_ends(segments)
+    options, ends = ScrubOptions(**law), _segment_ends(segments)
     if device.type != "cpu":
         assert isinstance(grads_sq, torch.Tensor)
-        return scrub_torch_(None, grads_sq, lam, sigma=sigma, damping=damping, power=power,
-                            max_std=max_std, law=law, floor=floor, samples=samples,
-                            segments=segments, stats=True)
-    trace, raw = _native.scrub_(None, as_numpy(grads_sq), lam, sigma, damping, power, max_std,
-                                relative, ends, 0, True)
+        return scrub_torch_(None, grads_sq, lam, segments=segments, stats=True, **law)
+    trace, raw = _native.scrub_(None, as_numpy(grads_sq), lam, *options.native(), ends, 0, True)
     return _stats(trace, _numel(grads_sq), raw)
 
 
@@ -306,7 +347,9 @@ def check_entries_torch(name: str, x: torch.Tensor) -> None:
     if bool(bad.any()):
         index = int(bad.view(-1).nonzero()[0, 0])
         value = np.float32(x.view(-1)[index].item())
-        raise ValueError(f"{name} must be finite and non-negative, got {value} at flat index {index}")
+        raise ValueError(
+            f"{name} must be finite and non-negative, got {value} at flat index {index}"
+        )
 
 
 @torch.no_grad()
@@ -315,16 +358,10 @@ def scrub_torch_(
     grads_sq: torch.Tensor,
     lam: float,
     *,
-    sigma: float = 1.0,
-    damping: float = 1e-8,
-    power: float = -0.25,
-    max_std: float | None = None,
-    law: str = "absolute",
-    floor: float = 1e-3,
-    samples: float = 1e6,
     segments: Sequence[int] | None = None,
     seed: int = 0,
     stats: bool = False,
+    **law: Unpack[LawKeywords],
 ) -> Any:
     """:func:`scrub_` written in torch, for tensors on any device (the CUDA path); ``params``
     None computes the statistics only, as :func:`scrub_stats`.
@@ -336,8 +373,9 @@ def scrub_torch_(
     if params is not None:
         buffers = {"params": params, **buffers}
     check_buffers(buffers, written=("params",))
-    relative = _law_args(law, floor, samples)
-    _native.check_options(lam, sigma, damping, power, max_std, relative)
+    options = ScrubOptions(**law)
+    options.check(lam)
+    sigma, damping, power, max_std, relative = options.native()
     f = grads_sq.view(-1)
     check_entries_torch("grads_sq", f)
     lengths = _segment_lengths(_segment_ends(segments), f.numel())
@@ -351,8 +389,12 @@ def scrub_torch_(
         zero_x = float(np.float32(damping))
         x = f + zero_x
     else:
-        means = torch.stack([s.sum(dtype=torch.float64) / max(1, s.numel())
-                             for s in f.split(lengths)]) if lengths else f.new_zeros(0, dtype=torch.float64)
+        means = (
+            torch.stack([s.sum(dtype=torch.float64) / max(1, s.numel()) for s in f.split(lengths)])
+            if lengths
+            else f.new_zeros(0, dtype=torch.float64)
+        )
+        floor, samples = relative
         a = torch.where(means > 0, samples / means.clamp(min=1e-300), 0.0).clamp(max=3.4e38).float()
         a = a.repeat_interleave(torch.tensor(lengths, device=f.device))
         zero_x = float(np.float32(samples * floor))
@@ -363,9 +405,11 @@ def scrub_torch_(
     # computed by the same float32 operations so that ``std >= bound`` is exact.
     bound = (c * torch.tensor(zero_x, device=f.device).pow(power)).clamp_(max=cap)
     if max_std is None and not bool(torch.isfinite(std).all()):
-        name, value = ("damping", damping) if relative is None else ("floor", floor)
-        raise ValueError(f"{name} must be large enough that the noise std of the smallest Fisher "
-                         f"entry is finite (or give max_std), got {value}")
+        name, value = ("damping", damping) if relative is None else ("floor", options.floor)
+        raise ValueError(
+            f"{name} must be large enough that the noise std of the smallest Fisher "
+            f"entry is finite (or give max_std), got {value}"
+        )
     if params is not None:
         gen = torch.Generator(device=params.device).manual_seed(_as_u64(seed, "seed"))
         noise = torch.randn(f.shape, generator=gen, device=f.device, dtype=f.dtype)
@@ -373,9 +417,13 @@ def scrub_torch_(
     if not stats:
         return trace
     bins = torch.bincount(std.view(torch.int32) >> _HIST_SHIFT, minlength=2 ** (31 - _HIST_SHIFT))
-    return ScrubStats(trace, f.numel(), int((std >= bound).sum()),
-                      float((std * std).sum(dtype=torch.float64)),
-                      bins.cpu().numpy().astype(np.uint64))
+    return ScrubStats(
+        trace,
+        f.numel(),
+        int((std >= bound).sum()),
+        float((std * std).sum(dtype=torch.float64)),
+        bins.cpu().numpy().astype(np.uint64),
+    )
 
 
 def _segment_lengths(ends: list[int], numel: int) -> list[int]:

@@ -34,6 +34,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TypedDict, Unpack
 
 import numpy as np
 import torch
@@ -41,7 +42,7 @@ from torch import nn
 
 from fgsf import _native
 from fgsf.fisher import LayerGrad
-from fgsf.kernels import _law_args, as_numpy, check_buffers
+from fgsf.kernels import LawKeywords, ScrubOptions, as_numpy, check_buffers
 
 __all__ = ["KroneckerFisher"]
 
@@ -59,6 +60,16 @@ class _Layer:
         return self.cols + (self.bias is not None)
 
 
+class KroneckerState(TypedDict):
+    """A :class:`KroneckerFisher`'s checkpointed state: factors, counts, and the roots."""
+
+    A: list[torch.Tensor]
+    G: list[torch.Tensor]
+    count: int
+    scrubs: int
+    roots: list[list[torch.Tensor]] | None
+
+
 class KroneckerFisher:
     """Running K-FAC factors of every ``nn.Linear`` in ``model``.
 
@@ -69,7 +80,9 @@ class KroneckerFisher:
         refresh_every: scrubs between two recomputations of the roots (1: every scrub).
     """
 
-    def __init__(self, model: nn.Module, *, decay: float | None = None, refresh_every: int = 1) -> None:
+    def __init__(
+        self, model: nn.Module, *, decay: float | None = None, refresh_every: int = 1
+    ) -> None:
         _native.check_decay(decay)
         if refresh_every < 1:
             raise ValueError(f"refresh_every must be >= 1, got {refresh_every}")
@@ -84,14 +97,25 @@ class KroneckerFisher:
         for name, m in model.named_modules():
             if isinstance(m, nn.Linear):
                 self._index[m] = len(self.layers)
-                self.layers.append(_Layer(name, offsets[m.weight],
-                                          None if m.bias is None else offsets[m.bias],
-                                          m.out_features, m.in_features))
+                self.layers.append(
+                    _Layer(
+                        name,
+                        offsets[m.weight],
+                        None if m.bias is None else offsets[m.bias],
+                        m.out_features,
+                        m.in_features,
+                    )
+                )
         if not self.layers:
             raise ValueError("the model has no nn.Linear layer to factor")
         device = next(model.parameters()).device
-        self.A = [torch.zeros(lay.k, lay.k, dtype=torch.float64, device=device) for lay in self.layers]
-        self.G = [torch.zeros(lay.rows, lay.rows, dtype=torch.float64, device=device) for lay in self.layers]
+        self.A = [
+            torch.zeros(lay.k, lay.k, dtype=torch.float64, device=device) for lay in self.layers
+        ]
+        self.G = [
+            torch.zeros(lay.rows, lay.rows, dtype=torch.float64, device=device)
+            for lay in self.layers
+        ]
         self.count = 0
         self.scrubs = 0
         self.roots: list[tuple[torch.Tensor, torch.Tensor]] | None = None
@@ -124,8 +148,9 @@ class KroneckerFisher:
         """Tr(A ⊗ G) summed over layers: Σ Tr(A)·Tr(G)."""
         return float(sum(a.trace() * g.trace() for a, g in zip(self.A, self.G)))
 
-    def refresh_(self, damping: float, cap: float | None,
-                 relative: tuple[float, float] | None = None) -> None:
+    def refresh_(
+        self, damping: float, cap: float | None, relative: tuple[float, float] | None = None
+    ) -> None:
         """Recomputes every layer's two roots (all of them before any is kept).
 
         Absolute law: damped roots, the damping split between the factors as in K-FAC.
@@ -139,8 +164,10 @@ class KroneckerFisher:
             ta, tg = float(a.trace()) / lay.k, float(g.trace()) / lay.rows
             pi = math.sqrt(ta / tg) if ta > 0 and tg > 0 else 1.0
             pair = []
-            for which, factor, gamma, mean in (("G", g, math.sqrt(damping) / pi, tg),
-                                               ("A", a, pi * math.sqrt(damping), ta)):
+            for which, factor, gamma, mean in (
+                ("G", g, math.sqrt(damping) / pi, tg),
+                ("A", a, pi * math.sqrt(damping), ta),
+            ):
                 m, floor = factor.cpu().numpy(), 0.0
                 if relative is not None:
                     rel_floor, samples = relative
@@ -149,21 +176,37 @@ class KroneckerFisher:
                 try:
                     root = _native.kfac_root(m, gamma, cap, floor)
                 except ValueError as e:
-                    raise ValueError(f"layer {lay.name!r} ({lay.rows}×{lay.cols}): factor {which}: {e}") from None
+                    raise ValueError(
+                        f"layer {lay.name!r} ({lay.rows}×{lay.cols}): factor {which}: {e}"
+                    ) from None
                 pair.append(torch.from_numpy(root.astype(np.float32)).to(factor.device))
             roots.append((pair[0], pair[1]))
         self.roots = roots
 
-    def scrub_(self, params: torch.Tensor, lam: float, *, sigma: float = 1.0, damping: float = 1e-8,
-               max_std: float | None = None, law: str = "absolute", floor: float = 1e-3,
-               samples: float = 1e6, seed: int | None = None) -> float:
-        """Adds the K-FAC noise to ``params`` (the model's flat buffer) in place; returns :meth:`trace`.
+    def scrub_(
+        self,
+        params: torch.Tensor,
+        lam: float,
+        *,
+        seed: int | None = None,
+        **law: Unpack[LawKeywords],
+    ) -> float:
+        """Adds the K-FAC noise to ``params`` (the model's flat buffer) in place; returns
+        :meth:`trace`.
 
-        ``law``, ``floor`` and ``samples`` as for :func:`fgsf.scrub_`, on the factors'
-        eigenvalues (:meth:`refresh_`). Every check (options, buffer, factors) runs before the
-        first write.
+        The law's keywords as for :func:`fgsf.scrub_` (:class:`~fgsf.kernels.ScrubOptions`),
+        on the factors' eigenvalues (:meth:`refresh_`); the power is the thesis's -1/4. Every
+        check (options, buffer, factors) runs before the first write.
         """
-        relative = _law_args(law, floor, samples)
+        options = ScrubOptions(**law)
+        if options.power != -0.25:
+            raise ValueError(f"K-FAC's noise takes the power -1/4 only, got {options.power}")
+        sigma, damping, max_std, relative = (
+            options.sigma,
+            options.damping,
+            options.max_std,
+            options.relative,
+        )
         # lam, sigma and max_std as for the diagonal scrub; damping 0 is allowed here, since a
         # singular factor is then refused by its root rather than giving infinite noise.
         _native.check_options(lam, sigma, 1.0, -0.25, max_std, relative)
@@ -181,13 +224,25 @@ class KroneckerFisher:
             self.refresh_(damping, None if max_std is None else math.sqrt(max_std / c), relative)
         self.scrubs += 1
         assert self.roots is not None
-        seeds = ([_native.next_seed() for _ in self.layers] if seed is None else
-                 np.random.SeedSequence(seed).generate_state(len(self.layers), np.uint64).tolist())
+        seeds = (
+            [_native.next_seed() for _ in self.layers]
+            if seed is None
+            else np.random.SeedSequence(seed).generate_state(len(self.layers), np.uint64).tolist()
+        )
         if device.type == "cpu":
             flat = as_numpy(params)
             for lay, (rg, ra), s in zip(self.layers, self.roots, seeds):
-                _native.kfac_scrub_(flat, lay.weight, lay.bias, lay.rows, lay.cols, rg.reshape(-1).numpy(),
-                                    ra.reshape(-1).numpy(), c, int(s))
+                _native.kfac_scrub_(
+                    flat,
+                    lay.weight,
+                    lay.bias,
+                    lay.rows,
+                    lay.cols,
+                    rg.reshape(-1).numpy(),
+                    ra.reshape(-1).numpy(),
+                    c,
+                    int(s),
+                )
         else:
             self._scrub_torch(params, c, seeds)
         return self.trace()
@@ -201,17 +256,24 @@ class KroneckerFisher:
                 gen.manual_seed(s % 2**63)
                 e = torch.randn(lay.rows, lay.k, generator=gen, device=params.device)
                 noise = c * (rg @ e @ ra)
-                params[lay.weight : lay.weight + lay.rows * lay.cols].add_(noise[:, : lay.cols].reshape(-1))
+                params[lay.weight : lay.weight + lay.rows * lay.cols].add_(
+                    noise[:, : lay.cols].reshape(-1)
+                )
                 if lay.bias is not None:
                     params[lay.bias : lay.bias + lay.rows].add_(noise[:, lay.cols])
 
-    def state_dict(self) -> dict[str, object]:
-        return {"A": [a.clone() for a in self.A], "G": [g.clone() for g in self.G], "count": self.count,
-                "scrubs": self.scrubs, "roots": None if self.roots is None else [list(r) for r in self.roots]}
+    def state_dict(self) -> KroneckerState:
+        return {
+            "A": [a.clone() for a in self.A],
+            "G": [g.clone() for g in self.G],
+            "count": self.count,
+            "scrubs": self.scrubs,
+            "roots": None if self.roots is None else [list(r) for r in self.roots],
+        }
 
-    def load_state_dict(self, state: dict[str, object]) -> None:
-        self.A = [a.clone() for a in state["A"]]  # type: ignore[attr-defined]
-        self.G = [g.clone() for g in state["G"]]  # type: ignore[attr-defined]
-        self.count, self.scrubs = int(state["count"]), int(state["scrubs"])  # type: ignore[call-overload]
+    def load_state_dict(self, state: KroneckerState) -> None:
+        self.A = [a.clone() for a in state["A"]]
+        self.G = [g.clone() for g in state["G"]]
+        self.count, self.scrubs = int(state["count"]), int(state["scrubs"])
         roots = state["roots"]
-        self.roots = None if roots is None else [(r[0], r[1]) for r in roots]  # type: ignore[attr-defined]
+        self.roots = None if roots is None else [(r[0], r[1]) for r in roots]

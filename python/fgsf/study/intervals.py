@@ -27,8 +27,9 @@ def iqm(values: np.ndarray, axis: int | None = None) -> np.ndarray | float:
     return trim_mean(values, 0.25, axis=axis)
 
 
-def bootstrap_interval(values: list[float], *, reps: int = REPS, confidence: float = CONFIDENCE,
-                       seed: int = SEED) -> dict[str, float]:
+def bootstrap_interval(
+    values: list[float], *, reps: int = REPS, confidence: float = CONFIDENCE, seed: int = SEED
+) -> dict[str, float]:
     """The IQM of the finite ``values`` and its percentile bootstrap interval over them:
     ``{"n", "iqm", "low", "high"}`` (NaN without values; one value gives a zero-width one)."""
     v = np.array([x for x in values if math.isfinite(x)], float)

@@ -1,12 +1,13 @@
 """``fgsf plot STUDY``: the thesis's figures from a study's finished runs, as PNG and PDF.
 
 Each figure has one panel per task; each curve is one method (and variant) with its mean over
-seeds and min–max shading, as in the thesis. A method keeps its colour in every figure (the
-thesis's: SAC gold, reset teal, FGSF red; Gaussian purple); variants of a grid axis are
+seeds and min–max shading, as in the thesis. A method keeps its colour in every figure (its
+record's in :mod:`fgsf.rl.methods`, the thesis's: SAC gold, reset teal, FGSF red; Gaussian
+purple; a fixed colour of a cycle for methods that name none); variants of a grid axis are
 lighter shades of it, and dashed, lighter meaning a larger value (the thesis's convention for λ).
 Methods are drawn widest first, so a curve that coincides with another still shows under it.
 Traces are averaged in log space (a geometric mean), as they span orders of magnitude. Every
-panel marks learning start (dotted grey) and, for the reset method, each reset (dotted teal);
+panel marks learning start (dotted grey) and every reset of its runs (dotted teal);
 returns are on the tasks' 0–1000 scale with the random policy's return dashed. One more figure,
 ``phase_analysis``, is the thesis's Fig. 4.1 per task: a run's log Tr(F) with its
 Savitzky–Golay fit, ΔTr(F), and the detected peak.
@@ -19,16 +20,27 @@ import math
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from fgsf.results import Group, RunRecord, eval_curve, group_runs, load_study_dir, variant_key
+from fgsf.rl.methods import colour_of, width_of
+from fgsf.study.results import (
+    Group,
+    RunRecord,
+    as_float,
+    eval_curve,
+    group_runs,
+    load_study_dir,
+    variant_key,
+)
 
-__all__ = ["COLOURS", "FIGURES", "write_figures"]
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure as MplFigure
 
-COLOURS = {"sac": "#c9a227", "reset": "#1b9e9e", "fgsf": "#d62728", "gaussian": "#6a3d9a"}
-WIDTHS = {"sac": 2.6, "reset": 2.1, "fgsf": 1.6, "gaussian": 1.2}  # widest drawn first
+__all__ = ["FIGURES", "write_figures"]
+
 STYLES = ("-", "--", ":", "-.")
 
 
@@ -42,9 +54,11 @@ class Figure:
     returns: bool = False  # on the 0–1000 scale, with the random policy's return
 
 
-def _column(name: str, scale: float = 1.0, *, learning: bool = False
-            ) -> Callable[[RunRecord], tuple[np.ndarray, np.ndarray]]:
+def _column(
+    name: str, scale: float = 1.0, *, learning: bool = False
+) -> Callable[[RunRecord], tuple[np.ndarray, np.ndarray]]:
     """A metrics column over steps (with ``learning``, the rows after learning starts only)."""
+
     def curve(r: RunRecord) -> tuple[np.ndarray, np.ndarray]:
         keep = r.metrics["step"] > (r.config.learning_starts if learning else -1)
         return r.metrics["step"][keep], r.metrics[name][keep] * scale
@@ -53,31 +67,82 @@ def _column(name: str, scale: float = 1.0, *, learning: bool = False
 
 
 FIGURES = (
-    Figure("learning_curves", "Evaluation return", "return (mean over evaluation episodes)", eval_curve,
-           returns=True),
-    Figure("fisher_trace_actor", "Actor Fisher trace Tr(F)", "Tr(F) (log scale)",
-           _column("trace_actor", learning=True), log=True),
-    Figure("fisher_trace_critic", "Critic Fisher trace Tr(F)", "Tr(F) (log scale)", _column("trace_critic"), log=True),
-    Figure("update_kl_critic", "Critic update magnitude", "KL of one optimiser step (nats, log)",
-           _column("kl_critic"), log=True),
-    Figure("update_kl_actor", "Actor update magnitude", "KL of one optimiser step (nats, log)",
-           _column("kl_actor"), log=True),
-    Figure("dormant_critic", "Dormant critic neurons (τ = 0.1)", "dormant neurons (%)",
-           _column("dormant_critic", 100.0)),
-    Figure("dormant_actor", "Dormant actor neurons (τ = 0.1)", "dormant neurons (%)",
-           _column("dormant_actor", 100.0)),
-    Figure("cumulative_time", "Cumulative wall time", "training-loop time (s)", _column("time_total")),
+    Figure(
+        "learning_curves",
+        "Evaluation return",
+        "return (mean over evaluation episodes)",
+        eval_curve,
+        returns=True,
+    ),
+    Figure(
+        "fisher_trace_actor",
+        "Actor Fisher trace Tr(F)",
+        "Tr(F) (log scale)",
+        _column("trace_actor", learning=True),
+        log=True,
+    ),
+    Figure(
+        "fisher_trace_critic",
+        "Critic Fisher trace Tr(F)",
+        "Tr(F) (log scale)",
+        _column("trace_critic"),
+        log=True,
+    ),
+    Figure(
+        "update_kl_critic",
+        "Critic update magnitude",
+        "KL of one optimiser step (nats, log)",
+        _column("kl_critic"),
+        log=True,
+    ),
+    Figure(
+        "update_kl_actor",
+        "Actor update magnitude",
+        "KL of one optimiser step (nats, log)",
+        _column("kl_actor"),
+        log=True,
+    ),
+    Figure(
+        "dormant_critic",
+        "Dormant critic neurons (τ = 0.1)",
+        "dormant neurons (%)",
+        _column("dormant_critic", 100.0),
+    ),
+    Figure(
+        "dormant_actor",
+        "Dormant actor neurons (τ = 0.1)",
+        "dormant neurons (%)",
+        _column("dormant_actor", 100.0),
+    ),
+    Figure(
+        "cumulative_time", "Cumulative wall time", "training-loop time (s)", _column("time_total")
+    ),
 )
 
 # Which thesis figure each one corresponds to, per built-in study.
 THESIS = {
-    "baseline": {"learning_curves": "5.1", "fisher_trace_actor": "5.2", "fisher_trace_critic": "5.3",
-                 "update_kl_critic": "5.4", "update_kl_actor": "5.4", "dormant_critic": "5.5",
-                 "dormant_actor": "5.5", "cumulative_time": "5.15"},
-    "components": {"learning_curves": "5.6", "fisher_trace_actor": "5.7", "fisher_trace_critic": "5.8"},
+    "baseline": {
+        "learning_curves": "5.1",
+        "fisher_trace_actor": "5.2",
+        "fisher_trace_critic": "5.3",
+        "update_kl_critic": "5.4",
+        "update_kl_actor": "5.4",
+        "dormant_critic": "5.5",
+        "dormant_actor": "5.5",
+        "cumulative_time": "5.15",
+    },
+    "components": {
+        "learning_curves": "5.6",
+        "fisher_trace_actor": "5.7",
+        "fisher_trace_critic": "5.8",
+    },
     "lambda": {"learning_curves": "5.9", "fisher_trace_critic": "5.10"},
     "replay-ratio": {"learning_curves": "5.11", "fisher_trace_critic": "5.11"},
-    "noise": {"learning_curves": "5.12", "fisher_trace_actor": "5.13", "fisher_trace_critic": "5.14"},
+    "noise": {
+        "learning_curves": "5.12",
+        "fisher_trace_actor": "5.13",
+        "fisher_trace_critic": "5.14",
+    },
 }
 
 
@@ -86,11 +151,13 @@ def _style(group: Group, variants: list[str]) -> dict[str, object]:
 
     i = variants.index(group.variant)
     lighten = 0.55 * i / max(1, len(variants) - 1)
-    rgb = tuple(c + (1.0 - c) * lighten for c in to_rgb(COLOURS[group.method]))
+    rgb = tuple(c + (1.0 - c) * lighten for c in to_rgb(colour_of(group.method)))
     return {"color": rgb, "linestyle": STYLES[i % len(STYLES)]}
 
 
-def _aggregate(runs: list[RunRecord], fig: Figure) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _aggregate(
+    runs: list[RunRecord], fig: Figure
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Steps common to every seed, and the mean, min and max over seeds there."""
     curves = [fig.curve(r) for r in runs]
     steps = curves[0][0]
@@ -103,37 +170,42 @@ def _aggregate(runs: list[RunRecord], fig: Figure) -> tuple[np.ndarray, np.ndarr
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns: before the first trace
         mean, low, high = np.nanmean(ys, 0), np.nanmin(ys, 0), np.nanmax(ys, 0)
     if fig.log:
-        mean, low, high = 10 ** mean, 10 ** low, 10 ** high
+        mean, low, high = 10**mean, 10**low, 10**high
     return steps, mean, low, high
 
 
 def _random_return(runs: list[RunRecord]) -> float:
     """Mean return of the training episodes that ended during the random warm-up."""
-    values = [r.metrics["episode_return"][(r.metrics["step"] <= r.config.learning_starts)] for r in runs]
+    values = [
+        r.metrics["episode_return"][(r.metrics["step"] <= r.config.learning_starts)] for r in runs
+    ]
     flat = np.concatenate(values) if values else np.zeros(0)
     flat = flat[np.isfinite(flat)]
     return float(flat.mean()) if flat.size else math.nan
 
 
-def _thousands(ax) -> None:  # type: ignore[no-untyped-def]
+def _thousands(ax: Axes) -> None:
     from matplotlib.ticker import FuncFormatter
 
     ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}"))
     ax.set_xlabel("environment steps (thousands)")
 
 
-def _markers(ax, runs: list[RunRecord]) -> None:  # type: ignore[no-untyped-def]
-    """Learning start, and the resets of the reset method's runs."""
+def _markers(ax: Axes, runs: list[RunRecord]) -> None:
+    """Learning start, and every run's resets after it (the rows where ``resets`` grew)."""
     starts = {r.config.learning_starts for r in runs}
     for x in starts:
         ax.axvline(x, color="0.5", ls=":", lw=1.0, zorder=0)
+    resets = set()
     for r in runs:
-        if r.config.method == "reset":
-            for x in range(r.config.reset_every, r.config.steps, r.config.reset_every):
-                ax.axvline(x, color=COLOURS["reset"], ls=":", lw=1.0, zorder=0)
+        steps, count = r.metrics["step"], r.metrics["resets"]
+        grew = np.flatnonzero(np.diff(count, prepend=0) > 0)
+        resets |= {int(steps[i]) for i in grew} - starts
+    for x in sorted(resets):
+        ax.axvline(x, color=colour_of("reset"), ls=":", lw=1.0, zorder=0)
 
 
-def _legend_and_title(figure, axes, n_tasks: int, title: str) -> None:  # type: ignore[no-untyped-def]
+def _legend_and_title(figure: MplFigure, axes: np.ndarray, n_tasks: int, title: str) -> None:
     handles, labels = axes.flat[0].get_legend_handles_labels()
     for ax in axes.flat[1:n_tasks]:
         for h, lab in zip(*ax.get_legend_handles_labels()):
@@ -151,7 +223,7 @@ def _legend_and_title(figure, axes, n_tasks: int, title: str) -> None:  # type: 
     figure.tight_layout(rect=(0, 0.03 + 0.045 * rows, 1, 0.93))
 
 
-def _save(figure, out: Path, name: str) -> list[Path]:  # type: ignore[no-untyped-def]
+def _save(figure: MplFigure, out: Path, name: str) -> list[Path]:
     import matplotlib.pyplot as plt
 
     paths = []
@@ -163,15 +235,18 @@ def _save(figure, out: Path, name: str) -> list[Path]:  # type: ignore[no-untype
     return paths
 
 
-def _phase_figure(groups: dict[Group, list[RunRecord]], tasks: list[str], study: str, out: Path) -> list[Path]:
+def _phase_figure(
+    groups: dict[Group, list[RunRecord]], tasks: list[str], study: str, out: Path
+) -> list[Path]:
     """Thesis Fig. 4.1 per task: the first SAC run's (else the first run's) critic log Tr(F)
     after learning starts with its Savitzky–Golay fit and peak, and ΔTr(F) below."""
     import matplotlib.pyplot as plt
 
-    from fgsf.metrics import phase_analysis, savgol_fit
+    from fgsf.rl.metrics import phase_analysis, savgol_fit
 
-    figure, axes = plt.subplots(2, len(tasks), figsize=(4.2 * len(tasks), 5.6), squeeze=False,
-                                sharex="col")
+    figure, axes = plt.subplots(
+        2, len(tasks), figsize=(4.2 * len(tasks), 5.6), squeeze=False, sharex="col"
+    )
     for col, task in enumerate(tasks):
         candidates = [runs for g, runs in groups.items() if g.task == task]
         sac = [runs for g, runs in groups.items() if g.task == task and g.method == "sac"]
@@ -184,17 +259,29 @@ def _phase_figure(groups: dict[Group, list[RunRecord]], tasks: list[str], study:
         if fit is not None:
             steps, log_trace, smooth, slope, w = fit
             top.plot(steps, log_trace, ".", ms=3, color="0.55", label="log10 Tr(F) critic")
-            top.plot(steps, smooth, color=COLOURS[run.config.method], lw=1.6,
-                     label=f"Savitzky–Golay fit ({w} points, order 2)")
-            bottom.plot(steps, slope * 1000, color=COLOURS[run.config.method], lw=1.4)
+            top.plot(
+                steps,
+                smooth,
+                color=colour_of(run.config.method),
+                lw=1.6,
+                label=f"Savitzky–Golay fit ({w} points, order 2)",
+            )
+            bottom.plot(steps, slope * 1000, color=colour_of(run.config.method), lw=1.4)
             result = phase_analysis(m["step"][keep], m["trace_critic"][keep])
             title += ": rise and fall " + ("present" if result["present"] else "absent")
-            for key, style, label in (("peak_step", "--", "peak of the fit"),
-                                      ("boundary_step", ":", "phase boundary (ΔTr(F) < 0 from here)")):
+            for key, style, label in (
+                ("peak_step", "--", "peak of the fit"),
+                ("boundary_step", ":", "phase boundary (ΔTr(F) < 0 from here)"),
+            ):
                 if result.get(key) is not None:
                     for ax in (top, bottom):
-                        ax.axvline(float(result[key]), color="k", ls=style, lw=1.0,  # type: ignore[arg-type]
-                                   label=label if ax is top else None)
+                        ax.axvline(
+                            as_float(result[key]),
+                            color="k",
+                            ls=style,
+                            lw=1.0,
+                            label=label if ax is top else None,
+                        )
         top.set_title(title, fontsize=9)
         bottom.axhline(0, color="0.5", lw=0.8)
         top.set_ylabel("log10 Tr(F)")
@@ -202,8 +289,12 @@ def _phase_figure(groups: dict[Group, list[RunRecord]], tasks: list[str], study:
         for ax in (top, bottom):
             ax.grid(alpha=0.3)
         _thousands(bottom)
-    _legend_and_title(figure, axes, len(tasks), f"The critic's Fisher trace and its phases: study {study} "
-                      "(cf. thesis Fig. 4.1)")
+    _legend_and_title(
+        figure,
+        axes,
+        len(tasks),
+        f"The critic's Fisher trace and its phases: study {study} (cf. thesis Fig. 4.1)",
+    )
     return _save(figure, out, "phase_analysis")
 
 
@@ -219,7 +310,11 @@ def write_figures(root: Path, out: Path) -> list[Path]:
     if not groups:
         raise ValueError(f"{root}: no finished runs yet; nothing to plot")
     study_path = root / "study.json"
-    study = json.loads(study_path.read_text()).get("name", root.name) if study_path.exists() else root.name
+    study = (
+        json.loads(study_path.read_text()).get("name", root.name)
+        if study_path.exists()
+        else root.name
+    )
     tasks = sorted({g.task for g in groups})
     variants = sorted({g.variant for g in groups}, key=variant_key)
     cols = min(4, len(tasks))
@@ -227,14 +322,21 @@ def write_figures(root: Path, out: Path) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     written = []
     for fig in FIGURES:
-        figure, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows + 1.2), squeeze=False)
+        figure, axes = plt.subplots(
+            rows, cols, figsize=(4.2 * cols, 3.2 * rows + 1.2), squeeze=False
+        )
         for ax, task in zip(axes.flat, tasks):
             here = {g: runs for g, runs in groups.items() if g.task == task}
-            for g, runs in sorted(here.items(), key=lambda kv: -WIDTHS[kv[0].method]):
+            for g, runs in sorted(here.items(), key=lambda kv: -width_of(kv[0].method)):
                 steps, mean, low, high = _aggregate(runs, fig)
                 style = _style(g, variants)
-                ax.plot(steps, mean, label=f"{g.label(len(variants))} ({len(runs)} seeds)",
-                        lw=WIDTHS[g.method], **style)
+                ax.plot(
+                    steps,
+                    mean,
+                    label=f"{g.label(len(variants))} ({len(runs)} seeds)",
+                    lw=width_of(g.method),
+                    **style,
+                )
                 ax.fill_between(steps, low, high, color=style["color"], alpha=0.15, lw=0)
             _markers(ax, [r for runs in here.values() for r in runs])
             if fig.returns:
@@ -248,12 +350,16 @@ def write_figures(root: Path, out: Path) -> list[Path]:
             if fig.log:
                 ax.set_yscale("log")
             ax.grid(alpha=0.3)
-        for ax in axes.flat[len(tasks):]:
+        for ax in axes.flat[len(tasks) :]:
             ax.set_visible(False)
         thesis = THESIS.get(study, {}).get(fig.name)
         title = f"{fig.title}: study {study}" + (f" (cf. thesis Fig. {thesis})" if thesis else "")
-        _legend_and_title(figure, axes, len(tasks), title + "\nmean over seeds, shaded min–max; "
-                          "dotted: learning start, resets")
+        _legend_and_title(
+            figure,
+            axes,
+            len(tasks),
+            title + "\nmean over seeds, shaded min–max; dotted: learning start, resets",
+        )
         written += _save(figure, out, fig.name)
     written += _phase_figure(groups, tasks, study, out)
     return written

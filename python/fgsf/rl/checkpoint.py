@@ -13,12 +13,26 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import random
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO, TypedDict
 
+import numpy as np
 import torch
 
-__all__ = ["FORMAT", "CheckpointError", "has_checkpoint", "latest_step", "load_latest", "save"]
+import fgsf
+
+__all__ = [
+    "FORMAT",
+    "CheckpointError",
+    "capture_rng",
+    "has_checkpoint",
+    "latest_step",
+    "load_latest",
+    "restore_rng",
+    "save",
+]
 
 KEEP = 2
 # The payload's "format" field. 2: scrub diagnostics and squared step norms in the loop state,
@@ -48,7 +62,7 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def _write_atomically(path: Path, write) -> None:  # type: ignore[no-untyped-def]
+def _write_atomically(path: Path, write: Callable[[BinaryIO], object]) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     with tmp.open("wb") as f:
         write(f)
@@ -58,13 +72,23 @@ def _write_atomically(path: Path, write) -> None:  # type: ignore[no-untyped-def
     _fsync_dir(path.parent)
 
 
-def _index(folder: Path) -> list[dict[str, object]]:
+class Entry(TypedDict):
+    """One checkpoint in ``LATEST.json``."""
+
+    file: str
+    sha256: str
+    step: int
+
+
+def _index(folder: Path) -> list[Entry]:
     path = folder / _INDEX
     if not path.exists():
         return []
     try:
         entries = json.loads(path.read_text())
-        assert isinstance(entries, list) and all({"file", "sha256", "step"} <= set(e) for e in entries)
+        assert isinstance(entries, list) and all(
+            {"file", "sha256", "step"} <= set(e) for e in entries
+        )
     except (ValueError, AssertionError) as e:
         raise CheckpointError(f"{path} is not a valid checkpoint index: {e}") from e
     return entries
@@ -77,17 +101,42 @@ def has_checkpoint(run_dir: Path) -> bool:
 def latest_step(run_dir: Path) -> int:
     """The step of the newest indexed checkpoint (0 when there is none)."""
     entries = _index(run_dir / "checkpoints")
-    return int(entries[0]["step"]) if entries else 0  # type: ignore[call-overload]
+    return int(entries[0]["step"]) if entries else 0
 
 
-def save(run_dir: Path, step: int, payload: dict[str, object], *, primed: int | None = None) -> Path:
+def capture_rng(generators: dict[str, np.random.Generator]) -> dict[str, Any]:
+    """Every random state a run draws from: python's, torch's, the scrub kernel's, and the
+    run's own numpy ``generators`` by name."""
+    py = random.getstate()
+    return {
+        "python": [py[0], list(py[1]), py[2]],
+        "torch": torch.get_rng_state(),
+        "fgsf": list(fgsf.get_rng_state()),
+        **{name: g.bit_generator.state for name, g in generators.items()},
+    }
+
+
+def restore_rng(saved: dict[str, Any], generators: dict[str, np.random.Generator]) -> None:
+    """Puts back what :func:`capture_rng` saved."""
+    random.setstate((saved["python"][0], tuple(saved["python"][1]), saved["python"][2]))
+    torch.set_rng_state(saved["torch"])
+    fgsf.set_rng_state(tuple(saved["fgsf"]))
+    for name, g in generators.items():
+        g.bit_generator.state = saved[name]
+
+
+def save(
+    run_dir: Path, step: int, payload: dict[str, object], *, primed: int | None = None
+) -> Path:
     """Writes ``payload`` as the checkpoint of ``step`` (``primed``: of that many priming
     updates, all at one step) and keeps the newest :data:`KEEP`."""
     folder = run_dir / "checkpoints"
     folder.mkdir(parents=True, exist_ok=True)
-    path = folder / (f"step_{step:09d}.pt" if primed is None else f"step_{step:09d}_primed_{primed:09d}.pt")
+    path = folder / (
+        f"step_{step:09d}.pt" if primed is None else f"step_{step:09d}_primed_{primed:09d}.pt"
+    )
     _write_atomically(path, lambda f: torch.save(payload, f))
-    entry = {"file": path.name, "sha256": _sha256(path), "step": step}
+    entry: Entry = {"file": path.name, "sha256": _sha256(path), "step": step}
     entries = [entry] + [e for e in _index(folder) if e["file"] != path.name]
     kept, dropped = entries[:KEEP], entries[KEEP:]
     _write_atomically(folder / _INDEX, lambda f: f.write(json.dumps(kept, indent=1).encode()))
@@ -104,18 +153,30 @@ def load_latest(run_dir: Path, map_location: str | torch.device = "cpu") -> dict
         raise CheckpointError(f"no checkpoint in {folder}")
     entry, previous = entries[0], entries[1:]
     path = folder / str(entry["file"])
-    hint = (f"; the previous checkpoint {folder / str(previous[0]['file'])} (step {previous[0]['step']}) "
-            f"is intact: delete {path} to resume from it") if previous else ""
+    hint = (
+        (
+            f"; the previous checkpoint {folder / str(previous[0]['file'])} "
+            f"(step {previous[0]['step']}) is intact: delete {path} to resume from it"
+        )
+        if previous
+        else ""
+    )
     if _sha256(path) != entry["sha256"]:
-        raise CheckpointError(f"checkpoint {path} is corrupted or truncated (SHA-256 mismatch){hint}")
+        raise CheckpointError(
+            f"checkpoint {path} is corrupted or truncated (SHA-256 mismatch){hint}"
+        )
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as e:  # noqa: BLE001 - any failure to read is reported with the file named
+    except Exception as e:
         raise CheckpointError(f"checkpoint {path} cannot be read: {e}{hint}") from e
-    if not isinstance(payload, dict) or not str(payload.get("format", "")).startswith("fgsf-train-"):
+    if not isinstance(payload, dict) or not str(payload.get("format", "")).startswith(
+        "fgsf-train-"
+    ):
         raise CheckpointError(f"{path} is not a fgsf training checkpoint{hint}")
     if payload["format"] != FORMAT:
-        raise CheckpointError(f"{path} was written by another version of fgsf (checkpoint format "
-                              f"{payload['format']!r}, this one reads {FORMAT!r}); resume it with "
-                              "that version")
+        raise CheckpointError(
+            f"{path} was written by another version of fgsf (checkpoint format "
+            f"{payload['format']!r}, this one reads {FORMAT!r}); resume it with "
+            "that version"
+        )
     return payload

@@ -6,18 +6,29 @@ in progress and kept apart, so a table or a curve never mixes partial runs with 
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from fgsf.config import METHODS, TrainConfig
-from fgsf.metrics import read_metrics
+from fgsf.rl import layout, methods
+from fgsf.rl.config import TrainConfig
+from fgsf.rl.metrics import read_metrics
+from fgsf.study.spec import RUNS
 
-__all__ = ["Group", "RunRecord", "curve_area", "eval_curve", "final_return", "group_runs", "load_study_dir",
-           "steps_to_fraction", "variant_key"]
+__all__ = [
+    "Group",
+    "RunRecord",
+    "as_float",
+    "curve_area",
+    "eval_curve",
+    "final_return",
+    "group_runs",
+    "load_study_dir",
+    "steps_to_fraction",
+    "variant_key",
+]
 
 
 @dataclass
@@ -46,34 +57,51 @@ class Group:
 
 def load_study_dir(root: Path) -> list[RunRecord]:
     """Every run directory under ``root/runs``; ``ValueError`` when there is none."""
-    runs_dir = root / "runs"
-    paths = sorted(runs_dir.glob("*/*/*/seed*/config.json"))
+    runs_dir = root / RUNS
+    paths = [d for variant in sorted(runs_dir.glob("*")) for d in layout.find_runs(variant)]
     if not paths:
-        raise ValueError(f"{root}: no run directories under {runs_dir} (is this a study directory?)")
+        raise ValueError(
+            f"{root}: no run directories under {runs_dir} (is this a study directory?)"
+        )
     records = []
-    for path in paths:
-        run_dir = path.parent
-        cfg = TrainConfig.from_json(path.read_text())
-        metrics_path = run_dir / "metrics.csv"
+    for run_dir in paths:
+        cfg = TrainConfig.from_json((run_dir / layout.CONFIG).read_text())
+        metrics_path = run_dir / layout.METRICS
         metrics = read_metrics(metrics_path) if metrics_path.exists() else {}
         if "priming" in metrics:  # the curves are over environment steps; priming adds none
             training = metrics["priming"] == 0
             metrics = {k: v[training] for k, v in metrics.items()}
-        summary = run_dir / "summary.json"
-        finished = summary.exists() and json.loads(summary.read_text())["steps"] >= cfg.steps
-        records.append(RunRecord(run_dir.parents[2].name, cfg, metrics, finished))
+        records.append(
+            RunRecord(
+                layout.out_of(run_dir).name, cfg, metrics, layout.finished(run_dir, cfg.steps)
+            )
+        )
     return records
 
 
 def group_runs(records: list[RunRecord]) -> dict[Group, list[RunRecord]]:
-    """Finished runs by (variant, task, method), methods in the thesis's order."""
+    """Finished runs by (variant, task, method), methods in registration order (the thesis's)."""
     groups: dict[Group, list[RunRecord]] = {}
     for r in records:
         if r.finished:
             groups.setdefault(Group(r.variant, r.config.task, r.config.method), []).append(r)
-    order = {m: i for i, m in enumerate(METHODS)}
-    return dict(sorted(groups.items(), key=lambda kv: (variant_key(kv[0].variant), kv[0].task,
-                                                        order[kv[0].method])))
+    order = {m: i for i, m in enumerate(methods.names())}  # others (compositions) after, by name
+    return dict(
+        sorted(
+            groups.items(),
+            key=lambda kv: (
+                variant_key(kv[0].variant),
+                kv[0].task,
+                order.get(kv[0].method, len(order)),
+                kv[0].method,
+            ),
+        )
+    )
+
+
+def as_float(value: object) -> float:
+    """A number read from JSON (or a phase analysis) as a float; None and others are NaN."""
+    return float(value) if isinstance(value, (int, float)) else math.nan
 
 
 def variant_key(label: str) -> tuple[object, ...]:

@@ -7,9 +7,10 @@ For every distinct (task, network, batch, threads) the real parts are timed for 
         + evaluations · episodes · T · (t_env + t_act)
 
 with T the task's episode length (a run stopped at the priming step counts all its priming
-updates as left). FGSF's Fisher passes and the diagnostics add a few percent
-on top (benches/README.md). Memory is the replay buffer's filled part (numpy touches its pages only as it fills) plus the process's
-own footprint (PyTorch, MuJoCo, networks), measured at about 0.75 GB here.
+updates as left). FGSF's Fisher passes and the diagnostics add a few percent on top
+(benches/README.md). Memory is the replay buffer's filled part (numpy touches its pages only
+as it fills) plus the process's own footprint (PyTorch, MuJoCo, networks), measured at about
+0.75 GB here.
 """
 
 from __future__ import annotations
@@ -20,8 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fgsf.config import TrainConfig
-from fgsf.studies import Run
+from fgsf.rl.config import TrainConfig
+from fgsf.study.spec import Run
 
 __all__ = ["Cost", "estimate"]
 
@@ -46,9 +47,9 @@ class _Unit:
 def _measure(cfg: TrainConfig) -> _Unit:
     import torch
 
-    from fgsf.envs import DMCEnv
-    from fgsf.replay import ReplayBuffer
-    from fgsf.sac import SAC
+    from fgsf.rl.envs import DMCEnv
+    from fgsf.rl.replay import ReplayBuffer
+    from fgsf.rl.sac import SAC
 
     torch.set_num_threads(cfg.torch_threads)
     rng = np.random.default_rng(0)
@@ -62,7 +63,7 @@ def _measure(cfg: TrainConfig) -> _Unit:
         buffer.add(obs, action, step.reward, step.obs, step.terminated)
         obs = env.reset() if step.truncated or step.terminated else step.obs
     t_env = (time.perf_counter() - t0) / 200
-    agent = SAC(env.obs_dim, env.act_dim, cfg, torch.device("cpu"))
+    agent = SAC(env.obs_dim, env.act_dim, cfg.agent_config(), torch.device("cpu"))
     t0 = time.perf_counter()
     for _ in range(50):
         agent.act(obs, deterministic=False)
@@ -72,8 +73,13 @@ def _measure(cfg: TrainConfig) -> _Unit:
     for _ in range(5):
         agent.update(buffer.sample(cfg.batch_size, rng, agent.device), update_target=True)
     t_update = (time.perf_counter() - t0) / 5
-    return _Unit(t_env, t_act, t_update, env.episode_length,
-                 ReplayBuffer.bytes_per_transition(env.obs_dim, env.act_dim))
+    return _Unit(
+        t_env,
+        t_act,
+        t_update,
+        env.episode_length,
+        ReplayBuffer.bytes_per_transition(env.obs_dim, env.act_dim),
+    )
 
 
 def estimate(runs: list[Run], done_steps: dict[str, int]) -> dict[str, Cost]:
@@ -91,7 +97,13 @@ def estimate(runs: list[Run], done_steps: dict[str, int]) -> dict[str, Cost]:
         learning = max(0, cfg.steps - max(start, cfg.learning_starts))
         evals = cfg.steps // cfg.eval_every - start // cfg.eval_every
         priming = cfg.prime_updates if start <= cfg.learning_starts else 0
-        seconds = (steps * u.env + learning * (u.act + cfg.replay_ratio * u.update) + priming * u.update
-                   + evals * cfg.eval_episodes * u.episode_length * (u.env + u.act))
-        costs[run.name] = Cost(seconds, PROCESS_BYTES + min(cfg.buffer_size, cfg.steps) * u.transition_bytes)
+        seconds = (
+            steps * u.env
+            + learning * (u.act + cfg.replay_ratio * u.update)
+            + priming * u.update
+            + evals * cfg.eval_episodes * u.episode_length * (u.env + u.act)
+        )
+        costs[run.name] = Cost(
+            seconds, PROCESS_BYTES + min(cfg.buffer_size, cfg.steps) * u.transition_bytes
+        )
     return costs

@@ -1,6 +1,6 @@
 """The thesis's diagnostics and the run's metrics log.
 
-- Tr(F) of critic and actor (see :meth:`fgsf.sac.SAC.fisher`), and after the run its
+- Tr(F) of critic and actor (see :meth:`fgsf.rl.sac.SAC.fisher`), and after the run its
   Savitzky–Golay derivative and phase boundary (:func:`phase_analysis`), on the rows after
   learning starts, reset by reset (:func:`segment_phases`).
 - τ-dormant fraction (Sokar et al. 2023): neuron i of a hidden layer scores
@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import csv
 import math
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -41,15 +43,37 @@ __all__ = [
 ]
 
 COLUMNS = (
-    "step", "updates", "priming", "episode_return", "eval_return",
-    "trace_critic", "trace_actor",
-    "dormant_critic", "dormant_actor", "dormant_critic_0025", "dormant_actor_0025",
-    "kl_critic", "kl_actor", "policy_kl",
-    "alpha", "critic_loss", "actor_loss",
-    "time_env", "time_update", "time_fisher", "time_scrub", "time_eval", "time_diagnostics",
-    "time_total", "resets", "lam",
-    *(f"scrub_{k}_{net}" for k in ("capped", "std_p10", "std_p50", "std_p90", "energy")
-      for net in ("critic", "actor")),
+    "step",
+    "updates",
+    "priming",
+    "episode_return",
+    "eval_return",
+    "trace_critic",
+    "trace_actor",
+    "dormant_critic",
+    "dormant_actor",
+    "dormant_critic_0025",
+    "dormant_actor_0025",
+    "kl_critic",
+    "kl_actor",
+    "policy_kl",
+    "alpha",
+    "critic_loss",
+    "actor_loss",
+    "time_env",
+    "time_update",
+    "time_fisher",
+    "time_scrub",
+    "time_eval",
+    "time_diagnostics",
+    "time_total",
+    "resets",
+    "lam",
+    *(
+        f"scrub_{k}_{net}"
+        for k in ("capped", "std_p10", "std_p50", "std_p90", "energy")
+        for net in ("critic", "actor")
+    ),
 )
 SCRUB_COLUMNS = tuple(c for c in COLUMNS if c.startswith("scrub_"))
 TIME_COLUMNS = tuple(c for c in COLUMNS if c.startswith("time_"))
@@ -59,8 +83,11 @@ TIME_COLUMNS = tuple(c for c in COLUMNS if c.startswith("time_"))
 def relu_outputs(module: nn.Module, *inputs: torch.Tensor) -> list[torch.Tensor]:
     """The output of every ``nn.ReLU`` in ``module`` on one forward pass, in call order."""
     outputs: list[torch.Tensor] = []
-    handles = [m.register_forward_hook(lambda _m, _i, out: outputs.append(out))
-               for m in module.modules() if isinstance(m, nn.ReLU)]
+    handles = [
+        m.register_forward_hook(lambda _m, _i, out: outputs.append(out))
+        for m in module.modules()
+        if isinstance(m, nn.ReLU)
+    ]
     try:
         module(*inputs)
     finally:
@@ -92,8 +119,9 @@ def layer_gaussians(module: nn.Module) -> torch.Tensor:
     return torch.stack(rows)
 
 
-def gaussian_kl(mean0: torch.Tensor, var0: torch.Tensor, mean1: torch.Tensor,
-                var1: torch.Tensor) -> torch.Tensor:
+def gaussian_kl(
+    mean0: torch.Tensor, var0: torch.Tensor, mean1: torch.Tensor, var1: torch.Tensor
+) -> torch.Tensor:
     """KL(N(mean0, var0) ‖ N(mean1, var1)), elementwise."""
     return 0.5 * (torch.log(var1 / var0) + (var0 + (mean0 - mean1).square()) / var1 - 1.0)
 
@@ -103,15 +131,21 @@ def weight_kl(before: torch.Tensor, after: torch.Tensor) -> float:
     return float(gaussian_kl(before[:, 0], before[:, 1], after[:, 0], after[:, 1]).sum())
 
 
-def policy_kl(before: tuple[torch.Tensor, torch.Tensor], after: tuple[torch.Tensor, torch.Tensor]) -> float:
-    """Mean over states of KL(π_before ‖ π_after) for diagonal Gaussians given as (mean, log_std)."""
+def policy_kl(
+    before: tuple[torch.Tensor, torch.Tensor], after: tuple[torch.Tensor, torch.Tensor]
+) -> float:
+    """Mean over states of KL(π_before ‖ π_after), diagonal Gaussians as (mean, log_std)."""
     (m0, s0), (m1, s1) = before, after
-    return float(gaussian_kl(m0.double(), (2 * s0.double()).exp(), m1.double(),
-                             (2 * s1.double()).exp()).sum(-1).mean())
+    return float(
+        gaussian_kl(m0.double(), (2 * s0.double()).exp(), m1.double(), (2 * s1.double()).exp())
+        .sum(-1)
+        .mean()
+    )
 
 
-def phase_analysis(steps: np.ndarray, trace: np.ndarray, *, window: int = 51, order: int = 2,
-                   margin: float = 0.1) -> dict[str, object]:
+def phase_analysis(
+    steps: np.ndarray, trace: np.ndarray, *, window: int = 51, order: int = 2, margin: float = 0.1
+) -> dict[str, object]:
     """The primacy-bias signature of one Tr(F) curve (thesis §4.1).
 
     ``log10 Tr(F)`` is smoothed by a Savitzky–Golay filter (``window`` log points, or the
@@ -126,8 +160,14 @@ def phase_analysis(steps: np.ndarray, trace: np.ndarray, *, window: int = 51, or
     if fit is None:
         points = int(np.sum(np.isfinite(trace) & (np.asarray(trace) > 0)))
         w = min(window, points if points % 2 else points - 1)
-        return {**result, "window": w, "points": points, "present": False, "peak_step": None,
-                "reason": "too few finite points"}
+        return {
+            **result,
+            "window": w,
+            "points": points,
+            "present": False,
+            "peak_step": None,
+            "reason": "too few finite points",
+        }
     steps, _, smooth, slope, w = fit
     result.update(window=w, points=int(len(steps)))
     peak = int(np.argmax(smooth))
@@ -135,15 +175,25 @@ def phase_analysis(steps: np.ndarray, trace: np.ndarray, *, window: int = 51, or
     present = bool(rise >= margin and fall >= margin and peak < len(smooth) - w // 2)
     # The phase boundary: where ΔTr(F) turns negative for good (None while it ends positive).
     rising = np.flatnonzero(slope > 0)
-    boundary = None if not len(rising) or rising[-1] == len(slope) - 1 else float(steps[rising[-1] + 1])
-    return {**result, "present": present, "peak_step": float(steps[peak]), "boundary_step": boundary,
-            "peak_trace": float(10 ** smooth[peak]), "rise_decades": float(rise),
-            "fall_decades": float(fall), "max_slope_per_step": float(slope.max()),
-            "min_slope_per_step": float(slope.min())}
+    boundary = (
+        None if not len(rising) or rising[-1] == len(slope) - 1 else float(steps[rising[-1] + 1])
+    )
+    return {
+        **result,
+        "present": present,
+        "peak_step": float(steps[peak]),
+        "boundary_step": boundary,
+        "peak_trace": float(10 ** smooth[peak]),
+        "rise_decades": float(rise),
+        "fall_decades": float(fall),
+        "max_slope_per_step": float(slope.max()),
+        "min_slope_per_step": float(slope.min()),
+    }
 
 
-def savgol_fit(steps: np.ndarray, trace: np.ndarray, *, window: int = 51, order: int = 2
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int] | None:
+def savgol_fit(
+    steps: np.ndarray, trace: np.ndarray, *, window: int = 51, order: int = 2
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int] | None:
     """The finite positive points of a trace as ``(steps, log10 trace, smoothed, slope per
     step, window)`` from a Savitzky–Golay filter of ``window`` points (or the largest odd
     number available) and ``order``; None when there are too few points for the filter."""
@@ -173,12 +223,21 @@ def training_segments(data: dict[str, np.ndarray], learning_starts: int) -> list
     return [learning & (resets == k) for k in np.unique(resets[learning])]
 
 
-def segment_phases(data: dict[str, np.ndarray], learning_starts: int) -> dict[str, list[dict[str, object]]]:
+def segment_phases(
+    data: dict[str, np.ndarray], learning_starts: int
+) -> dict[str, list[dict[str, object]]]:
     """:func:`phase_analysis` of each network's trace in each :func:`training_segments`."""
     segments = training_segments(data, learning_starts)
-    return {net: [{**phase_analysis(data["step"][m], data[f"trace_{net}"][m]),
-                   "first_step": float(data["step"][m][0])} for m in segments]
-            for net in ("critic", "actor")}
+    return {
+        net: [
+            {
+                **phase_analysis(data["step"][m], data[f"trace_{net}"][m]),
+                "first_step": float(data["step"][m][0]),
+            }
+            for m in segments
+        ]
+        for net in ("critic", "actor")
+    }
 
 
 def scrub_summary(data: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
@@ -188,7 +247,7 @@ def scrub_summary(data: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
     """
     learning = np.isfinite(data["critic_loss"]) if "critic_loss" in data else np.zeros(0, bool)
 
-    def over_rows(values: np.ndarray, reduce) -> float:  # type: ignore[no-untyped-def]
+    def over_rows(values: np.ndarray, reduce: Callable[[np.ndarray], Any]) -> float:
         v = values[learning]
         v = v[np.isfinite(v)]
         return float(reduce(v)) if v.size else math.nan
@@ -199,9 +258,11 @@ def scrub_summary(data: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
             out[net] = dict.fromkeys(("capped", "spread", "energy"), math.nan)
             continue
         spread = data[f"scrub_std_p90_{net}"] / data[f"scrub_std_p10_{net}"]
-        out[net] = {"capped": over_rows(data[f"scrub_capped_{net}"], np.mean),
-                    "spread": over_rows(spread, np.median),
-                    "energy": over_rows(data[f"scrub_energy_{net}"], np.mean)}
+        out[net] = {
+            "capped": over_rows(data[f"scrub_capped_{net}"], np.mean),
+            "spread": over_rows(spread, np.median),
+            "energy": over_rows(data[f"scrub_energy_{net}"], np.mean),
+        }
     return out
 
 
@@ -214,21 +275,32 @@ def read_metrics(path: Path) -> dict[str, np.ndarray]:
 
 
 class MetricsLog:
-    """``metrics.csv`` (one row per log step, :data:`COLUMNS`) and TensorBoard events.
+    """``metrics.csv`` (one row per log step: :data:`COLUMNS`, then the run's method's own
+    ``counters``) and TensorBoard events.
 
     ``rows`` is the metrics position a checkpoint records; reopening at a position drops any
     rows written after it, so a resumed run writes exactly what an uninterrupted one would.
     """
 
-    def __init__(self, run_dir: Path, *, rows: int = 0, tensorboard: bool = True) -> None:
+    def __init__(
+        self,
+        run_dir: Path,
+        *,
+        rows: int = 0,
+        tensorboard: bool = True,
+        counters: tuple[str, ...] = (),
+    ) -> None:
         self.path = run_dir / "metrics.csv"
+        self.columns = (*COLUMNS, *counters)
         kept: list[str] = []
         if rows and self.path.exists():
             kept = self.path.read_text().splitlines(keepends=True)[1 : rows + 1]
             if len(kept) != rows:
-                raise ValueError(f"{self.path} has {len(kept)} rows but the checkpoint expects {rows}")
+                raise ValueError(
+                    f"{self.path} has {len(kept)} rows but the checkpoint expects {rows}"
+                )
         with self.path.open("w", newline="") as f:
-            f.write(",".join(COLUMNS) + "\n")
+            f.write(",".join(self.columns) + "\n")
             f.writelines(kept)
         self.rows = rows
         self._file = self.path.open("a", newline="")
@@ -241,15 +313,15 @@ class MetricsLog:
             self._tb = SummaryWriter(str(run_dir / "tensorboard"), purge_step=first_step or None)
 
     def write(self, row: dict[str, float]) -> None:
-        missing = set(COLUMNS) - set(row)
+        missing = set(self.columns) - set(row)
         if missing:
             raise KeyError(f"metrics row lacks {sorted(missing)}")
-        self._csv.writerow([_fmt(row[c]) for c in COLUMNS])
+        self._csv.writerow([_fmt(row[c]) for c in self.columns])
         self._file.flush()
         self.rows += 1
         if self._tb is not None:
             step = int(row["step"])
-            for c in COLUMNS[2:]:
+            for c in self.columns[2:]:
                 if math.isfinite(row[c]):
                     self._tb.add_scalar(_tb_name(c), row[c], step)
 

@@ -4,7 +4,8 @@ The thesis reads its λ off the Tr(F) curve (§5.3.1, chapter 6): *rapid oscilla
 trace call for a smaller λ; too little decline after the memorisation peak calls for a larger
 one*, and names an adaptive λ as future work. :class:`AdaptiveLambda` makes that reading
 online, from the trace of the Fisher each scrub uses (the critic's; the actor's when only the
-actor is scrubbed), in log10 units as the offline phase analysis (:func:`fgsf.metrics.phase_analysis`):
+actor is scrubbed), in log10 units as the offline phase analysis
+(:func:`fgsf.rl.metrics.phase_analysis`):
 
 - it keeps the last ``window`` (51) values and fits them with the same Savitzky–Golay filter
   (order 2); the *oscillation* is the RMS of the trace about that fit, in decades;
@@ -22,10 +23,23 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from typing import TypedDict
 
 import numpy as np
 
 __all__ = ["AdaptiveLambda", "ConstantLambda", "make_schedule"]
+
+
+class ScheduleState(TypedDict, total=False):
+    """A schedule's checkpointed state (the constant one keeps ``lam`` only)."""
+
+    lam: float
+    history: list[float]
+    seen: int
+    start: float | None
+    peak: float
+    peak_at: int
+    last: dict[str, float]
 
 
 class ConstantLambda:
@@ -37,18 +51,27 @@ class ConstantLambda:
     def observe(self, trace: float) -> None:
         """Takes the trace of one scrub's Fisher (unused)."""
 
-    def state_dict(self) -> dict[str, object]:
+    def state_dict(self) -> ScheduleState:
         return {"lam": self.lam}
 
-    def load_state_dict(self, state: dict[str, object]) -> None:
-        self.lam = float(state["lam"])  # type: ignore[arg-type]
+    def load_state_dict(self, state: ScheduleState) -> None:
+        self.lam = float(state["lam"])
 
 
 class AdaptiveLambda(ConstantLambda):
     """The rule in the module docstring; ``observe`` after every scrub, read ``lam`` before."""
 
-    def __init__(self, lam: float, *, window: int = 51, order: int = 2, margin: float = 0.1,
-                 oscillation: float = 0.15, factor: float = 2.0, span: float = 100.0) -> None:
+    def __init__(
+        self,
+        lam: float,
+        *,
+        window: int = 51,
+        order: int = 2,
+        margin: float = 0.1,
+        oscillation: float = 0.15,
+        factor: float = 2.0,
+        span: float = 100.0,
+    ) -> None:
         super().__init__(lam)
         if window < order + 3 or window % 2 == 0:
             raise ValueError(f"window must be odd and > order + 2, got {window}")
@@ -80,7 +103,9 @@ class AdaptiveLambda(ConstantLambda):
         top = int(np.argmax(smooth))
         if smooth[top] > self.peak + self.margin / 4:
             self.peak, self.peak_at = float(smooth[top]), self.seen - self.window + 1 + top
-        confirmed = self.seen - self.peak_at >= 2 * self.window and self.peak - self.start >= self.margin
+        confirmed = (
+            self.seen - self.peak_at >= 2 * self.window and self.peak - self.start >= self.margin
+        )
         below = self.peak - float(smooth[-1])
         self.last = {"oscillation": oscillation, "slope": float(slope), "below_peak": below}
         if oscillation > self.osc_limit:
@@ -89,16 +114,23 @@ class AdaptiveLambda(ConstantLambda):
             self.lam *= self.factor
         self.lam = min(max(self.lam, self.lam0 / self.span), self.lam0 * self.span)
 
-    def state_dict(self) -> dict[str, object]:
-        return {"lam": self.lam, "history": list(self.history), "seen": self.seen, "start": self.start,
-                "peak": self.peak, "peak_at": self.peak_at, "last": dict(self.last)}
+    def state_dict(self) -> ScheduleState:
+        return {
+            "lam": self.lam,
+            "history": list(self.history),
+            "seen": self.seen,
+            "start": self.start,
+            "peak": self.peak,
+            "peak_at": self.peak_at,
+            "last": dict(self.last),
+        }
 
-    def load_state_dict(self, state: dict[str, object]) -> None:
-        self.lam = float(state["lam"])  # type: ignore[arg-type]
-        self.history = deque(state["history"], maxlen=self.window)  # type: ignore[call-overload]
-        self.seen, self.start = int(state["seen"]), state["start"]  # type: ignore[call-overload, assignment]
-        self.peak, self.peak_at = float(state["peak"]), int(state["peak_at"])  # type: ignore[arg-type, call-overload]
-        self.last = dict(state["last"])  # type: ignore[call-overload]
+    def load_state_dict(self, state: ScheduleState) -> None:
+        self.lam = float(state["lam"])
+        self.history = deque(state["history"], maxlen=self.window)
+        self.seen, self.start = int(state["seen"]), state["start"]
+        self.peak, self.peak_at = float(state["peak"]), int(state["peak_at"])
+        self.last = dict(state["last"])
 
 
 def make_schedule(kind: str, lam: float) -> ConstantLambda:

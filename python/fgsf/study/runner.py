@@ -29,12 +29,20 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Protocol
 
-from fgsf import checkpoint
-from fgsf.cli import PARENT_ENV
-from fgsf.config import TrainConfig, to_flags
-from fgsf.studies import Run, identity
+from fgsf.rl import checkpoint, layout
+from fgsf.rl.config import TrainConfig, to_flags
+from fgsf.rl.process import PARENT_ENV
+from fgsf.study.spec import Run, identity
 
-__all__ = ["Outcome", "RunState", "StudyInterrupted", "execute", "inspect", "run_study", "usable_cpus"]
+__all__ = [
+    "Outcome",
+    "RunState",
+    "StudyInterrupted",
+    "execute",
+    "inspect",
+    "run_study",
+    "usable_cpus",
+]
 
 
 class StudyInterrupted(Exception):
@@ -66,7 +74,7 @@ def usable_cpus() -> int:
 
 def inspect(run: Run) -> RunState:
     """Where ``run`` stands on disk; ``ValueError`` when its directory holds a different run."""
-    path = run.dir / "config.json"
+    path = run.dir / layout.CONFIG
     if not path.exists():
         return RunState("new", 0)
     try:
@@ -77,16 +85,18 @@ def inspect(run: Run) -> RunState:
     differ = sorted(k for k in want if want[k] != have.get(k))
     if differ:
         detail = ", ".join(f"{k}: on disk {have.get(k)!r}, study {want[k]!r}" for k in differ)
-        raise ValueError(f"{run.dir} holds a different run ({detail}); use another --out or "
-                         "move the directory away")
+        raise ValueError(
+            f"{run.dir} holds a different run ({detail}); use another --out or "
+            "move the directory away"
+        )
     if existing.steps > run.config.steps:
-        raise ValueError(f"{run.dir} was trained for {existing.steps} steps, more than the study's "
-                         f"{run.config.steps}")
-    summary = run.dir / "summary.json"
-    if summary.exists():
-        steps = int(json.loads(summary.read_text())["steps"])
-        if steps >= run.config.steps:
-            return RunState("done", steps)
+        raise ValueError(
+            f"{run.dir} was trained for {existing.steps} steps, more than the study's "
+            f"{run.config.steps}"
+        )
+    steps = layout.summary_steps(run.dir)
+    if steps is not None and steps >= run.config.steps:
+        return RunState("done", steps)
     if checkpoint.has_checkpoint(run.dir):
         return RunState("resumable", checkpoint.latest_step(run.dir))
     return RunState("new", 0)
@@ -134,21 +144,27 @@ def execute(run: Run, log: Path, threads: int, stop: threading.Event | None = No
     t0 = time.monotonic()
     try:
         return _execute(run, log, threads, stop, t0)
-    except Exception as e:  # noqa: BLE001 - a run that cannot even start is a failed run, not a crashed study
+    except Exception as e:
         return Outcome(run.name, -1, False, f"{type(e).__name__}: {e}", time.monotonic() - t0)
 
 
 def _execute(run: Run, log: Path, threads: int, stop: threading.Event | None, t0: float) -> Outcome:
     log.parent.mkdir(parents=True, exist_ok=True)
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads),
-           "RAYON_NUM_THREADS": str(threads), PARENT_ENV: str(os.getpid())}
+    env = {
+        **os.environ,
+        "OMP_NUM_THREADS": str(threads),
+        "MKL_NUM_THREADS": str(threads),
+        "RAYON_NUM_THREADS": str(threads),
+        PARENT_ENV: str(os.getpid()),
+    }
     with log.open("ab") as out:
         start = out.tell()
         argv = _command(run)
         out.write(f"== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(argv)}\n".encode())
         out.flush()
-        proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, env=env,
-                                start_new_session=True)
+        proc = subprocess.Popen(
+            argv, stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True
+        )
     interrupted = False
     while True:
         try:
@@ -220,7 +236,13 @@ class RayBackend:
             # Ray's switch for a single-machine instance: every server binds to 127.0.0.1 (read
             # when ray is first imported; checked below in case it was imported before).
             os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
-        import ray
+        try:
+            import ray
+        except ModuleNotFoundError:
+            raise ValueError(
+                "--backend ray needs Ray, which is not installed: "
+                "pip install 'fgsf[ray]' (or run with --backend local)"
+            ) from None
 
         self.ray, self.started = ray, not ray.is_initialized()
         if address:
@@ -230,16 +252,22 @@ class RayBackend:
             exposed = {n["NodeManagerAddress"] for n in ray.nodes()} - {"127.0.0.1"}
             if exposed:
                 ray.shutdown()
-                raise RuntimeError(f"the private Ray instance would listen on {sorted(exposed)}, not "
-                                   "loopback only; set RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 before "
-                                   "importing ray")
+                raise RuntimeError(
+                    f"the private Ray instance would listen on {sorted(exposed)}, not "
+                    "loopback only; set RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 before "
+                    "importing ray"
+                )
         total = ray.cluster_resources()
-        room = [total.get("CPU", 0) / cpus if cpus else float("inf"),
-                total.get("GPU", 0) / gpus if gpus else float("inf")]
+        room = [
+            total.get("CPU", 0) / cpus if cpus else float("inf"),
+            total.get("GPU", 0) / gpus if gpus else float("inf"),
+        ]
         if min(room) < 1:
             ray.shutdown() if self.started else None
-            raise ValueError(f"the Ray cluster ({total.get('CPU', 0):g} CPUs, {total.get('GPU', 0):g} "
-                             f"GPUs) cannot fit one run of {cpus:g} CPUs and {gpus:g} GPUs")
+            raise ValueError(
+                f"the Ray cluster ({total.get('CPU', 0):g} CPUs, {total.get('GPU', 0):g} "
+                f"GPUs) cannot fit one run of {cpus:g} CPUs and {gpus:g} GPUs"
+            )
         self.slots = int(min(room))
         self.task = ray.remote(execute).options(num_cpus=cpus, num_gpus=gpus, max_retries=0)
         self.threads = threads
@@ -283,9 +311,15 @@ def _sigterm_as_interrupt(_signum: int, _frame: object) -> None:
     raise KeyboardInterrupt
 
 
-def run_study(runs: list[Run], root: Path, backend: Backend, *, retries: int = 1,
-              progress: bool | None = None,
-              on_event: Callable[[str], None] | None = None) -> dict[str, Outcome]:
+def run_study(
+    runs: list[Run],
+    root: Path,
+    backend: Backend,
+    *,
+    retries: int = 1,
+    progress: bool | None = None,
+    on_event: Callable[[str], None] | None = None,
+) -> dict[str, Outcome]:
     """Brings every run of ``runs`` to its steps; returns the final failed outcomes by run name.
 
     Raises :class:`StudyInterrupted` on Ctrl-C/SIGTERM after the running runs checkpointed.
@@ -296,13 +330,21 @@ def run_study(runs: list[Run], root: Path, backend: Backend, *, retries: int = 1
     todo = collections.deque(r for r in runs if states[r.name].status != "done")
     tally = Tally(done=len(runs) - len(todo), queued=len(todo))
     total = sum(r.config.steps for r in runs)
-    baseline = {r.name: (r.config.steps if states[r.name].status == "done" else states[r.name].step)
-                for r in runs}
+    baseline = {
+        r.name: (r.config.steps if states[r.name].status == "done" else states[r.name].step)
+        for r in runs
+    }
     attempts: collections.Counter[str] = collections.Counter()
     running: dict[Any, Run] = {}
     failed: dict[str, Outcome] = {}
-    bar = tqdm(total=total, initial=sum(baseline.values()), unit="step", dynamic_ncols=True,
-               disable=None if progress is None else not progress, desc="study")
+    bar = tqdm(
+        total=total,
+        initial=sum(baseline.values()),
+        unit="step",
+        dynamic_ncols=True,
+        disable=None if progress is None else not progress,
+        desc="study",
+    )
     say = on_event or (lambda msg: tqdm.write(msg, file=sys.stderr))
     previous = signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
 
@@ -311,8 +353,10 @@ def run_study(runs: list[Run], root: Path, backend: Backend, *, retries: int = 1
         for run in running.values():
             now[run.name] = max(now[run.name], latest_step(run))
         bar.update(sum(now.values()) - bar.n)
-        bar.set_postfix_str(f"runs {tally.done}/{len(runs)} done, {tally.running} running, "
-                            f"{tally.failed} failed, {tally.queued} queued")
+        bar.set_postfix_str(
+            f"runs {tally.done}/{len(runs)} done, {tally.running} running, "
+            f"{tally.failed} failed, {tally.queued} queued"
+        )
 
     def finished(item: Iterable[tuple[Any, Outcome]]) -> None:
         for handle, outcome in item:
@@ -333,8 +377,10 @@ def run_study(runs: list[Run], root: Path, backend: Backend, *, retries: int = 1
             else:
                 tally.failed += 1
                 failed[run.name] = outcome
-                say(f"FAILED  {run.name}: exit {outcome.returncode}: {outcome.error} "
-                    f"(log: {_log_path(root, run)})")
+                say(
+                    f"FAILED  {run.name}: exit {outcome.returncode}: {outcome.error} "
+                    f"(log: {_log_path(root, run)})"
+                )
 
     try:
         show()
@@ -350,8 +396,9 @@ def run_study(runs: list[Run], root: Path, backend: Backend, *, retries: int = 1
     except KeyboardInterrupt:
         say(f"stopping: checkpointing {len(running)} running runs ...")
         finished(backend.interrupt())
-        raise StudyInterrupted(f"stopped with {tally.done}/{len(runs)} runs done; rerun the same "
-                               "command to continue") from None
+        raise StudyInterrupted(
+            f"stopped with {tally.done}/{len(runs)} runs done; rerun the same command to continue"
+        ) from None
     finally:
         signal.signal(signal.SIGTERM, previous)
         bar.close()
@@ -365,5 +412,13 @@ def _log_path(root: Path, run: Run) -> Path:
 
 def _record_failure(root: Path, outcome: Outcome, attempt: int) -> None:
     with (root / "failures.jsonl").open("a") as f:
-        f.write(json.dumps({**dataclasses.asdict(outcome), "attempt": attempt,
-                            "time": time.strftime("%Y-%m-%dT%H:%M:%S")}) + "\n")
+        f.write(
+            json.dumps(
+                {
+                    **dataclasses.asdict(outcome),
+                    "attempt": attempt,
+                    "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                }
+            )
+            + "\n"
+        )

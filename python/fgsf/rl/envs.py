@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import functools
 import os
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -16,7 +16,7 @@ import numpy as np
 # EGL, whose library crashed the process here as soon as torch loaded triton (Adam's first use).
 os.environ.setdefault("MUJOCO_GL", "disable")
 
-__all__ = ["DMCEnv", "Step", "task_names"]
+__all__ = ["DMCEnv", "Episode", "Step", "task_names"]
 
 
 @functools.lru_cache(maxsize=1)
@@ -53,12 +53,16 @@ class DMCEnv:
         spec = self._env.action_spec()
         self._low, self._high = spec.minimum.astype(np.float64), spec.maximum.astype(np.float64)
         self.act_dim = int(spec.shape[0])
-        self.obs_dim = int(sum(int(np.prod(s.shape)) for s in self._env.observation_spec().values()))
+        self.obs_dim = int(
+            sum(int(np.prod(s.shape)) for s in self._env.observation_spec().values())
+        )
         self.episode_length = int(round(self._env._step_limit))
 
     @staticmethod
     def _flat(observation: dict) -> np.ndarray:
-        return np.concatenate([np.asarray(v, dtype=np.float32).ravel() for v in observation.values()])
+        return np.concatenate(
+            [np.asarray(v, dtype=np.float32).ravel() for v in observation.values()]
+        )
 
     @property
     def random(self) -> np.random.RandomState:
@@ -74,5 +78,64 @@ class DMCEnv:
         ts = self._env.step(self._low + (a + 1.0) * 0.5 * (self._high - self._low))
         last = ts.last()
         terminated = bool(last and ts.discount == 0.0)
-        return Step(self._flat(ts.observation), float(ts.reward or 0.0), terminated,
-                    bool(last and not terminated))
+        return Step(
+            self._flat(ts.observation),
+            float(ts.reward or 0.0),
+            terminated,
+            bool(last and not terminated),
+        )
+
+
+class Episode:
+    """The episode in progress on ``env``, kept so that a checkpoint can recreate it exactly:
+    the task's random state at its reset and the actions taken since. Restoring resets from
+    that state and replays the actions, which recreates the physics."""
+
+    def __init__(self, env: DMCEnv) -> None:
+        self.env = env
+        self.start()
+
+    def start(self) -> None:
+        self.start_state: Any = self.env.random.get_state()
+        self.actions: list[np.ndarray] = []
+        self.obs = self.env.reset()
+
+    def step(self, action: np.ndarray) -> Step:
+        result = self.env.step(action)
+        self.actions.append(action)
+        self.obs = result.obs
+        return result
+
+    def state_dict(self) -> dict[str, Any]:
+        import torch
+
+        name, keys, pos, has_gauss, cached = self.start_state
+        return {
+            "obs": torch.from_numpy(self.obs.copy()),
+            "episode_actions": torch.from_numpy(
+                np.array(self.actions, dtype=np.float32).reshape(-1, self.env.act_dim)
+            ),
+            "episode_start_state": {
+                "name": name,
+                "keys": torch.from_numpy(keys.astype(np.int64)),
+                "pos": int(pos),
+                "has_gauss": int(has_gauss),
+                "cached": float(cached),
+            },
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Recreates the saved episode; ``ValueError`` when replaying it does not reproduce
+        the saved observation."""
+        d = state["episode_start_state"]
+        self.env.random.set_state(
+            (d["name"], d["keys"].numpy().astype(np.uint32), d["pos"], d["has_gauss"], d["cached"])
+        )
+        self.start()
+        for action in state["episode_actions"].numpy():
+            self.step(action)
+        if not np.array_equal(self.obs, state["obs"].numpy()):
+            raise ValueError(
+                "replaying the episode in progress did not reproduce the saved "
+                "observation (different MuJoCo build?)"
+            )

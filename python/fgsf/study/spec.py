@@ -36,7 +36,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from fgsf.config import METHODS, TrainConfig
+from fgsf.rl import methods as registry
+from fgsf.rl.config import TrainConfig, field_names
 
 __all__ = ["BUILTIN", "ELEVEN_TASKS", "RUN_AXES", "Arm", "Run", "Study", "load_study"]
 
@@ -44,13 +45,24 @@ __all__ = ["BUILTIN", "ELEVEN_TASKS", "RUN_AXES", "Arm", "Run", "Study", "load_s
 # set where the domain is there (acrobot, cheetah, finger, fish, hopper, humanoid, pendulum,
 # quadruped, reacher, swimmer, walker).
 ELEVEN_TASKS = (
-    "humanoid-run", "quadruped-run", "fish-swim", "walker-run", "cheetah-run", "swimmer-swimmer6",
-    "hopper-hop", "finger-turn_hard", "reacher-hard", "acrobot-swingup", "pendulum-swingup",
+    "humanoid-run",
+    "quadruped-run",
+    "fish-swim",
+    "walker-run",
+    "cheetah-run",
+    "swimmer-swimmer6",
+    "hopper-hop",
+    "finger-turn_hard",
+    "reacher-hard",
+    "acrobot-swingup",
+    "pendulum-swingup",
 )
 STRONG_PB_TASKS = ("humanoid-run", "quadruped-run")  # §4.3.2–4.3.4: "the strongest PB"
 
 PRIME_UPDATES = 10_000  # the priming study's: in a pilot, enough to put SAC below random play
 
+# A variant's runs live under STUDY/runs/VARIANT, in the fgsf train layout (fgsf.rl.layout).
+RUNS = "runs"
 # The run's identity comes from the study's axes, not from overrides.
 RUN_AXES = ("task", "method", "seed", "steps", "out")
 # Settings that change how a run executes, not what it computes; they may differ on a rerun.
@@ -100,18 +112,27 @@ class Study:
 
     def validate(self) -> None:
         """Raises ``ValueError`` naming every bad axis (values are checked per run later)."""
-        known = {f.name for f in dataclasses.fields(TrainConfig)}
+        known = {
+            *field_names(),
+            *(o.name for m in registry.names() for o in registry.get(m).options),
+        }
         problems = []
-        if not self.methods or any(m not in METHODS for m in self.methods):
-            problems.append(f"methods must be among {', '.join(METHODS)}, got {list(self.methods)}")
+        if not self.methods or not all(map(_is_method, self.methods)):
+            problems.append(
+                f"methods must be among the registered methods "
+                f"({', '.join(registry.names())}) or compositions of them, "
+                f"got {list(self.methods)}"
+            )
         if not self.tasks:
             problems.append("tasks must name at least one task")
         if not self.seeds or len(set(self.seeds)) != len(self.seeds):
             problems.append(f"seeds must be distinct and at least one, got {list(self.seeds)}")
         for arm in self.arms:
-            if not arm.methods or any(m not in METHODS for m in arm.methods):
-                problems.append(f"arm {arm.label!r}: methods must be among {', '.join(METHODS)}, "
-                                f"got {list(arm.methods)}")
+            if not arm.methods or not all(map(_is_method, arm.methods)):
+                problems.append(
+                    f"arm {arm.label!r}: methods must be among the registered "
+                    f"methods ({', '.join(registry.names())}), got {list(arm.methods)}"
+                )
         labels = [a.label for a in self.arms]
         if len(set(labels)) != len(labels) or set(labels) & {v for v, _ in self.variants()}:
             problems.append(f"arm labels must be distinct and differ from the grid's, got {labels}")
@@ -127,8 +148,9 @@ class Study:
             if not values:
                 problems.append(f"grid: {k!r} has no values")
         if set(self.overrides) & set(self.grid):
-            problems.append(f"{sorted(set(self.overrides) & set(self.grid))} both overridden and "
-                            "in the grid")
+            problems.append(
+                f"{sorted(set(self.overrides) & set(self.grid))} both overridden and in the grid"
+            )
         if problems:
             raise ValueError(f"study {self.name!r}:\n  " + "\n  ".join(problems))
 
@@ -138,8 +160,10 @@ class Study:
             return [("default", {})]
         keys = list(self.grid)
         combos = itertools.product(*(self.grid[k] for k in keys))
-        return [(",".join(f"{k}={_label(v)}" for k, v in zip(keys, values)), dict(zip(keys, values)))
-                for values in combos]
+        return [
+            (",".join(f"{k}={_label(v)}" for k, v in zip(keys, values)), dict(zip(keys, values)))
+            for values in combos
+        ]
 
     def runs(self, root: Path) -> list[Run]:
         """Every run, variant-major then task, method, seed; each config validated."""
@@ -149,8 +173,15 @@ class Study:
         variants += [(a.label, a.settings, a.methods) for a in self.arms]
         for label, settings, methods in variants:
             for task, method, seed in itertools.product(self.tasks, methods, self.seeds):
-                values = {**self.overrides, **settings, "task": task, "method": method,
-                          "seed": seed, "steps": self.steps, "out": str(root / "runs" / label)}
+                values = {
+                    **self.overrides,
+                    **settings,
+                    "task": task,
+                    "method": method,
+                    "seed": seed,
+                    "steps": self.steps,
+                    "out": str(root / RUNS / label),
+                }
                 cfg = _config(values)
                 try:
                     cfg.validate()
@@ -166,6 +197,14 @@ class Study:
         return json.dumps(dataclasses.asdict(self), indent=2)
 
 
+def _is_method(name: str) -> bool:
+    try:
+        registry.parts(name)
+    except ValueError:
+        return False
+    return True
+
+
 def _label(value: object) -> str:
     if isinstance(value, (list, tuple)):
         return "x".join(map(str, value))
@@ -174,8 +213,12 @@ def _label(value: object) -> str:
 
 def _config(values: dict[str, Any]) -> TrainConfig:
     hints = typing.get_type_hints(TrainConfig)
-    coerced = {}
+    coerced: dict[str, Any] = {"options": {}}
     for k, v in values.items():
+        option = registry.option_of(k) if k not in hints else None
+        if option is not None:  # a registered method's own setting
+            coerced["options"][k] = option.parse(v)
+            continue
         kind = hints[k]
         if kind == tuple[int, ...]:
             v = tuple(int(x) for x in (v if isinstance(v, (list, tuple)) else [v]))
@@ -195,35 +238,78 @@ def identity(cfg: TrainConfig) -> dict[str, Any]:
 
 
 BUILTIN: dict[str, Study] = {
-    "baseline": Study("baseline", ("sac", "reset", "fgsf"), ELEVEN_TASKS,
-                      description="§4.3.1: SAC, periodic resets and FGSF on the eleven domains"),
-    "components": Study("components", ("fgsf",), STRONG_PB_TASKS, grid={"scrub": ("critic", "both")},
-                        description="§4.3.2: FGSF on the critic only vs on actor and critic"),
-    "lambda": Study("lambda", ("fgsf",), STRONG_PB_TASKS, grid={"lam": (5e-6, 5e-7, 5e-8, 5e-9)},
-                    description="§4.3.3: sensitivity to the scrubbing coefficient λ"),
-    "replay-ratio": Study("replay-ratio", ("sac", "reset", "fgsf"), STRONG_PB_TASKS,
-                          grid={"replay_ratio": (2.0, 4.0)},
-                          description="§4.3.4: the methods at replay ratios 2 and 4 (the target "
-                          "network is updated once per environment step, i.e. every RR updates)"),
-    "noise": Study("noise", ("sac", "fgsf", "gaussian"), ELEVEN_TASKS,
-                   arms=(Arm("noise_match=fgsf", ("gaussian",), {"noise_match": "fgsf"}),),
-                   description="§4.3.5: Fisher-shaped vs isotropic Gaussian noise (the thesis's "
-                   "N(0, 0.001 μ), and noise of FGSF's energy at every scrub), against SAC"),
-    "priming": Study("priming", ("sac", "reset", "fgsf"), ("cartpole-balance",), seeds=(0, 1, 2),
-                     steps=20_000, grid={"prime_updates": (PRIME_UPDATES,)},
-                     overrides={"learning_starts": 1000, "prime_transitions": 100, "eval_every": 1000,
-                                "eval_episodes": 5, "log_every": 250, "checkpoint_every": 5000},
-                     arms=(Arm("prime_updates=0", ("sac",), {"prime_updates": 0}),
-                           Arm(f"prime_updates={PRIME_UPDATES},noise_match=fgsf", ("gaussian",),
-                               {"prime_updates": PRIME_UPDATES, "noise_match": "fgsf"})),
-                     description="the primacy bias made to show (Nikishin et al. 2022's heavy "
-                     f"priming, scaled down): {PRIME_UPDATES} updates on the first 100 transitions "
-                     "right after learning starts, then SAC, a reset, FGSF and FGSF-matched "
-                     "Gaussian noise, against unprimed SAC; sized for two cores"),
-    "structure": Study("structure", ("fgsf",), STRONG_PB_TASKS,
-                       grid={"fisher_structure": ("diag", "kfac"), "lam_schedule": ("constant", "adaptive")},
-                       description="beyond the thesis: diagonal vs Kronecker-factored Fisher, "
-                       "constant vs trace-adaptive λ"),
+    "baseline": Study(
+        "baseline",
+        ("sac", "reset", "fgsf"),
+        ELEVEN_TASKS,
+        description="§4.3.1: SAC, periodic resets and FGSF on the eleven domains",
+    ),
+    "components": Study(
+        "components",
+        ("fgsf",),
+        STRONG_PB_TASKS,
+        grid={"scrub": ("critic", "both")},
+        description="§4.3.2: FGSF on the critic only vs on actor and critic",
+    ),
+    "lambda": Study(
+        "lambda",
+        ("fgsf",),
+        STRONG_PB_TASKS,
+        grid={"lam": (5e-6, 5e-7, 5e-8, 5e-9)},
+        description="§4.3.3: sensitivity to the scrubbing coefficient λ",
+    ),
+    "replay-ratio": Study(
+        "replay-ratio",
+        ("sac", "reset", "fgsf"),
+        STRONG_PB_TASKS,
+        grid={"replay_ratio": (2.0, 4.0)},
+        description="§4.3.4: the methods at replay ratios 2 and 4 (the target "
+        "network is updated once per environment step, i.e. every RR updates)",
+    ),
+    "noise": Study(
+        "noise",
+        ("sac", "fgsf", "gaussian"),
+        ELEVEN_TASKS,
+        arms=(Arm("noise_match=fgsf", ("gaussian",), {"noise_match": "fgsf"}),),
+        description="§4.3.5: Fisher-shaped vs isotropic Gaussian noise (the thesis's "
+        "N(0, 0.001 μ), and noise of FGSF's energy at every scrub), against SAC",
+    ),
+    "priming": Study(
+        "priming",
+        ("sac", "reset", "fgsf"),
+        ("cartpole-balance",),
+        seeds=(0, 1, 2),
+        steps=20_000,
+        grid={"prime_updates": (PRIME_UPDATES,)},
+        overrides={
+            "learning_starts": 1000,
+            "prime_transitions": 100,
+            "eval_every": 1000,
+            "eval_episodes": 5,
+            "log_every": 250,
+            "checkpoint_every": 5000,
+        },
+        arms=(
+            Arm("prime_updates=0", ("sac",), {"prime_updates": 0}),
+            Arm(
+                f"prime_updates={PRIME_UPDATES},noise_match=fgsf",
+                ("gaussian",),
+                {"prime_updates": PRIME_UPDATES, "noise_match": "fgsf"},
+            ),
+        ),
+        description="the primacy bias made to show (Nikishin et al. 2022's heavy "
+        f"priming, scaled down): {PRIME_UPDATES} updates on the first 100 transitions "
+        "right after learning starts, then SAC, a reset, FGSF and FGSF-matched "
+        "Gaussian noise, against unprimed SAC; sized for two cores",
+    ),
+    "structure": Study(
+        "structure",
+        ("fgsf",),
+        STRONG_PB_TASKS,
+        grid={"fisher_structure": ("diag", "kfac"), "lam_schedule": ("constant", "adaptive")},
+        description="beyond the thesis: diagonal vs Kronecker-factored Fisher, "
+        "constant vs trace-adaptive λ",
+    ),
 }
 
 
@@ -233,13 +319,24 @@ def load_study(name_or_path: str) -> Study:
         return dataclasses.replace(BUILTIN[name_or_path])
     path = Path(name_or_path)
     if not path.is_file():
-        raise ValueError(f"{name_or_path!r} is neither a built-in study ({', '.join(BUILTIN)}) "
-                         "nor a TOML file")
+        raise ValueError(
+            f"{name_or_path!r} is neither a built-in study ({', '.join(BUILTIN)}) nor a TOML file"
+        )
     try:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:
         raise ValueError(f"{path}: not valid TOML: {e}") from None
-    allowed = {"name", "methods", "tasks", "seeds", "steps", "overrides", "grid", "arms", "description"}
+    allowed = {
+        "name",
+        "methods",
+        "tasks",
+        "seeds",
+        "steps",
+        "overrides",
+        "grid",
+        "arms",
+        "description",
+    }
     unknown = sorted(set(data) - allowed)
     if unknown:
         raise ValueError(f"{path}: unknown keys {unknown}; a study has {sorted(allowed)}")
@@ -251,14 +348,23 @@ def load_study(name_or_path: str) -> Study:
     if not isinstance(grid, dict) or not all(isinstance(v, list) for v in grid.values()):
         raise ValueError(f"{path}: [grid] maps each setting to a list of values")
     arms = data.get("arms", [])
-    if not isinstance(arms, list) or not all(isinstance(a, dict) and {"label", "methods"} <= set(a)
-                                             and set(a) <= {"label", "methods", "settings"} for a in arms):
+    if not isinstance(arms, list) or not all(
+        isinstance(a, dict)
+        and {"label", "methods"} <= set(a)
+        and set(a) <= {"label", "methods", "settings"}
+        for a in arms
+    ):
         raise ValueError(f"{path}: each [[arms]] has a label, methods and optional settings")
-    return Study(name=str(data.get("name", path.stem)), methods=tuple(data["methods"]),
-                 tasks=tuple(data["tasks"]),
-                 seeds=tuple(range(seeds)) if isinstance(seeds, int) else tuple(seeds),
-                 steps=int(data.get("steps", 1_000_000)), overrides=dict(data.get("overrides", {})),
-                 grid={k: tuple(v) for k, v in grid.items()},
-                 arms=tuple(Arm(str(a["label"]), tuple(a["methods"]), dict(a.get("settings", {})))
-                            for a in arms),
-                 description=str(data.get("description", "")))
+    return Study(
+        name=str(data.get("name", path.stem)),
+        methods=tuple(data["methods"]),
+        tasks=tuple(data["tasks"]),
+        seeds=tuple(range(seeds)) if isinstance(seeds, int) else tuple(seeds),
+        steps=int(data.get("steps", 1_000_000)),
+        overrides=dict(data.get("overrides", {})),
+        grid={k: tuple(v) for k, v in grid.items()},
+        arms=tuple(
+            Arm(str(a["label"]), tuple(a["methods"]), dict(a.get("settings", {}))) for a in arms
+        ),
+        description=str(data.get("description", "")),
+    )

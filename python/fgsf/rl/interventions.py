@@ -1,0 +1,360 @@
+"""The thesis's interventions against the primacy bias, applied around SAC's updates.
+
+- ``sac``: none.
+- ``reset`` (Nikishin et al. 2022): every ``reset_every`` environment steps a brand-new agent
+  (actor, critics, targets, temperature, optimiser state); the replay buffer is kept. A run
+  with priming also resets once when priming ends.
+- ``fgsf``: every ``scrub_every`` updates, noise shaped by the diagonal Fisher of that update's
+  batch, on the critic, the actor or both, by the noise law of ``--law``: ``relative``,
+  ``c (samples · max(F / F̄_layer, floor))^(-1/4)`` with F̄_layer the mean Fisher of the
+  weight's layer (each weight and bias tensor), or the thesis's ``absolute``
+  ``c (F + damping)^(-1/4)``; ``c = (λσ²)^(1/4)``, capped at ``max_std`` if given. The
+  target critics are not scrubbed: they trail the online critic by Polyak averaging
+  (τ = 0.005), which passes the scrub on slowly instead of injecting it into the bootstrap
+  targets at once. With ``--fisher-structure kfac`` the noise comes from
+  Kronecker factors instead (:mod:`fgsf.kronecker`), sampled from the batch of every
+  ``kfac_every``-th scrub (EMA over those samples), their roots recomputed right after, the
+  noise drawn at every scrub; with ``--lam-schedule adaptive`` λ follows the trace of the Fisher
+  each scrub used (:mod:`fgsf.rl.schedule`).
+- ``gaussian`` (the thesis's ablation): isotropic noise at the same frequency on the same
+  networks, with variance 0.001·|mean of the network's parameters| (§5.4's N(0, 0.001 μ)),
+  or the std given by ``noise_std``; with ``noise_match = "fgsf"`` the control that isolates
+  the Fisher's shaping: at each scrub, isotropic noise with exactly the expected energy
+  Σ std_i² the fgsf scrub would add to that network at that update (same Fisher, law and λ).
+
+Both noise methods keep the statistics of their last scrub of each network and the noise
+energy since the previous metrics row (:meth:`Intervention.scrub_metrics`). Each method is
+registered, with its settings and colour, in :mod:`fgsf.rl.methods`; :class:`Composite` runs
+several in one run (``--method reset+fgsf``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+
+import fgsf
+from fgsf.kernels import ScrubStats
+from fgsf.kronecker import KroneckerFisher
+from fgsf.rl.config import TrainConfig
+from fgsf.rl.metrics import SCRUB_COLUMNS
+from fgsf.rl.networks import Network
+from fgsf.rl.sac import SAC, FisherRequest, UpdateResult
+from fgsf.rl.schedule import make_schedule
+
+__all__ = ["Composite", "FisherScrub", "GaussianNoise", "Intervention", "Reset"]
+
+NETWORKS = ("critic", "actor")
+_FIGURES = ("capped", "std_p10", "std_p50", "std_p90")
+Fishers = dict[str, torch.Tensor]  # diagonal Fisher per network name
+
+
+class Intervention:
+    """No intervention (``sac``); the base of the others.
+
+    Around each update the trainer asks :meth:`wants_fisher`, passes the update's layer tapes
+    to :meth:`fisher` (timed as Fisher time) and its result to :meth:`after_update` (timed as
+    scrub time).
+    """
+
+    def __init__(self, cfg: TrainConfig) -> None:
+        self.cfg = cfg
+
+    def wants_fisher(self, update_index: int) -> FisherRequest:
+        """The networks whose Fisher update ``update_index`` (1-based) must tape."""
+        return FisherRequest()
+
+    def fisher(self, agent: SAC, result: UpdateResult) -> Fishers:
+        """The diagonal Fishers this method needs from the update's layer tapes (none here)."""
+        return {}
+
+    def after_update(
+        self, agent: SAC, result: UpdateResult, fishers: Fishers, update_index: int
+    ) -> list[str]:
+        """Acts after an update; returns the names of the networks it changed."""
+        return []
+
+    def after_env_step(self, agent: SAC, step: int) -> bool:
+        """Acts after environment step ``step`` (1-based); True when it reset the agent."""
+        return False
+
+    def after_priming(self, agent: SAC) -> bool:
+        """Acts once when priming ends; True when it reset the agent."""
+        return False
+
+    @property
+    def lam(self) -> float:
+        """The forgetting strength in force (NaN for methods without one)."""
+        return math.nan
+
+    def scrub_metrics(self, step_sq: dict[str, float]) -> dict[str, float]:
+        """The ``scrub_*`` columns of a metrics row, NaN for methods that add no noise.
+
+        ``step_sq`` holds each network's Σ‖Δθ‖² over the optimiser steps since the previous
+        row; the energy columns are the noise's Σ std² over the same updates divided by it.
+        """
+        return dict.fromkeys(SCRUB_COLUMNS, math.nan)
+
+    def counters(self) -> dict[str, float]:
+        """The method's own metrics columns (its record's ``counters``), as of this row."""
+        return {}
+
+    def state_dict(self) -> dict[str, Any]:
+        """What a checkpoint must keep for an exact resume (nothing, for most methods)."""
+        return {}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        pass
+
+
+class Reset(Intervention):
+    def after_env_step(self, agent: SAC, step: int) -> bool:
+        if step % self.cfg.reset_every == 0:
+            agent.build()
+            return True
+        return False
+
+    def after_priming(self, agent: SAC) -> bool:
+        """Priming's natural reply: forget what the priming updates fitted (the data stays)."""
+        agent.build()
+        return True
+
+
+class _Periodic(Intervention):
+    """Noise on the networks named by ``--scrub`` every ``scrub_every`` updates."""
+
+    def __init__(self, cfg: TrainConfig) -> None:
+        super().__init__(cfg)
+        # Per network: the figures of its last scrub, and the noise energy since the last row.
+        self.last: dict[str, dict[str, float]] = {}
+        self.energy = dict.fromkeys(NETWORKS, 0.0)
+
+    def _networks(self, agent: SAC) -> dict[str, Network]:
+        return {
+            name: net for name, net in agent.networks.items() if self.cfg.scrub in ("both", name)
+        }
+
+    def fisher(self, agent: SAC, result: UpdateResult) -> Fishers:
+        """The diagonal Fisher (batch mean) of every network the update taped."""
+        return {
+            name: agent.networks[name].diagonal_fisher(update.layers)
+            for name, update in result.networks.items()
+            if update.layers is not None
+        }
+
+    def _request(self, due: bool) -> FisherRequest:
+        return FisherRequest(due and self.cfg.scrub != "actor", due and self.cfg.scrub != "critic")
+
+    def _due(self, update_index: int) -> bool:
+        return update_index % self.cfg.scrub_every == 0
+
+    def _record(self, network: str, stats: ScrubStats) -> None:
+        self.last[network] = {
+            "capped": stats.capped_fraction,
+            "std_p10": stats.std_quantile(0.1),
+            "std_p50": stats.std_quantile(0.5),
+            "std_p90": stats.std_quantile(0.9),
+        }
+        self.energy[network] += stats.energy
+
+    def scrub_metrics(self, step_sq: dict[str, float]) -> dict[str, float]:
+        row = {}
+        for net in NETWORKS:
+            last = self.last.get(net, {})
+            for k in _FIGURES:
+                row[f"scrub_{k}_{net}"] = last.get(k, math.nan)
+            scrubbed = net in self.last
+            row[f"scrub_energy_{net}"] = (
+                self.energy[net] / step_sq[net] if scrubbed and step_sq[net] > 0 else math.nan
+            )
+        self.energy = dict.fromkeys(NETWORKS, 0.0)
+        return row
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"last": self.last, "energy": self.energy}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state:
+            self.last = dict(state["last"])
+            self.energy = dict(state["energy"])
+
+
+class FisherScrub(_Periodic):
+    def __init__(self, cfg: TrainConfig) -> None:
+        super().__init__(cfg)
+        self.schedule = make_schedule(cfg.lam_schedule, cfg.lam)
+        self.kfac: dict[str, KroneckerFisher] = {}
+        self._kfac_state: dict[str, Any] = {}  # restored before the networks are seen
+
+    @property
+    def lam(self) -> float:
+        return self.schedule.lam
+
+    def _scrub_index(self, update_index: int) -> int:
+        """0-based index of the scrub at a due update (scrub k+1 is update (k+1)·scrub_every)."""
+        return update_index // self.cfg.scrub_every - 1
+
+    def _samples_factors(self, update_index: int) -> bool:
+        """K-FAC: whether this update's scrub refreshes the factors and their roots; it is
+        every ``kfac_every``-th scrub, counting from the first."""
+        return self._scrub_index(update_index) % self.cfg.kfac_every == 0
+
+    @property
+    def _kfac(self) -> bool:
+        return self.cfg.fisher_structure == "kfac"
+
+    def wants_fisher(self, update_index: int) -> FisherRequest:
+        due = self._due(update_index)
+        if due and self._kfac:
+            due = self._samples_factors(update_index)  # the other scrubs reuse the roots
+        return self._request(due)
+
+    def fisher(self, agent: SAC, result: UpdateResult) -> Fishers:
+        return {} if self._kfac else super().fisher(agent, result)  # K-FAC uses the layers
+
+    def _kronecker(self, net: Network, name: str) -> KroneckerFisher:
+        if name not in self.kfac:
+            kf = KroneckerFisher(
+                net.module, decay=self.cfg.kfac_decay, refresh_every=self.cfg.kfac_every
+            )
+            if name in self._kfac_state:
+                kf.load_state_dict(self._kfac_state.pop(name))
+            self.kfac[name] = kf
+        return self.kfac[name]
+
+    def after_update(
+        self, agent: SAC, result: UpdateResult, fishers: Fishers, update_index: int
+    ) -> list[str]:
+        if not self._due(update_index):
+            return []
+        cfg, lam = self.cfg, self.schedule.lam
+        traces = {}
+        fresh = self._samples_factors(update_index)
+        for name, net in self._networks(agent).items():
+            if self._kfac:
+                kf = self._kronecker(net, name)
+                assert kf.scrubs == self._scrub_index(update_index), "scrubs out of step"
+                if fresh:
+                    layers = result.networks[name].layers
+                    assert layers is not None, f"update {update_index} did not tape the {name}"
+                    kf.update_(layers)  # roots follow in this scrub_ (refresh_every = kfac_every)
+                traces[name] = kf.scrub_(net.flat.params, lam, **cfg.law_options())
+            else:
+                assert name in fishers, f"update {update_index} has no {name} Fisher"
+                stats = fgsf.scrub_(
+                    net.flat.params,
+                    fishers[name],
+                    lam,
+                    segments=net.flat.segments(),
+                    stats=True,
+                    **cfg.law_options(),
+                )
+                self._record(name, stats)
+                traces[name] = stats.trace
+        if fresh or not self._kfac:  # K-FAC's trace changes only when its factors do
+            self.schedule.observe(traces.get("critic", traces.get("actor", math.nan)))
+        return list(self._networks(agent))
+
+    def state_dict(self) -> dict[str, Any]:
+        kfac = {name: kf.state_dict() for name, kf in self.kfac.items()}
+        return {
+            **super().state_dict(),
+            "schedule": self.schedule.state_dict(),
+            "kfac": {**self._kfac_state, **kfac},
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state:
+            super().load_state_dict(state)
+            self.schedule.load_state_dict(state["schedule"])
+            self.kfac, self._kfac_state = {}, dict(state["kfac"])
+
+
+class GaussianNoise(_Periodic):
+    @property
+    def matched(self) -> bool:
+        return self.cfg.noise_match == "fgsf"
+
+    def wants_fisher(self, update_index: int) -> FisherRequest:
+        return self._request(self.matched and self._due(update_index))
+
+    def _std(self, name: str, net: Network, fishers: Fishers) -> float:
+        flat = net.flat
+        if self.matched:  # the fgsf scrub's expected energy, spread evenly over the weights
+            assert name in fishers, f"the update has no {name} Fisher"
+            would = fgsf.scrub_stats(
+                fishers[name], self.cfg.lam, segments=flat.segments(), **self.cfg.law_options()
+            )
+            return math.sqrt(would.energy / flat.numel)
+        if self.cfg.noise_std is not None:
+            return self.cfg.noise_std
+        return math.sqrt(0.001 * abs(float(flat.params.mean(dtype=torch.float64))))
+
+    def after_update(
+        self, agent: SAC, result: UpdateResult, fishers: Fishers, update_index: int
+    ) -> list[str]:
+        if not self._due(update_index):
+            return []
+        for name, net in self._networks(agent).items():
+            std = self._std(name, net, fishers)
+            # Isotropic noise through the same kernel: power 0 makes every std (λσ²)^(1/4) = std.
+            params = net.flat.params
+            self._record(
+                name,
+                fgsf.scrub_(
+                    params, torch.zeros_like(params), std**4, power=0.0, damping=1.0, stats=True
+                ),
+            )
+        return list(self._networks(agent))
+
+
+class Composite(Intervention):
+    """Several methods in one run (``--method reset+fgsf``), each acting in turn; at most one
+    perturbs weights (:func:`fgsf.rl.methods.parts` checks), so its scrub figures are the row's."""
+
+    def __init__(self, cfg: TrainConfig, parts: list[Intervention]) -> None:
+        super().__init__(cfg)
+        self.parts = parts
+
+    def wants_fisher(self, update_index: int) -> FisherRequest:
+        asks = [p.wants_fisher(update_index) for p in self.parts]
+        return FisherRequest(any(a.critic for a in asks), any(a.actor for a in asks))
+
+    def fisher(self, agent: SAC, result: UpdateResult) -> Fishers:
+        return {k: v for p in self.parts for k, v in p.fisher(agent, result).items()}
+
+    def after_update(
+        self, agent: SAC, result: UpdateResult, fishers: Fishers, update_index: int
+    ) -> list[str]:
+        changed: list[str] = []
+        for p in self.parts:
+            changed += [
+                n for n in p.after_update(agent, result, fishers, update_index) if n not in changed
+            ]
+        return changed
+
+    def after_env_step(self, agent: SAC, step: int) -> bool:
+        return any([p.after_env_step(agent, step) for p in self.parts])  # each acts
+
+    def after_priming(self, agent: SAC) -> bool:
+        return any([p.after_priming(agent) for p in self.parts])
+
+    @property
+    def lam(self) -> float:
+        return next((p.lam for p in self.parts if not math.isnan(p.lam)), math.nan)
+
+    def scrub_metrics(self, step_sq: dict[str, float]) -> dict[str, float]:
+        rows = [p.scrub_metrics(step_sq) for p in self.parts]
+        return next((r for r in rows if any(not math.isnan(v) for v in r.values())), rows[0])
+
+    def counters(self) -> dict[str, float]:
+        return {k: v for p in self.parts for k, v in p.counters().items()}
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"parts": [p.state_dict() for p in self.parts]}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        for p, s in zip(self.parts, state.get("parts", []), strict=False):
+            p.load_state_dict(s)

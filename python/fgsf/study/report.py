@@ -1,0 +1,461 @@
+"""``fgsf report STUDY``: the thesis's tables from a study's run directories.
+
+Written as ``report.md`` (for reading) and ``report.json`` (the same numbers, for scripts):
+
+- final return per task × method: mean ± sample std over seeds, and min–max (§5.1.1); the
+  final return of a run is its last evaluation;
+- the interquartile mean over seeds of the final return and of the area under the learning
+  curve (:func:`fgsf.study.results.curve_area`, the mean evaluation return over training), each
+  with its 95% percentile bootstrap interval over seeds (:mod:`fgsf.study.intervals`, rliable's
+  recipe);
+- steps to 90% of final return: per run, the first evaluation reaching 0.9 × that run's final
+  return, then mean ± std over seeds (runs whose final return is ≤ 0 have none);
+- the primacy-bias characterisation per task × method × network: the Savitzky–Golay phase
+  analysis of each run's Tr(F) after learning starts, reset by reset
+  (:func:`fgsf.rl.metrics.segment_phases`): in how many segments the two-phase pattern is present,
+  and the peak step of those where it is; the peak Tr(F) of each network and their ratio
+  (§5.1.2);
+- the dormant fractions (τ = 0.1 and 0.025) at a quarter, half, three quarters and the end of
+  the run;
+- each task's observation and action dimensions (thesis Table 4.1), from dm-control;
+- the scrub diagnostics of the methods that add noise: per network, the mean fraction of
+  weights at the law's bound, the median p90/p10 spread of the noise std, and the noise energy
+  over the optimiser's (:func:`fgsf.rl.metrics.scrub_summary`), mean over seeds;
+- the time overhead per method (§5.5): the cumulative update time (SAC update, Fisher and
+  scrub: the thesis's measure) and the whole training loop's wall time, each with its ratio to
+  SAC's on the same task and variant.
+
+``report.json`` is strict JSON: a number that is not finite is ``null``.
+
+Runs in progress are listed with their latest step and left out of every number.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fgsf.rl.metrics import scrub_summary, segment_phases
+from fgsf.study.intervals import CONFIDENCE, REPS, bootstrap_interval
+from fgsf.study.results import (
+    RunRecord,
+    as_float,
+    curve_area,
+    final_return,
+    group_runs,
+    load_study_dir,
+    steps_to_fraction,
+)
+
+__all__ = ["build_report", "write_report"]
+
+FRACTIONS = (0.25, 0.5, 0.75, 1.0)  # of the run, for the dormant-fraction table
+TAUS = {"0.1": "", "0.025": "_0025"}  # τ and its metrics.csv column suffix
+MAX_RETURN = 1000.0  # every DMC task's episode return is at most 1000 (1000 steps, reward ≤ 1)
+
+
+def _stats(values: list[float]) -> dict[str, float]:
+    v = np.array([x for x in values if math.isfinite(x)], float)
+    if not len(v):
+        return {"n": 0, "mean": math.nan, "std": math.nan, "min": math.nan, "max": math.nan}
+    return {
+        "n": int(len(v)),
+        "mean": float(v.mean()),
+        "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0,
+        "min": float(v.min()),
+        "max": float(v.max()),
+    }
+
+
+def _dormant_at(r: RunRecord, column: str, fraction: float) -> float:
+    """The column's value at the last row at or before ``fraction`` of the run's steps."""
+    steps = r.metrics["step"]
+    at = steps <= fraction * r.config.steps
+    return float(r.metrics[column][at][-1]) if at.any() else math.nan
+
+
+def _peak_trace(r: RunRecord, net: str) -> float:
+    """The largest Tr(F) of a network after learning starts (§5.1.2's peak)."""
+    m = r.metrics
+    after = np.asarray(m[f"trace_{net}"])[m["step"] > r.config.learning_starts]
+    after = after[np.isfinite(after)]
+    return float(after.max()) if after.size else math.nan
+
+
+def _dimensions(tasks: list[str]) -> dict[str, dict[str, int]]:
+    """Each task's observation and action sizes, from dm-control (thesis Table 4.1)."""
+    from fgsf.rl.envs import DMCEnv
+
+    out = {}
+    for task in tasks:
+        env = DMCEnv(task, 0)
+        out[task] = {"obs_dim": env.obs_dim, "act_dim": env.act_dim}
+    return out
+
+
+def build_report(root: Path) -> dict[str, Any]:
+    """Every number of the report, from the run directories under ``root``."""
+    records = load_study_dir(root)
+    groups = group_runs(records)
+    rows: list[dict[str, Any]] = []
+    for g, runs in groups.items():
+        phases = [segment_phases(r.metrics, r.config.learning_starts) for r in runs]
+        scrubs = [scrub_summary(r.metrics) for r in runs]
+        primacy = {}
+        for net in ("critic", "actor"):
+            segments = [p for run in phases for p in run[net]]
+            present = [p for p in segments if p["present"]]
+            primacy[net] = {
+                "present": len(present),
+                "of": len(segments),
+                "peak_step": _stats([as_float(p["peak_step"]) for p in present]),
+                "peak_trace": _stats([_peak_trace(r, net) for r in runs]),
+            }
+        ratio = [_peak_trace(r, "critic") / _peak_trace(r, "actor") for r in runs]
+        update_time = [
+            float(
+                r.metrics["time_update"][-1]
+                + r.metrics["time_fisher"][-1]
+                + r.metrics["time_scrub"][-1]
+            )
+            for r in runs
+        ]
+        rows.append(
+            {
+                "variant": g.variant,
+                "task": g.task,
+                "method": g.method,
+                "seeds": sorted(r.config.seed for r in runs),
+                "steps": int(max(r.config.steps for r in runs)),
+                "final_return": _stats([final_return(r) for r in runs]),
+                "final_return_normalised": _stats([final_return(r) / MAX_RETURN for r in runs]),
+                "final_return_iqm": bootstrap_interval([final_return(r) for r in runs]),
+                "curve_area_iqm": bootstrap_interval([curve_area(r) for r in runs]),
+                "steps_to_90": _stats([steps_to_fraction(r) for r in runs]),
+                "primacy": primacy,
+                "peak_trace_ratio": _stats(ratio),
+                "dormant": {
+                    net: {
+                        tau: {
+                            str(f): _stats(
+                                [_dormant_at(r, f"dormant_{net}{suffix}", f) for r in runs]
+                            )
+                            for f in FRACTIONS
+                        }
+                        for tau, suffix in TAUS.items()
+                    }
+                    for net in ("critic", "actor")
+                },
+                "scrub": {
+                    net: {
+                        k: _stats([s[net][k] for s in scrubs])
+                        for k in ("capped", "spread", "energy")
+                    }
+                    for net in ("critic", "actor")
+                },
+                "time_total": _stats([float(r.metrics["time_total"][-1]) for r in runs]),
+                "time_update": _stats(update_time),
+                "time_fisher_scrub": _stats(
+                    [
+                        float(r.metrics["time_fisher"][-1] + r.metrics["time_scrub"][-1])
+                        for r in runs
+                    ]
+                ),
+            }
+        )
+    for measure, ratio_name in (
+        ("time_total", "time_vs_sac"),
+        ("time_update", "update_time_vs_sac"),
+    ):
+        sac = {(r["variant"], r["task"]): r[measure]["mean"] for r in rows if r["method"] == "sac"}
+        for r in rows:
+            base = sac.get((r["variant"], r["task"]), math.nan)
+            r[ratio_name] = r[measure]["mean"] / base if base else math.nan
+    study = root / "study.json"
+    tasks = sorted({g.task for g in groups} | {r.config.task for r in records})
+    return {
+        "study": json.loads(study.read_text()) if study.exists() else {"name": root.name},
+        "tasks": tasks,
+        "dimensions": _dimensions(tasks),
+        "groups": rows,
+        "in_progress": [
+            {"run": _name(r), "step": r.last_step, "steps": r.config.steps}
+            for r in records
+            if not r.finished
+        ],
+        "finished_runs": sum(len(v) for v in groups.values()),
+    }
+
+
+def _name(r: RunRecord) -> str:
+    return f"{r.variant}/{r.config.task}/{r.config.method}/seed{r.config.seed}"
+
+
+def _pm(s: dict[str, float], digits: int = 1, *, spread: bool = True) -> str:
+    if not s["n"]:
+        return "–"
+    text = f"{s['mean']:.{digits}f} ± {s['std']:.{digits}f}"
+    return text + (f" ({s['min']:.{digits}f}–{s['max']:.{digits}f})" if spread else "")
+
+
+def _interval(s: dict[str, float]) -> str:
+    return "–" if not s["n"] else f"{s['iqm']:.1f} [{s['low']:.1f}, {s['high']:.1f}]"
+
+
+def _steps(s: dict[str, float]) -> str:
+    if not s["n"]:
+        return "–"
+    return f"{s['mean']:,.0f} ± {s['std']:,.0f} (n={s['n']})"
+
+
+def _sci(s: dict[str, float]) -> str:
+    return "–" if not s["n"] else f"{s['mean']:.3g} ± {s['std']:.2g}"
+
+
+def _ratio(x: float) -> str:
+    return "–" if math.isnan(x) else f"{x:.3f}"
+
+
+def _percent(s: dict[str, float]) -> dict[str, float]:
+    return {k: (v * 100 if k != "n" else v) for k, v in s.items()}
+
+
+def _strict(value: Any) -> Any:
+    """``value`` with every float that is not finite replaced by None (strict JSON)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _strict(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_strict(v) for v in value]
+    return value
+
+
+def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+    return [
+        "| " + " | ".join(header) + " |",
+        "|" + "---|" * len(header),
+        *("| " + " | ".join(row) + " |" for row in rows),
+        "",
+    ]
+
+
+def render(report: dict[str, Any]) -> str:
+    study, rows = report["study"], report["groups"]
+    variants = sorted({r["variant"] for r in rows})
+    several = len(variants) > 1
+    lead = (["variant"] if several else []) + ["task", "method", "seeds"]
+
+    def key(r: dict[str, Any]) -> list[str]:
+        return ([r["variant"]] if several else []) + [r["task"], r["method"], str(len(r["seeds"]))]
+
+    means: dict[tuple[str, str], list[float]] = {}
+    for r in rows:
+        means.setdefault((r["variant"], r["task"]), []).append(r["final_return"]["mean"])
+
+    def final(r: dict[str, Any]) -> str:
+        others = sorted(means[(r["variant"], r["task"])], reverse=True)
+        unique_best = len(others) > 1 and r["final_return"]["mean"] == others[0] > others[1]
+        return f"**{_pm(r['final_return'])}**" if unique_best else _pm(r["final_return"])
+
+    out = [f"# Study `{study.get('name', '?')}`: {', '.join(report['tasks'])}", ""]
+    if study.get("description"):
+        out += [study["description"], ""]
+    out += [
+        f"{report['finished_runs']} finished runs; {len(report['in_progress'])} in progress "
+        "(left out of every number below). Generated by `fgsf report` from the run directories.",
+        "",
+    ]
+    fewest_seeds = min((len(r["seeds"]) for r in rows), default=0)
+    fewest_steps = min((r["steps"] for r in rows), default=0)
+    if rows and (fewest_seeds < 5 or fewest_steps < 100_000):
+        out += [
+            f"**Caveat:** as few as {fewest_seeds} seeds and {fewest_steps:,} steps per run "
+            "(the thesis: 5 seeds, 10⁶ steps). Differences smaller than the seed-to-seed "
+            "spread below say nothing, and without priming the primacy bias builds up over "
+            "hundreds of thousands of steps.",
+            "",
+        ]
+    out += [
+        "## Final return",
+        "",
+        "Last evaluation of each run (mean return over its evaluation episodes); mean ± sample "
+        "std over seeds, (min–max); and the same as a fraction of the task's maximum return "
+        "of 1000 (Fig. 5.1). Bold: the best mean on the task.",
+        "",
+    ]
+    out += _table(
+        [*lead, "final return", "normalised"],
+        [key(r) + [final(r), _pm(r["final_return_normalised"], 3, spread=False)] for r in rows],
+    )
+    out += [
+        "## Intervals over seeds",
+        "",
+        "Interquartile mean over seeds (the mean below 4 seeds) of the final return and of "
+        "the area under the learning curve (the mean evaluation return over training), with "
+        f"{CONFIDENCE:.0%} percentile bootstrap intervals over seeds ({REPS:,} resamples; "
+        "Agarwal et al. 2021). Two groups differ beyond seed noise where their intervals "
+        "do not overlap; with 3 seeds an interval is no wider than the seeds' range.",
+        "",
+    ]
+    out += _table(
+        [*lead, "final return IQM [95% CI]", "curve area IQM [95% CI]"],
+        [key(r) + [_interval(r["final_return_iqm"]), _interval(r["curve_area_iqm"])] for r in rows],
+    )
+    out += [
+        "## Steps to 90% of final return",
+        "",
+        "First evaluation step at which a run reached 90% of its own final return; mean ± std "
+        "over seeds with a positive final return (n).",
+        "",
+    ]
+    out += _table([*lead, "steps"], [key(r) + [_steps(r["steps_to_90"])] for r in rows])
+    out += [
+        "## Primacy-bias characterisation",
+        "",
+        "Savitzky–Golay analysis of log10 Tr(F) (fgsf.rl.metrics.phase_analysis) on the rows after "
+        "learning starts, and for runs with resets on each stretch between resets apart: "
+        "*present* in k of n such segments when the trace rises into a peak and falls ≥ 0.1 "
+        "decade after it; the peak step of those segments (mean ± std, – where none); the "
+        "largest Tr(F) after learning starts (§5.1.2), mean ± std over seeds.",
+        "",
+    ]
+    out += _table(
+        [*lead, "network", "present", "peak step", "peak Tr(F)"],
+        [
+            key(r)
+            + [net, f"{p['present']}/{p['of']}", _steps(p["peak_step"]), _sci(p["peak_trace"])]
+            for r in rows
+            for net, p in r["primacy"].items()
+        ],
+    )
+    out += [
+        "Peak Tr(F) of the critic over the actor's, per seed (§5.1.2 reads the critic's as "
+        "the larger), mean ± std:",
+        "",
+    ]
+    out += _table(
+        [*lead, "critic / actor"], [key(r) + [_pm(r["peak_trace_ratio"], 2)] for r in rows]
+    )
+    out += [
+        "## Dormant neurons",
+        "",
+        "τ-dormant fraction of the hidden neurons (Sokar et al. 2023) at the last row at or "
+        "before each fraction of the run, in %, mean ± std over seeds.",
+        "",
+    ]
+    out += _table(
+        [*lead, "network", "τ", *(f"{f:.0%} of the run" for f in FRACTIONS)],
+        [
+            key(r)
+            + [
+                net,
+                tau,
+                *(
+                    _pm(_percent(r["dormant"][net][tau][str(f)]), 1, spread=False)
+                    for f in FRACTIONS
+                ),
+            ]
+            for r in rows
+            for net in ("critic", "actor")
+            for tau in TAUS
+        ],
+    )
+    out += [
+        "## Tasks",
+        "",
+        "Observation and action dimensions (thesis Table 4.1), from dm-control.",
+        "",
+    ]
+    out += _table(
+        ["task", "observation", "action"],
+        [[t, str(d["obs_dim"]), str(d["act_dim"])] for t, d in report["dimensions"].items()],
+    )
+    noisy = [r for r in rows if any(r["scrub"][net]["capped"]["n"] for net in ("critic", "actor"))]
+    if noisy:
+        out += [
+            "## Scrub diagnostics",
+            "",
+            "Over the metrics rows after learning starts, per network: the fraction of weights "
+            "whose noise std is the largest the law allows (the cap or the floor), the p90/p10 "
+            "spread of the per-weight std (1: isotropic), and the noise energy Σ‖noise‖² over "
+            "the optimiser's Σ‖Δθ‖²; mean ± std over seeds.",
+            "",
+        ]
+        out += _table(
+            [*lead, "network", "at bound", "std p90/p10", "energy / steps"],
+            [
+                key(r)
+                + [
+                    net,
+                    _pm(r["scrub"][net]["capped"], 3, spread=False),
+                    _pm(r["scrub"][net]["spread"], 2, spread=False),
+                    _pm(r["scrub"][net]["energy"], 1, spread=False),
+                ]
+                for r in noisy
+                for net in ("critic", "actor")
+                if r["scrub"][net]["capped"]["n"]
+            ],
+        )
+    out += [
+        "## Time overhead",
+        "",
+        "The cumulative update time (SAC updates, the Fisher and the scrub: the thesis's "
+        "§5.5 measure) and the wall time of the whole training loop (also environment, "
+        "evaluation, diagnostics), in seconds, mean ± std over seeds; each with its ratio to "
+        "SAC on the same task; and the part spent on the Fisher and the scrub.",
+        "",
+    ]
+    out += _table(
+        [*lead, "update time (s)", "× SAC", "loop time (s)", "× SAC", "Fisher + scrub (s)"],
+        [
+            key(r)
+            + [
+                _pm(r["time_update"], 0, spread=False),
+                _ratio(r["update_time_vs_sac"]),
+                _pm(r["time_total"], 0, spread=False),
+                _ratio(r["time_vs_sac"]),
+                _pm(r["time_fisher_scrub"], 1, spread=False),
+            ]
+            for r in rows
+        ],
+    )
+    per_method: dict[str, dict[str, list[float]]] = {}
+    for r in rows:
+        for measure in ("update_time_vs_sac", "time_vs_sac"):
+            if math.isfinite(r[measure]):
+                per_method.setdefault(r["method"], {}).setdefault(measure, []).append(r[measure])
+    out += ["Per method, over tasks" + (" and variants" if several else "") + ":", ""]
+    out += _table(
+        ["method", "update time × SAC (mean, range)", "loop time × SAC (mean, range)"],
+        [
+            [
+                m,
+                *(
+                    f"{np.mean(v[k]):.3f} ({min(v[k]):.3f}–{max(v[k]):.3f})" if k in v else "–"
+                    for k in ("update_time_vs_sac", "time_vs_sac")
+                ),
+            ]
+            for m, v in per_method.items()
+        ],
+    )
+    if report["in_progress"]:
+        out += ["## In progress", ""]
+        out += _table(
+            ["run", "logged step", "steps"],
+            [[p["run"], f"{p['step']:,}", f"{p['steps']:,}"] for p in report["in_progress"]],
+        )
+    return "\n".join(out)
+
+
+def write_report(root: Path) -> Path:
+    """Writes ``report.md`` and ``report.json`` into ``root``; returns the Markdown path."""
+    report = build_report(root)
+    (root / "report.json").write_text(json.dumps(_strict(report), indent=1, allow_nan=False))
+    path = root / "report.md"
+    path.write_text(render(report))
+    return path

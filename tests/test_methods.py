@@ -1,0 +1,157 @@
+"""The method registry: a new method is one file, and methods compose."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from fgsf.rl import methods
+from fgsf.rl.config import TrainConfig, to_flags
+from fgsf.rl.metrics import COLUMNS, read_metrics
+from fgsf.rl.networks import Network, TwinCritic
+from fgsf.rl.train import Trainer
+
+PLUGINS = Path(__file__).parent / "plugins"
+
+
+def plugin_env(tmp_path: Path) -> dict[str, str]:
+    """An environment in which the toy method (tests/plugins/toy_method.py) is installed the
+    way a package installs one: an ``fgsf.methods`` entry point in its distribution metadata."""
+    site = tmp_path / "site"
+    info = site / "fgsf_toy-0.0.dist-info"
+    info.mkdir(parents=True)
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: fgsf-toy\nVersion: 0.0\n")
+    (info / "entry_points.txt").write_text("[fgsf.methods]\nshrink = toy_method\n")
+    path = os.pathsep.join([str(site), str(PLUGINS), os.environ.get("PYTHONPATH", "")])
+    return {**os.environ, "PYTHONPATH": path, "RAYON_NUM_THREADS": "1"}
+
+
+def fgsf_cli(env: dict[str, str], *args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "fgsf.cli", *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
+
+
+def test_a_plugin_method_runs_through_train_report_and_plot(tiny_config, tmp_path) -> None:
+    env = plugin_env(tmp_path)
+    study = tmp_path / "study"
+    out = str(study / "runs" / "default")
+    help_text = fgsf_cli(env, "train", "--help").stdout
+    assert "--shrink" in help_text and "method shrink: weight factor" in help_text
+    runs = {}
+    for method, extra in (("sac", []), ("shrink", ["--shrink", "0.9"])):
+        cfg = tiny_config(method=method, scrub_every=50, out=out)
+        result = fgsf_cli(env, "train", *to_flags(cfg), *extra)
+        assert result.returncode == 0, result.stderr
+        runs[method] = cfg.run_dir()
+    config = json.loads((runs["shrink"] / "config.json").read_text())
+    assert config["method"] == "shrink" and config["options"] == {"shrink": 0.9}
+    assert "options" not in json.loads((runs["sac"] / "config.json").read_text())
+    m = read_metrics(runs["shrink"] / "metrics.csv")
+    assert list(m) == [*COLUMNS, "shrinks"]
+    # 600 updates after learning starts at 300, one shrink every 50 updates.
+    assert m["shrinks"][-1] == 12 and np.all(np.diff(m["shrinks"]) >= 0)
+    assert list(read_metrics(runs["sac"] / "metrics.csv")) == list(COLUMNS)
+
+    report = fgsf_cli(env, "report", str(study))
+    assert report.returncode == 0, report.stderr
+    assert "| shrink |" in (study / "report.md").read_text()
+    plot = fgsf_cli(env, "plot", str(study))
+    assert plot.returncode == 0, plot.stderr
+    assert (study / "figures" / "learning_curves.png").stat().st_size > 10_000
+
+    bad = fgsf_cli(
+        env, "train", *to_flags(tiny_config(method="shrink", out=out + "-bad")), "--shrink", "2"
+    )
+    assert bad.returncode == 2 and "--shrink must be in (0, 1], got 2.0" in bad.stderr
+    foreign = fgsf_cli(
+        env, "train", *to_flags(tiny_config(method="sac", out=out + "-bad")), "--shrink", "0.5"
+    )
+    assert foreign.returncode == 2 and "--shrink is not an option of --method sac" in foreign.stderr
+
+
+def test_without_the_plugin_its_method_is_unknown(tiny_config) -> None:
+    result = subprocess.run(
+        [sys.executable, "-m", "fgsf.cli", "train", *to_flags(tiny_config(method="shrink"))],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 2
+    assert "unknown method 'shrink'; registered: sac, reset, fgsf, gaussian" in result.stderr
+
+
+def test_reset_and_fgsf_compose_in_one_run(tiny_config) -> None:
+    cfg = tiny_config(method="reset+fgsf", reset_every=450, scrub_every=5)
+    Trainer(cfg, progress=False).run()
+    m = read_metrics(cfg.run_dir() / "metrics.csv")
+    assert cfg.run_dir().parent.name == "reset+fgsf"
+    assert m["resets"][-1] == 1  # the reset's part: at step 450 of 900
+    learning = m["step"] > cfg.learning_starts
+    assert np.all(m["scrub_energy_critic"][learning] > 0)  # the scrub's part, every row
+    assert np.all(m["lam"] == cfg.lam)
+
+
+@pytest.mark.parametrize(
+    ("method", "message"),
+    [
+        ("fgsf+gaussian", "at most one may"),
+        ("fgsf+fgsf", "names a method twice"),
+        ("reset+nope", "unknown method 'nope'"),
+    ],
+)
+def test_bad_compositions_are_refused(method, message) -> None:
+    with pytest.raises(ValueError, match=message):
+        TrainConfig(method=method).validate()
+
+
+def test_registering_a_taken_name_or_option_is_refused() -> None:
+    with pytest.raises(ValueError, match="already registered"):
+        methods.register(methods.Method("fgsf", methods.get("sac").intervention, "again"))
+    with pytest.raises(ValueError, match=r"option names \['lam'\] are taken"):
+        methods.register(
+            methods.Method(
+                "x",
+                methods.get("sac").intervention,
+                "x",
+                options=(methods.Option("lam", 1.0, "clash"),),
+            )
+        )
+    assert "x" not in methods.names()
+
+
+def test_a_plugin_colour_is_fixed_and_builtins_keep_the_thesis_colours() -> None:
+    assert methods.colour_of("fgsf") == "#d62728" and methods.colour_of("sac") == "#c9a227"
+    assert methods.colour_of("shrink") == methods.colour_of("shrink") in methods.CYCLE
+
+
+def test_reinit_layer_renews_one_layer_its_adam_moments_and_its_target() -> None:
+    torch.manual_seed(0)
+    critic = Network(TwinCritic(4, 2, (8, 8)), 1e-3, target=TwinCritic(4, 2, (8, 8)))
+    obs, act = torch.randn(16, 4), torch.rand(16, 2)
+    for _ in range(3):  # Adam moments for every parameter
+        critic.flat.zero_grad()
+        sum(q.square().mean() for q in critic.module(obs, act)).backward()
+        critic.step(measure_kl=False)
+    before = critic.flat.params.clone()
+    first, last = critic.layers[0], critic.layers[-1]
+    critic.reinit_layer(len(critic.layers) - 1)
+    assert torch.equal(first.weight, before[: first.weight.numel()].view_as(first.weight))
+    assert not torch.equal(critic.flat.params, before)
+    assert all(p not in critic.optimizer.state for p in last.parameters())
+    assert all(p in critic.optimizer.state for p in first.parameters())
+    assert critic.target is not None
+    twin = [m for m in critic.target.modules() if isinstance(m, torch.nn.Linear)][-1]
+    assert torch.equal(twin.weight, last.weight) and torch.equal(twin.bias, last.bias)
+    assert last.weight.data_ptr() >= critic.flat.params.data_ptr()  # still a view of the buffer
