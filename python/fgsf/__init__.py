@@ -1,7 +1,10 @@
 """fgsf: Fisher-guided selective forgetting against the primacy bias in deep RL.
 
-The kernel API (all a training loop needs): :func:`scrub_`, :class:`DiagonalFisher`,
-:class:`KroneckerFisher`, :func:`flatten_parameters`, and the generator and thread controls.
+The kernel API (all a training loop needs): :func:`scrub_`, :class:`ScrubOptions`,
+:class:`DiagonalFisher`, :class:`KroneckerFisher`, :func:`flatten_parameters`, and the
+generator and thread controls; it needs numpy and torch only. Above it, in one import
+direction: :mod:`fgsf.rl` (the SAC harness, ``fgsf[rl]``), :mod:`fgsf.study` (grids of runs,
+their tables and figures, ``fgsf[study]``) and :mod:`fgsf.cli` (the ``fgsf`` command).
 """
 
 from fgsf.diagonal import DiagonalFisher

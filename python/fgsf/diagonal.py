@@ -16,6 +16,7 @@ from fgsf.kernels import (
     _segment_ends,
     _stats,
     as_numpy,
+    batch_weight,
     check_buffers,
     check_entries_torch,
     resolve_seed,
@@ -68,9 +69,7 @@ class DiagonalFisher:
         return float(self._fisher.sum(dtype=torch.float64))
 
     def _batch_weight(self) -> float:
-        if self._count == 0:
-            return 1.0
-        return 1.0 - self._decay if self._decay is not None else 1.0 / (self._count + 1)
+        return batch_weight(self._count, self._decay)
 
     def update_(self, grads_sq: Buffer) -> float:
         """Folds one batch of squared gradients in; returns the new Tr(F)."""

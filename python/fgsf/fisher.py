@@ -17,6 +17,8 @@ import torch
 from torch import nn
 from torch.func import functional_call, jacrev
 
+from fgsf.flat import parameter_offsets
+
 __all__ = ["LayerGrad", "LayerTape", "sum_grad_squared"]
 
 _RULES = (nn.Linear, nn.LayerNorm)
@@ -59,12 +61,7 @@ class LayerTape:
         self._records: dict[nn.Linear | nn.LayerNorm, tuple[torch.Tensor, torch.Tensor]] = {}
         self._calls: dict[nn.Linear | nn.LayerNorm, int] = {}
         self._handles: list[torch.utils.hooks.RemovableHandle] = []
-        offsets: dict[torch.Tensor, int] = {}
-        offset = 0
-        for p in model.parameters():
-            offsets[p] = offset
-            offset += p.numel()
-        self._offsets, self.numel = offsets, offset
+        self._offsets, self.numel = parameter_offsets(model)
 
     def _hook(
         self,

@@ -19,7 +19,18 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-__all__ = ["FlatParameters", "flatten_parameters"]
+__all__ = ["FlatParameters", "flatten_parameters", "parameter_offsets"]
+
+
+def parameter_offsets(module: nn.Module) -> tuple[dict[torch.Tensor, int], int]:
+    """Each parameter's offset in the module's flat buffer (``module.parameters()`` order, the
+    order :class:`FlatParameters` lays them out in), and the buffer's length."""
+    offsets: dict[torch.Tensor, int] = {}
+    offset = 0
+    for p in module.parameters():
+        offsets[p] = offset
+        offset += p.numel()
+    return offsets, offset
 
 
 @dataclass(frozen=True)

@@ -27,6 +27,7 @@ __all__ = [
     "ScrubOptions",
     "ScrubStats",
     "as_numpy",
+    "batch_weight",
     "check_buffers",
     "check_entries_torch",
     "get_num_threads",
@@ -228,6 +229,15 @@ class ScrubOptions:
     def check(self, lam: float) -> None:
         """``ValueError`` naming the first bad value, before any buffer is touched."""
         _native.check_options(lam, *self.native())
+
+
+def batch_weight(count: int, decay: float | None) -> float:
+    """The weight of a new batch in a running average of ``count`` batches: the mean's
+    1/(count+1), or the EMA's 1 − decay; the first batch always gets all of it (the Rust
+    kernel's ``Average::batch_weight``, for the torch paths and the Kronecker factors)."""
+    if count == 0:
+        return 1.0
+    return 1.0 / (count + 1) if decay is None else 1.0 - decay
 
 
 def _segment_ends(segments: Sequence[int] | None) -> list[int]:

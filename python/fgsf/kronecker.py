@@ -42,7 +42,8 @@ from torch import nn
 
 from fgsf import _native
 from fgsf.fisher import LayerGrad
-from fgsf.kernels import LawKeywords, ScrubOptions, as_numpy, check_buffers
+from fgsf.flat import parameter_offsets
+from fgsf.kernels import LawKeywords, ScrubOptions, as_numpy, batch_weight, check_buffers
 
 __all__ = ["KroneckerFisher"]
 
@@ -86,12 +87,8 @@ class KroneckerFisher:
         _native.check_decay(decay)
         if refresh_every < 1:
             raise ValueError(f"refresh_every must be >= 1, got {refresh_every}")
-        offsets: dict[torch.Tensor, int] = {}
-        offset = 0
-        for p in model.parameters():
-            offsets[p] = offset
-            offset += p.numel()
-        self.numel, self.decay, self.refresh_every = offset, decay, refresh_every
+        offsets, self.numel = parameter_offsets(model)
+        self.decay, self.refresh_every = decay, refresh_every
         self.layers: list[_Layer] = []
         self._index: dict[nn.Module, int] = {}
         for name, m in model.named_modules():
@@ -129,7 +126,7 @@ class KroneckerFisher:
         if len(seen) != len(self.layers):
             missing = [lay.name for m, lay in zip(self._index, self.layers) if m not in seen]
             raise ValueError(f"update_ needs every nn.Linear; missing {missing}")
-        w = 1.0 / (self.count + 1) if self.decay is None or self.count == 0 else 1.0 - self.decay
+        w = batch_weight(self.count, self.decay)
         with torch.no_grad():
             for m, a, d in layers:
                 i = self._index.get(m)
