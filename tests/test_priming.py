@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from conftest import run_cli
-from fgsf.rl.metrics import COLUMNS, TIME_COLUMNS, read_metrics
+from fgsf.rl.metrics import COLUMNS, TIME_COLUMNS, read_metrics, scrub_summary
 from fgsf.rl.replay import ReplayBuffer
 from fgsf.rl.train import RunInterrupted, Trainer
 from fgsf.study.results import load_study_dir
@@ -94,11 +94,17 @@ def test_a_run_stopped_in_the_middle_of_priming_resumes_exactly(tiny_config, tmp
 
 
 def test_study_records_leave_the_priming_rows_out_of_the_curves(tiny_config, tmp_path):
-    cfg = tiny_config(out=str(tmp_path / "study" / "runs" / "primed"), **PRIMING)
-    Trainer(cfg, progress=False).run()
+    cfg = tiny_config(
+        method="fgsf", scrub_every=5, out=str(tmp_path / "study" / "runs" / "primed"), **PRIMING
+    )
+    summary = Trainer(cfg, progress=False).run()
     (record,) = load_study_dir(tmp_path / "study")
     assert record.finished and np.all(np.diff(record.metrics["step"]) > 0)
     assert np.all(record.metrics["priming"] == 0)
+    # summary.json's scrub figures are the report's: over the training rows only.
+    assert summary["scrub"] == scrub_summary(record.metrics)
+    everything = scrub_summary(read_metrics(cfg.run_dir() / "metrics.csv"))
+    assert everything["critic"]["energy"] != summary["scrub"]["critic"]["energy"]
 
 
 @pytest.mark.parametrize(

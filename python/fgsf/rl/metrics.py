@@ -38,6 +38,7 @@ __all__ = [
     "savgol_fit",
     "scrub_summary",
     "segment_phases",
+    "training_rows",
     "training_segments",
     "weight_kl",
 ]
@@ -238,6 +239,15 @@ def segment_phases(
         ]
         for net in ("critic", "actor")
     }
+
+
+def training_rows(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The rows of ordinary training: priming rows (``priming`` = 1, all at one step) left out,
+    as every curve and summary over environment steps takes them."""
+    if "priming" not in data:
+        return data
+    keep = data["priming"] == 0
+    return {k: v[keep] for k, v in data.items()}
 
 
 def scrub_summary(data: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:

@@ -35,7 +35,13 @@ from fgsf.rl import checkpoint, layout, methods
 from fgsf.rl.config import TrainConfig
 from fgsf.rl.diagnostics import Diagnostics
 from fgsf.rl.envs import DMCEnv, Episode
-from fgsf.rl.metrics import MetricsLog, read_metrics, scrub_summary, segment_phases
+from fgsf.rl.metrics import (
+    MetricsLog,
+    read_metrics,
+    scrub_summary,
+    segment_phases,
+    training_rows,
+)
 from fgsf.rl.process import DirectoryLock
 from fgsf.rl.replay import ReplayBuffer
 from fgsf.rl.sac import SAC
@@ -392,7 +398,7 @@ class Trainer:
         """Final evaluation, the primacy-bias phase analysis of both traces, the scrub
         diagnostics after learning starts, overhead fractions."""
         st = self.state
-        data = read_metrics(self.log.path)
+        data = training_rows(read_metrics(self.log.path))  # as the report reads the run
         total = sum(st.timers.values())
         return {
             "task": self.cfg.task,

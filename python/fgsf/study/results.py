@@ -14,7 +14,7 @@ import numpy as np
 
 from fgsf.rl import layout, methods
 from fgsf.rl.config import TrainConfig
-from fgsf.rl.metrics import read_metrics
+from fgsf.rl.metrics import read_metrics, training_rows
 from fgsf.study.spec import RUNS
 
 __all__ = [
@@ -68,9 +68,7 @@ def load_study_dir(root: Path) -> list[RunRecord]:
         cfg = TrainConfig.from_json((run_dir / layout.CONFIG).read_text())
         metrics_path = run_dir / layout.METRICS
         metrics = read_metrics(metrics_path) if metrics_path.exists() else {}
-        if "priming" in metrics:  # the curves are over environment steps; priming adds none
-            training = metrics["priming"] == 0
-            metrics = {k: v[training] for k, v in metrics.items()}
+        metrics = training_rows(metrics)  # the curves are over environment steps
         records.append(
             RunRecord(
                 layout.out_of(run_dir).name, cfg, metrics, layout.finished(run_dir, cfg.steps)
