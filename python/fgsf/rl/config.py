@@ -346,6 +346,10 @@ def add_arguments(parser: argparse._ActionsContainer, *, skip: tuple[str, ...] =
         flag = "--" + f.name.replace("_", "-")
         kind = hints[f.name]
         help_text = f"{f.metadata['help']} (default: {f.default})"
+        if f.name == "method":  # the registry's methods, plugins included, as registered now
+            listed = "; ".join(f"{m}: {methods.get(m).description}" for m in methods.names())
+            listed = listed.replace("%", "%%")  # argparse formats help with %
+            help_text = f"{listed}; or several joined by + (reset+fgsf) (default: {f.default})"
         if kind is bool:
             parser.add_argument(
                 flag,
