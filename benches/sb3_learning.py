@@ -28,7 +28,7 @@ IMPLS = ("fgsf", "sb3")
 def _sb3_curve(args: argparse.Namespace, seed: int) -> list[tuple[int, float]]:
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from fgsf.rl.envs import DMCEnv
+    from fgsf.rl.envs import DMCEnv, evaluate
     from sb3_gym import make_sb3_sac
 
     eval_env, curve = DMCEnv(args.task, seed + 1), []
@@ -36,15 +36,14 @@ def _sb3_curve(args: argparse.Namespace, seed: int) -> list[tuple[int, float]]:
     class Evaluate(BaseCallback):
         def _on_step(self) -> bool:
             if self.num_timesteps % args.eval_every == 0:
-                eval_env.random.seed(seed * 100_003 + len(curve))
-                returns = []
-                for _ in range(args.eval_episodes):
-                    obs, total, done = eval_env.reset(), 0.0, False
-                    while not done:
-                        r = eval_env.step(self.model.predict(obs, deterministic=True)[0])
-                        obs, total, done = r.obs, total + r.reward, r.terminated or r.truncated
-                    returns.append(total)
-                curve.append((self.num_timesteps, float(np.mean(returns))))
+                mean = evaluate(
+                    eval_env,
+                    lambda obs: self.model.predict(obs, deterministic=True)[0],
+                    episodes=args.eval_episodes,
+                    seed=seed,
+                    index=len(curve),
+                )
+                curve.append((self.num_timesteps, mean))
             return True
 
     make_sb3_sac(args.task, seed, args.learning_starts).learn(args.steps, callback=Evaluate())

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import os
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -16,7 +17,7 @@ import numpy as np
 # EGL, whose library crashed the process here as soon as torch loaded triton (Adam's first use).
 os.environ.setdefault("MUJOCO_GL", "disable")
 
-__all__ = ["DMCEnv", "Episode", "Step", "task_names"]
+__all__ = ["DMCEnv", "Episode", "Step", "evaluate", "task_names"]
 
 
 @functools.lru_cache(maxsize=1)
@@ -84,6 +85,23 @@ class DMCEnv:
             terminated,
             bool(last and not terminated),
         )
+
+
+def evaluate(
+    env: DMCEnv, act: Callable[[np.ndarray], np.ndarray], *, episodes: int, seed: int, index: int
+) -> float:
+    """The mean return of ``episodes`` episodes of the policy ``act`` in ``env``, reseeded for
+    evaluation ``index`` of the run of ``seed``: a fresh, fixed random state per evaluation,
+    so there is nothing to checkpoint and training's streams are untouched."""
+    env.random.seed(seed * 100_003 + index)
+    returns = []
+    for _ in range(episodes):
+        obs, total, done = env.reset(), 0.0, False
+        while not done:
+            r = env.step(act(obs))
+            obs, total, done = r.obs, total + r.reward, r.terminated or r.truncated
+        returns.append(total)
+    return float(np.mean(returns))
 
 
 class Episode:

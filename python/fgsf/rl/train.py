@@ -34,7 +34,7 @@ import fgsf
 from fgsf.rl import checkpoint, layout, methods
 from fgsf.rl.config import TrainConfig
 from fgsf.rl.diagnostics import Diagnostics
-from fgsf.rl.envs import DMCEnv, Episode
+from fgsf.rl.envs import DMCEnv, Episode, evaluate
 from fgsf.rl.metrics import (
     MetricsLog,
     read_metrics,
@@ -268,17 +268,14 @@ class Trainer:
 
     def _evaluate(self) -> float:
         with self._timed("eval"):
-            # A fresh, fixed random state per evaluation: nothing to checkpoint, nothing perturbed.
-            self.eval_env.random.seed(self.cfg.seed * 100_003 + self.state.evals)
-            self.state.evals += 1
-            returns = []
-            for _ in range(self.cfg.eval_episodes):
-                obs, total, done = self.eval_env.reset(), 0.0, False
-                while not done:
-                    r = self.eval_env.step(self.agent.act(obs, deterministic=True))
-                    obs, total, done = r.obs, total + r.reward, r.terminated or r.truncated
-                returns.append(total)
-            return float(np.mean(returns))
+            index, self.state.evals = self.state.evals, self.state.evals + 1
+            return evaluate(
+                self.eval_env,
+                lambda obs: self.agent.act(obs, deterministic=True),
+                episodes=self.cfg.eval_episodes,
+                seed=self.cfg.seed,
+                index=index,
+            )
 
     def _log(self, bar: Any, *, priming: bool = False) -> None:
         st, sums = self.state, self.state.loss_sums
