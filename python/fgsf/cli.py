@@ -51,7 +51,7 @@ def _settings_given(args: argparse.Namespace) -> dict[str, Any]:
     """The run settings given on the command line: config fields and methods' options."""
     from fgsf.rl import methods
 
-    options = [o.name for m in methods.names() for o in methods.get(m).options]
+    options = methods.all_options()
     return {k: getattr(args, k) for k in (*field_names(), *options) if hasattr(args, k)}
 
 

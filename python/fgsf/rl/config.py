@@ -396,12 +396,7 @@ def from_arguments(args: argparse.Namespace, base: TrainConfig | None = None) ->
     given = {name: getattr(args, name) for name in field_names() if hasattr(args, name)}
     if "hidden" in given:
         given["hidden"] = tuple(given["hidden"])
-    options = {
-        o.name: getattr(args, o.name)
-        for name in methods.names()
-        for o in methods.get(name).options
-        if hasattr(args, o.name)
-    }
+    options = {name: getattr(args, name) for name in methods.all_options() if hasattr(args, name)}
     return dataclasses.replace(base, **given, options={**base.options, **options})
 
 

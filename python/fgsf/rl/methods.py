@@ -44,6 +44,7 @@ if TYPE_CHECKING:
 __all__ = [
     "Method",
     "Option",
+    "all_options",
     "colour_of",
     "get",
     "make_intervention",
@@ -51,7 +52,6 @@ __all__ = [
     "option_of",
     "parts",
     "register",
-    "unregister",
     "width_of",
 ]
 
@@ -119,11 +119,6 @@ def register(method: Method) -> Method:
     return method
 
 
-def unregister(name: str) -> None:
-    """Removes a registered method (a plugin's tests clean up with this)."""
-    _REGISTRY.pop(name, None)
-
-
 def _load_plugins() -> None:
     global _plugins_loaded
     if not _plugins_loaded:
@@ -159,10 +154,15 @@ def parts(name: str) -> list[Method]:
     return found
 
 
+def all_options() -> dict[str, Option]:
+    """Every registered method's own options, by name (names are unique across methods)."""
+    _load_plugins()
+    return {o.name: o for m in _REGISTRY.values() for o in m.options}
+
+
 def option_of(name: str) -> Option | None:
     """The registered option called ``name``, if any."""
-    _load_plugins()
-    return next((o for m in _REGISTRY.values() for o in m.options if o.name == name), None)
+    return all_options().get(name)
 
 
 def make_intervention(cfg: TrainConfig) -> Intervention:

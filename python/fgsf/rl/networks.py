@@ -83,6 +83,10 @@ class TwinCritic(nn.Module):
 M = TypeVar("M", bound=nn.Module)
 
 
+def _linears(module: nn.Module) -> list[nn.Linear]:
+    return [m for m in module.modules() if isinstance(m, nn.Linear)]
+
+
 class Network(Generic[M]):
     """One trained network as one object: its module, flat parameter buffer, Adam optimiser,
     the tape that records its layers for the Fisher, and (for the critic) its Polyak target.
@@ -106,7 +110,7 @@ class Network(Generic[M]):
     @property
     def layers(self) -> list[nn.Linear]:
         """The network's ``nn.Linear`` layers, in forward order."""
-        return [m for m in self.module.modules() if isinstance(m, nn.Linear)]
+        return _linears(self.module)
 
     def diagonal_fisher(self, layers: list[LayerGrad]) -> torch.Tensor:
         """The diagonal Fisher (mean over the batch) from a taped forward's layers."""
@@ -137,7 +141,7 @@ class Network(Generic[M]):
         for p in layer.parameters():
             self.optimizer.state.pop(p, None)  # Adam starts this layer's moments afresh
         if self.target is not None:
-            twin = [m for m in self.target.modules() if isinstance(m, nn.Linear)][index]
+            twin = _linears(self.target)[index]
             twin.load_state_dict(layer.state_dict())
 
     def state_dict(self, name: str) -> dict[str, Any]:

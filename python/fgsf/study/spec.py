@@ -114,7 +114,7 @@ class Study:
         """Raises ``ValueError`` naming every bad axis (values are checked per run later)."""
         known = {
             *field_names(),
-            *(o.name for m in registry.names() for o in registry.get(m).options),
+            *registry.all_options(),
         }
         problems = []
         if not self.methods or not all(map(_is_method, self.methods)):
