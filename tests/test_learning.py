@@ -18,8 +18,9 @@ from fgsf.rl.train import Trainer
 THRESHOLD = 700.0
 
 
-def test_sac_learns_cartpole_balance(tmp_path):
-    cfg = TrainConfig(
+def learning_config(out) -> TrainConfig:
+    """The learning check's run (the ensemble check uses it too)."""
+    return TrainConfig(
         task="cartpole-balance",
         method="sac",
         steps=20_000,
@@ -32,8 +33,12 @@ def test_sac_learns_cartpole_balance(tmp_path):
         checkpoint_every=100_000,
         torch_threads=1,
         tensorboard=False,
-        out=str(tmp_path),
+        out=str(out),
     )
+
+
+def test_sac_learns_cartpole_balance(tmp_path):
+    cfg = learning_config(tmp_path)
     Trainer(cfg, progress=False).run()
     evals = read_metrics(cfg.run_dir() / "metrics.csv")["eval_return"]
     assert np.nanmax(evals) >= THRESHOLD, evals

@@ -1,6 +1,8 @@
 """The ``fgsf`` command.
 
 - ``fgsf train`` runs (or resumes) one training run;
+- ``fgsf ensemble`` trains several runs of one task as one batched model
+  (:mod:`fgsf.rl.ensemble_train`);
 - ``fgsf study`` runs a grid of them (:mod:`fgsf.study.spec`, :mod:`fgsf.study.runner`);
 - ``fgsf report`` and ``fgsf plot`` turn a study directory into tables and figures.
 """
@@ -101,6 +103,78 @@ def _train(args: argparse.Namespace) -> int:
         f"{summary['final_eval_return']:.1f}"
     )
     return 0
+
+
+def _ensemble_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "ensemble",
+        help="train several runs of one task as one batched model",
+        description="Train runs of one task and architecture together, their networks as "
+        "one batched model; each member writes its own OUT/TASK/METHOD/seedN directory as "
+        "fgsf train would. The members are --methods x --seeds with the settings given, or "
+        "the configs listed in --members FILE.json (what fgsf study --ensemble writes). "
+        "When every member holds a checkpoint, the ensemble resumes from them.",
+    )
+    p.add_argument("--seeds", type=int, nargs="+", metavar="SEED", help="members' seeds")
+    p.add_argument("--methods", nargs="+", metavar="METHOD", help="members' methods")
+    p.add_argument(
+        "--members",
+        type=Path,
+        metavar="FILE.json",
+        help="a JSON list of the members' configs (config.json's fields) instead",
+    )
+    p.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="show a progress bar (default: when stderr is a terminal)",
+    )
+    add_arguments(p, skip=("seed", "method"))
+    p.set_defaults(run=_ensemble)
+
+
+def _ensemble_members(args: argparse.Namespace) -> list[TrainConfig]:
+    import json
+
+    if args.members is not None:
+        if args.seeds or args.methods or _settings_given(args):
+            raise ValueError("--members takes the members' own configs; give no other settings")
+        listed = json.loads(args.members.read_text())
+        if not isinstance(listed, list):
+            raise ValueError(f"--members {args.members}: expected a JSON list of configs")
+        return [TrainConfig.from_json(json.dumps(c)) for c in listed]
+    base = from_arguments(args)
+    return [
+        dataclasses.replace(base, method=m, seed=s)
+        for m in args.methods or [base.method]
+        for s in args.seeds or [base.seed]
+    ]
+
+
+def _ensemble(args: argparse.Namespace) -> int:
+    from fgsf.rl.checkpoint import CheckpointError
+    from fgsf.rl.ensemble_train import EnsembleInterrupted, EnsembleTrainer
+    from fgsf.rl.process import DirectoryLocked, die_with_parent
+
+    die_with_parent()
+    try:
+        trainer = EnsembleTrainer(_ensemble_members(args), progress=args.progress)
+    except (ValueError, FileExistsError, CheckpointError, DirectoryLocked) as e:
+        print(f"fgsf ensemble: error: {e}", file=sys.stderr)
+        return 2
+    try:
+        summaries = trainer.run()
+    except EnsembleInterrupted as e:
+        print(f"fgsf ensemble: {e}", file=sys.stderr)
+        return 130
+    for run_dir, summary in summaries.items():
+        print(
+            f"{run_dir}: {summary['steps']} steps, final eval return "
+            f"{summary['final_eval_return']:.1f}"
+        )
+    for run_dir, error in trainer.diverged.items():
+        print(f"fgsf ensemble: error: {run_dir} stopped: {error}", file=sys.stderr)
+    return 1 if trainer.diverged else 0
 
 
 def _study_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -317,6 +391,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     sub = parser.add_subparsers(required=True, metavar="COMMAND")
     _train_parser(sub)
+    _ensemble_parser(sub)
     _study_parser(sub)
     _results_parser(sub)
     args = parser.parse_args(argv)

@@ -43,7 +43,7 @@ class _Slot:
 class FlatParameters:
     """The flat parameter and gradient buffers of a module (see :func:`flatten_parameters`)."""
 
-    def __init__(self, module: nn.Module) -> None:
+    def __init__(self, module: nn.Module, out: torch.Tensor | None = None) -> None:
         named = list(module.named_parameters())
         if not named:
             raise ValueError(f"{type(module).__name__} has no parameters to flatten")
@@ -54,7 +54,16 @@ class FlatParameters:
             )
         dtype, device = kinds.pop()
         total = sum(p.numel() for _, p in named)
-        self._params = torch.empty(total, dtype=dtype, device=device)
+        if out is not None and (
+            out.shape != (total,) or (out.dtype, out.device) != (dtype, device)
+        ):
+            raise ValueError(
+                f"out must be a {dtype} vector of {total} elements on {device}, got "
+                f"{out.dtype} {tuple(out.shape)} on {out.device}"
+            )
+        if out is not None and not out.is_contiguous():
+            raise ValueError("out must be contiguous")
+        self._params = torch.empty(total, dtype=dtype, device=device) if out is None else out
         self._grads = torch.zeros(total, dtype=dtype, device=device)
         slots = []
         offset = 0
@@ -119,11 +128,13 @@ class FlatParameters:
                 )
 
 
-def flatten_parameters(module: nn.Module) -> FlatParameters:
+def flatten_parameters(module: nn.Module, out: torch.Tensor | None = None) -> FlatParameters:
     """Makes every parameter of ``module``, and its ``.grad``, a view into one flat buffer.
 
     Values (and any existing gradients) are copied in; afterwards ``FlatParameters.params`` and
     ``.grads`` are the buffers themselves, in ``module.parameters()`` order, ready for
-    :func:`fgsf.scrub_`. All parameters must share one dtype and device.
+    :func:`fgsf.scrub_`. All parameters must share one dtype and device. ``out``, a contiguous
+    vector of the right length, dtype and device, becomes the parameter buffer instead of a new
+    one: e.g. row k of an ensemble's ``[K, P]`` buffer (:mod:`fgsf.rl.ensemble`).
     """
-    return FlatParameters(module)
+    return FlatParameters(module, out)

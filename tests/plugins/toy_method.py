@@ -14,7 +14,7 @@ import torch
 from fgsf.rl.config import TrainConfig
 from fgsf.rl.interventions import Intervention
 from fgsf.rl.methods import Method, Option, register
-from fgsf.rl.sac import SAC, UpdateResult
+from fgsf.rl.sac import Agent, UpdateResult
 
 
 class Shrink(Intervention):
@@ -23,7 +23,7 @@ class Shrink(Intervention):
         self.shrinks = 0
 
     def after_update(
-        self, agent: SAC, result: UpdateResult, fishers: dict[str, torch.Tensor], update_index: int
+        self, agent: Agent, result: UpdateResult, fishers: dict[str, torch.Tensor], update_index: int
     ) -> list[str]:
         if update_index % self.cfg.scrub_every:
             return []

@@ -32,6 +32,7 @@ __all__ = [
     "load_latest",
     "restore_rng",
     "save",
+    "steps",
 ]
 
 KEEP = 2
@@ -145,12 +146,25 @@ def save(
     return path
 
 
-def load_latest(run_dir: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """The newest checkpoint whose file exists, verified; raises :class:`CheckpointError`."""
+def steps(run_dir: Path) -> list[int]:
+    """The steps of the indexed checkpoints whose files exist, newest first."""
+    folder = run_dir / "checkpoints"
+    return [int(e["step"]) for e in _index(folder) if (folder / str(e["file"])).exists()]
+
+
+def load_latest(
+    run_dir: Path, map_location: str | torch.device = "cpu", *, step: int | None = None
+) -> dict[str, Any]:
+    """The newest checkpoint whose file exists (of ``step``, if given), verified; raises
+    :class:`CheckpointError`."""
     folder = run_dir / "checkpoints"
     entries = [e for e in _index(folder) if (folder / str(e["file"])).exists()]
+    if step is not None:
+        entries = [e for e in entries if int(e["step"]) == step]
     if not entries:
-        raise CheckpointError(f"no checkpoint in {folder}")
+        raise CheckpointError(
+            f"no checkpoint in {folder}" + ("" if step is None else f" of step {step}")
+        )
     entry, previous = entries[0], entries[1:]
     path = folder / str(entry["file"])
     hint = (

@@ -19,7 +19,7 @@ import torch
 from fgsf.flat import FlatParameters, flatten_parameters
 from fgsf.rl.metrics import dormant_fraction, policy_kl, relu_outputs
 from fgsf.rl.replay import ReplayBuffer
-from fgsf.rl.sac import SAC, UpdateResult
+from fgsf.rl.sac import Agent, UpdateResult
 
 __all__ = ["Diagnostics"]
 
@@ -37,7 +37,7 @@ class Diagnostics:
         """Keeps the KLs of the update the next row reports."""
         self.update_kl = {name: u.update_kl for name, u in result.networks.items()}
 
-    def row(self, agent: SAC, buffer: ReplayBuffer) -> dict[str, float]:
+    def row(self, agent: Agent, buffer: ReplayBuffer) -> dict[str, float]:
         cuda = [self.device.index or 0] if self.device.type == "cuda" else []
         with torch.random.fork_rng(devices=cuda):
             # The probe is drawn afresh from the buffer at every row, so dormancy is scored on
@@ -52,7 +52,7 @@ class Diagnostics:
             }
 
     @torch.no_grad()
-    def _plasticity(self, agent: SAC, obs: torch.Tensor, act: torch.Tensor) -> dict[str, float]:
+    def _plasticity(self, agent: Agent, obs: torch.Tensor, act: torch.Tensor) -> dict[str, float]:
         critic_h = relu_outputs(agent.critic.module, obs, act)
         actor_h = relu_outputs(agent.actor.module, obs)
         now = agent.actor.module(obs)

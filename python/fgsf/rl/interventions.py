@@ -40,8 +40,8 @@ from fgsf.kernels import ScrubStats
 from fgsf.kronecker import KroneckerFisher
 from fgsf.rl.config import TrainConfig
 from fgsf.rl.metrics import SCRUB_COLUMNS
-from fgsf.rl.networks import Network
-from fgsf.rl.sac import SAC, FisherRequest, UpdateResult
+from fgsf.rl.networks import BaseNetwork
+from fgsf.rl.sac import Agent, FisherRequest, UpdateResult
 from fgsf.rl.schedule import make_schedule
 
 __all__ = ["Composite", "FisherScrub", "GaussianNoise", "Intervention", "Reset"]
@@ -66,21 +66,21 @@ class Intervention:
         """The networks whose Fisher update ``update_index`` (1-based) must tape."""
         return FisherRequest()
 
-    def fisher(self, agent: SAC, result: UpdateResult) -> Fishers:
+    def fisher(self, agent: Agent, result: UpdateResult) -> Fishers:
         """The diagonal Fishers this method needs from the update's layer tapes (none here)."""
         return {}
 
     def after_update(
-        self, agent: SAC, result: UpdateResult, fishers: Fishers, update_index: int
+        self, agent: Agent, result: UpdateResult, fishers: Fishers, update_index: int
     ) -> list[str]:
         """Acts after an update; returns the names of the networks it changed."""
         return []
 
-    def after_env_step(self, agent: SAC, step: int) -> bool:
+    def after_env_step(self, agent: Agent, step: int) -> bool:
         """Acts after environment step ``step`` (1-based); True when it reset the agent."""
         return False
 
-    def after_priming(self, agent: SAC) -> bool:
+    def after_priming(self, agent: Agent) -> bool:
         """Acts once when priming ends; True when it reset the agent."""
         return False
 
@@ -110,13 +110,13 @@ class Intervention:
 
 
 class Reset(Intervention):
-    def after_env_step(self, agent: SAC, step: int) -> bool:
+    def after_env_step(self, agent: Agent, step: int) -> bool:
         if step % self.cfg.reset_every == 0:
             agent.build()
             return True
         return False
 
-    def after_priming(self, agent: SAC) -> bool:
+    def after_priming(self, agent: Agent) -> bool:
         """Priming's natural reply: forget what the priming updates fitted (the data stays)."""
         agent.build()
         return True
@@ -131,12 +131,12 @@ class _Periodic(Intervention):
         self.last: dict[str, dict[str, float]] = {}
         self.energy = dict.fromkeys(NETWORKS, 0.0)
 
-    def _networks(self, agent: SAC) -> dict[str, Network]:
+    def _networks(self, agent: Agent) -> dict[str, BaseNetwork]:
         return {
             name: net for name, net in agent.networks.items() if self.cfg.scrub in ("both", name)
         }
 
-    def fisher(self, agent: SAC, result: UpdateResult) -> Fishers:
+    def fisher(self, agent: Agent, result: UpdateResult) -> Fishers:
         """The diagonal Fisher (batch mean) of every network the update taped."""
         return {
             name: agent.networks[name].diagonal_fisher(update.layers)
@@ -211,10 +211,10 @@ class FisherScrub(_Periodic):
             due = self._samples_factors(update_index)  # the other scrubs reuse the roots
         return self._request(due)
 
-    def fisher(self, agent: SAC, result: UpdateResult) -> Fishers:
+    def fisher(self, agent: Agent, result: UpdateResult) -> Fishers:
         return {} if self._kfac else super().fisher(agent, result)  # K-FAC uses the layers
 
-    def _kronecker(self, net: Network, name: str) -> KroneckerFisher:
+    def _kronecker(self, net: BaseNetwork, name: str) -> KroneckerFisher:
         if name not in self.kfac:
             kf = KroneckerFisher(
                 net.module, decay=self.cfg.kfac_decay, refresh_every=self.cfg.kfac_every
@@ -225,7 +225,7 @@ class FisherScrub(_Periodic):
         return self.kfac[name]
 
     def after_update(
-        self, agent: SAC, result: UpdateResult, fishers: Fishers, update_index: int
+        self, agent: Agent, result: UpdateResult, fishers: Fishers, update_index: int
     ) -> list[str]:
         if not self._due(update_index):
             return []
@@ -280,7 +280,7 @@ class GaussianNoise(_Periodic):
     def wants_fisher(self, update_index: int) -> FisherRequest:
         return self._request(self.matched and self._due(update_index))
 
-    def _std(self, name: str, net: Network, fishers: Fishers) -> float:
+    def _std(self, name: str, net: BaseNetwork, fishers: Fishers) -> float:
         flat = net.flat
         if self.matched:  # the fgsf scrub's expected energy, spread evenly over the weights
             assert name in fishers, f"the update has no {name} Fisher"
@@ -293,7 +293,7 @@ class GaussianNoise(_Periodic):
         return math.sqrt(0.001 * abs(float(flat.params.mean(dtype=torch.float64))))
 
     def after_update(
-        self, agent: SAC, result: UpdateResult, fishers: Fishers, update_index: int
+        self, agent: Agent, result: UpdateResult, fishers: Fishers, update_index: int
     ) -> list[str]:
         if not self._due(update_index):
             return []
@@ -322,11 +322,11 @@ class Composite(Intervention):
         asks = [p.wants_fisher(update_index) for p in self.parts]
         return FisherRequest(any(a.critic for a in asks), any(a.actor for a in asks))
 
-    def fisher(self, agent: SAC, result: UpdateResult) -> Fishers:
+    def fisher(self, agent: Agent, result: UpdateResult) -> Fishers:
         return {k: v for p in self.parts for k, v in p.fisher(agent, result).items()}
 
     def after_update(
-        self, agent: SAC, result: UpdateResult, fishers: Fishers, update_index: int
+        self, agent: Agent, result: UpdateResult, fishers: Fishers, update_index: int
     ) -> list[str]:
         changed: list[str] = []
         for p in self.parts:
@@ -335,10 +335,10 @@ class Composite(Intervention):
             ]
         return changed
 
-    def after_env_step(self, agent: SAC, step: int) -> bool:
+    def after_env_step(self, agent: Agent, step: int) -> bool:
         return any([p.after_env_step(agent, step) for p in self.parts])  # each acts
 
-    def after_priming(self, agent: SAC) -> bool:
+    def after_priming(self, agent: Agent) -> bool:
         return any([p.after_priming(agent) for p in self.parts])
 
     @property

@@ -7,6 +7,7 @@ covers them exactly, and ReLU outputs are what the dormant-neuron diagnostic rea
 
 from __future__ import annotations
 
+import abc
 import math
 from typing import Any, Generic, TypeVar
 
@@ -17,7 +18,7 @@ from fgsf.fisher import LayerGrad, LayerTape
 from fgsf.flat import FlatParameters, flatten_parameters
 from fgsf.rl.metrics import layer_gaussians, weight_kl
 
-__all__ = ["Actor", "Network", "TwinCritic", "mlp"]
+__all__ = ["Actor", "BaseNetwork", "Network", "TwinCritic", "mlp"]
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
@@ -39,7 +40,12 @@ class Actor(nn.Module):
         self.net = mlp(obs_dim, hidden, 2 * act_dim)
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mean, raw = self.net(obs).chunk(2, dim=-1)
+        return self.head(self.net(obs))
+
+    @staticmethod
+    def head(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The MLP's output split into ``(mean, log_std)``, log σ squashed into its range."""
+        mean, raw = out.chunk(2, dim=-1)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(raw) + 1.0)
         return mean, log_std
 
@@ -59,12 +65,18 @@ class Actor(nn.Module):
         Returns ``(action, log_prob, u, mean, log_std)``: ``u`` is the pre-tanh sample, which
         the actor's Fisher needs.
         """
-        mean, log_std = self(obs)
+        return self.sample_from(*self(obs))
+
+    @classmethod
+    def sample_from(
+        cls, mean: torch.Tensor, log_std: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`sample` given the policy's ``mean`` and ``log_std`` (of any batch shape)."""
         u = mean + torch.exp(log_std) * torch.randn_like(mean)
         action = torch.tanh(u)
         # log|d tanh(u)/du| = 2 (log 2 - u - softplus(-2u)), stable for large |u|.
         log_det = (2.0 * (math.log(2.0) - u - nn.functional.softplus(-2.0 * u))).sum(-1)
-        return action, self.gaussian_log_prob(u, mean, log_std) - log_det, u, mean, log_std
+        return action, cls.gaussian_log_prob(u, mean, log_std) - log_det, u, mean, log_std
 
 
 class TwinCritic(nn.Module):
@@ -87,25 +99,30 @@ def _linears(module: nn.Module) -> list[nn.Linear]:
     return [m for m in module.modules() if isinstance(m, nn.Linear)]
 
 
-class Network(Generic[M]):
-    """One trained network as one object: its module, flat parameter buffer, Adam optimiser,
-    the tape that records its layers for the Fisher, and (for the critic) its Polyak target.
+class BaseNetwork(abc.ABC, Generic[M]):
+    """What an intervention sees of a network: its module, flat parameter buffer, the tape that
+    records its layers for the Fisher, and (for the critic) its Polyak target.
 
-    The target module is built by the caller, so that building an agent draws its initial
-    weights from the torch generator in one fixed order.
+    :class:`Network` adds a single run's Adam optimiser; an ensemble member's network
+    (:class:`fgsf.rl.ensemble.MemberNetwork`) is the same view onto row k of the ensemble's
+    buffers, which the ensemble steps.
     """
 
-    def __init__(self, module: M, lr: float, target: M | None = None) -> None:
+    def __init__(
+        self,
+        module: M,
+        target: M | None,
+        out: torch.Tensor | None = None,
+        target_out: torch.Tensor | None = None,
+    ) -> None:
         self.module = module
         if target is not None:
             target.load_state_dict(module.state_dict())
             target.requires_grad_(False)
         self.target = target
-        self.flat: FlatParameters = flatten_parameters(module)
-        self.target_flat = flatten_parameters(target) if target is not None else None
+        self.flat: FlatParameters = flatten_parameters(module, out)
+        self.target_flat = flatten_parameters(target, target_out) if target is not None else None
         self.tape = LayerTape(module)
-        self.lr = lr
-        self.optimizer = torch.optim.Adam(module.parameters(), lr=lr)
 
     @property
     def layers(self) -> list[nn.Linear]:
@@ -115,6 +132,39 @@ class Network(Generic[M]):
     def diagonal_fisher(self, layers: list[LayerGrad]) -> torch.Tensor:
         """The diagonal Fisher (mean over the batch) from a taped forward's layers."""
         return self.tape.squares(layers).div_(layers[0].inputs.shape[0])
+
+    @abc.abstractmethod
+    def forget_moments(self, params: list[nn.Parameter]) -> None:
+        """Makes the optimiser start these parameters' moments afresh."""
+
+    @torch.no_grad()
+    def reinit_layer(self, index: int) -> None:
+        """Re-initialises ``layers[index]`` as a new ``nn.Linear`` would be (torch's generator),
+        forgets its Adam moments, and copies it into the target; the other layers stay as
+        they are."""
+        layer = self.layers[index]
+        layer.reset_parameters()  # in place: the parameters stay views of the flat buffer
+        self.forget_moments(list(layer.parameters()))
+        if self.target is not None:
+            twin = _linears(self.target)[index]
+            twin.load_state_dict(layer.state_dict())
+
+
+class Network(BaseNetwork[M]):
+    """One trained network of a single run: :class:`BaseNetwork` and its Adam optimiser.
+
+    The target module is built by the caller, so that building an agent draws its initial
+    weights from the torch generator in one fixed order.
+    """
+
+    def __init__(self, module: M, lr: float, target: M | None = None) -> None:
+        super().__init__(module, target)
+        self.lr = lr
+        self.optimizer = torch.optim.Adam(module.parameters(), lr=lr)
+
+    def forget_moments(self, params: list[nn.Parameter]) -> None:
+        for p in params:
+            self.optimizer.state.pop(p, None)
 
     @torch.no_grad()
     def step(self, measure_kl: bool) -> tuple[float, float]:
@@ -130,19 +180,6 @@ class Network(Generic[M]):
     def polyak(self, tau: float) -> None:
         assert self.target_flat is not None, "this network has no target"
         self.target_flat.params.lerp_(self.flat.params, tau)
-
-    @torch.no_grad()
-    def reinit_layer(self, index: int) -> None:
-        """Re-initialises ``layers[index]`` as a new ``nn.Linear`` would be (torch's generator),
-        forgets its Adam moments, and copies it into the target; the other layers stay as
-        they are."""
-        layer = self.layers[index]
-        layer.reset_parameters()  # in place: the parameters stay views of the flat buffer
-        for p in layer.parameters():
-            self.optimizer.state.pop(p, None)  # Adam starts this layer's moments afresh
-        if self.target is not None:
-            twin = _linears(self.target)[index]
-            twin.load_state_dict(layer.state_dict())
 
     def state_dict(self, name: str) -> dict[str, Any]:
         state = {name: self.module.state_dict(), f"{name}_opt": self.optimizer.state_dict()}

@@ -9,6 +9,7 @@ and returns an :class:`UpdateResult` named per network.
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import math
 import time
@@ -19,10 +20,18 @@ import numpy as np
 import torch
 
 from fgsf.fisher import LayerGrad
-from fgsf.rl.networks import Actor, Network, TwinCritic
+from fgsf.rl.networks import Actor, BaseNetwork, Network, TwinCritic
 from fgsf.rl.replay import Batch
 
-__all__ = ["FisherRequest", "NetworkUpdate", "SAC", "SACConfig", "UpdateResult"]
+__all__ = [
+    "Agent",
+    "FisherRequest",
+    "NetworkUpdate",
+    "SAC",
+    "SACConfig",
+    "UpdateResult",
+    "critic_output_grads",
+]
 
 CRITIC_FISHERS = ("mc", "exact", "empirical")
 
@@ -35,6 +44,17 @@ class SACConfig:
     tau: float = 0.005
     # The critic's Fisher: mc (sampled Gaussian targets), exact (Gauss-Newton), empirical.
     critic_fisher: str = "mc"
+
+
+def critic_output_grads(
+    q1: torch.Tensor, q2: torch.Tensor, y: torch.Tensor, kind: str
+) -> list[torch.Tensor]:
+    """Per-sample ∂ℓ/∂Q for the critic Fisher of ``kind`` (loss ℓ = ½ (Q − target)²)."""
+    if kind == "mc":  # target ~ N(Q, 1): ∂ℓ/∂Q = −ε, ε ~ N(0, 1)
+        return [torch.randn_like(q1), torch.randn_like(q2)]
+    if kind == "exact":  # Gauss-Newton: E[(∂Q/∂θ)²]
+        return [torch.ones_like(q1), torch.ones_like(q2)]
+    return [(q1 - y).detach(), (q2 - y).detach()]  # empirical: the replay TD targets
 
 
 class FisherRequest(NamedTuple):
@@ -71,8 +91,19 @@ class UpdateResult:
         self.networks = {"critic": self.critic, "actor": self.actor}
 
 
-class SAC:
-    """The agent: networks, optimisers, temperature, and one gradient step at a time."""
+class Agent(abc.ABC):
+    """What the trainer and the interventions see of a SAC agent: its networks and temperature,
+    acting, the diagonal Fisher of a batch, and :meth:`build`, which a reset calls.
+
+    :class:`SAC` adds one run's optimisers and update; an ensemble member
+    (:class:`fgsf.rl.ensemble.MemberAgent`) is the same view onto row k of an ensemble, which
+    updates all its members at once.
+    """
+
+    actor: BaseNetwork[Actor]
+    critic: BaseNetwork[TwinCritic]
+    networks: dict[str, BaseNetwork[Any]]
+    log_alpha: torch.Tensor
 
     def __init__(self, obs_dim: int, act_dim: int, cfg: SACConfig, device: torch.device) -> None:
         if cfg.critic_fisher not in CRITIC_FISHERS:
@@ -84,17 +115,27 @@ class SAC:
         self.target_entropy = -float(act_dim)
         self.build()
 
+    @abc.abstractmethod
     def build(self) -> None:
         """Brand-new networks, targets, temperature and optimiser state (a reset uses this too)."""
-        cfg, dims = self.cfg, (self.obs_dim, self.act_dim, self.cfg.hidden)
-        actor = Actor(*dims).to(self.device)
-        critic = TwinCritic(*dims).to(self.device)
-        target = TwinCritic(*dims).to(self.device)  # drawn, then overwritten: a fixed RNG order
-        self.actor: Network[Actor] = Network(actor, cfg.lr)
-        self.critic: Network[TwinCritic] = Network(critic, cfg.lr, target=target)
-        self.networks: dict[str, Network[Any]] = {"critic": self.critic, "actor": self.actor}
-        self.log_alpha = torch.zeros(1, device=self.device, requires_grad=True)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr)
+
+    @abc.abstractmethod
+    def state_dict(self) -> dict[str, Any]:
+        """What a checkpoint keeps of the agent."""
+
+    @abc.abstractmethod
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Puts back what :meth:`state_dict` returned."""
+
+    def _new_modules(self) -> tuple[Actor, TwinCritic, TwinCritic]:
+        """Actor, critic and target critic, drawn from torch's generator in one fixed order
+        (the target is drawn, then overwritten with the critic's weights)."""
+        dims = (self.obs_dim, self.act_dim, self.cfg.hidden)
+        return (
+            Actor(*dims).to(self.device),
+            TwinCritic(*dims).to(self.device),
+            TwinCritic(*dims).to(self.device),
+        )
 
     @property
     def alpha(self) -> float:
@@ -110,20 +151,10 @@ class SAC:
 
     # --- the layers behind each network's Fisher ----------------------------------------------
 
-    def _critic_output_grads(
-        self, q1: torch.Tensor, q2: torch.Tensor, y: torch.Tensor, kind: str
-    ) -> list[torch.Tensor]:
-        """Per-sample ∂ℓ/∂Q for the critic Fisher of ``kind`` (loss ℓ = ½ (Q − target)²)."""
-        if kind == "mc":  # target ~ N(Q, 1): ∂ℓ/∂Q = −ε, ε ~ N(0, 1)
-            return [torch.randn_like(q1), torch.randn_like(q2)]
-        if kind == "exact":  # Gauss-Newton: E[(∂Q/∂θ)²]
-            return [torch.ones_like(q1), torch.ones_like(q2)]
-        return [(q1 - y).detach(), (q2 - y).detach()]  # empirical: the replay TD targets
-
     def _critic_layers(
         self, q1: torch.Tensor, q2: torch.Tensor, y: torch.Tensor
     ) -> list[LayerGrad]:
-        grads = self._critic_output_grads(q1, q2, y, self.cfg.critic_fisher)
+        grads = critic_output_grads(q1, q2, y, self.cfg.critic_fisher)
         return self.critic.tape.layer_grads([q1, q2], grads)
 
     def _actor_layers(
@@ -152,6 +183,21 @@ class SAC:
             self.critic.diagonal_fisher(self._critic_layers(q1, q2, y)),
             self.actor.diagonal_fisher(self._actor_layers(u, mean, log_std)),
         )
+
+
+class SAC(Agent):
+    """The agent of one run: networks, optimisers, temperature, one gradient step at a time."""
+
+    actor: Network[Actor]
+    critic: Network[TwinCritic]
+
+    def build(self) -> None:
+        actor, critic, target = self._new_modules()
+        self.actor = Network(actor, self.cfg.lr)
+        self.critic = Network(critic, self.cfg.lr, target=target)
+        self.networks = {"critic": self.critic, "actor": self.actor}
+        self.log_alpha = torch.zeros(1, device=self.device, requires_grad=True)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=self.cfg.lr)
 
     # --- one update ---------------------------------------------------------------------------
 

@@ -43,8 +43,8 @@ from fgsf.rl.metrics import (
     training_rows,
 )
 from fgsf.rl.process import DirectoryLock
-from fgsf.rl.replay import ReplayBuffer
-from fgsf.rl.sac import SAC
+from fgsf.rl.replay import Batch, ReplayBuffer
+from fgsf.rl.sac import SAC, Agent, UpdateResult
 
 __all__ = ["LoopState", "RunInterrupted", "Trainer", "TrainingDiverged", "resolve_device"]
 
@@ -125,7 +125,7 @@ class Trainer:
         self.env = DMCEnv(cfg.task, cfg.seed)
         self.eval_env = DMCEnv(cfg.task, cfg.seed + 1)
         self.buffer = ReplayBuffer(cfg.buffer_size, self.env.obs_dim, self.env.act_dim)
-        self.agent = SAC(self.env.obs_dim, self.env.act_dim, cfg.agent_config(), self.device)
+        self.agent = self._make_agent()
         self.intervention = methods.make_intervention(cfg)
         self.counters = tuple(c for m in methods.parts(cfg.method) for c in m.counters)
         self.diagnostics = Diagnostics(cfg.seed, cfg.probe_size, cfg.batch_size, self.device)
@@ -136,6 +136,10 @@ class Trainer:
             self._restore()
         else:
             self._start()
+
+    def _make_agent(self) -> Agent:
+        """The run's agent, drawn from torch's generator as seeded for the run."""
+        return SAC(self.env.obs_dim, self.env.act_dim, self.cfg.agent_config(), self.device)
 
     @property
     def diag_rng(self) -> np.random.Generator:
@@ -158,8 +162,18 @@ class Trainer:
     def _generators(self) -> dict[str, np.random.Generator]:
         return {"numpy": self.rng, "diag": self.diagnostics.rng}
 
-    def _restore(self) -> None:
+    def _load(self) -> dict[str, Any]:
+        """The checkpoint to resume from: the newest."""
         saved = checkpoint.load_latest(self.run_dir, map_location=self.device)
+        if "ensemble_rng" in saved:
+            raise checkpoint.CheckpointError(
+                f"{self.run_dir} was trained in an ensemble; resume it with the fgsf ensemble "
+                "command that trained it"
+            )
+        return saved
+
+    def _restore(self) -> None:
+        saved = self._load()
         self.agent.load_state_dict(saved["agent"])
         self.intervention.load_state_dict(saved.get("intervention", {}))
         self.buffer.load_state_dict(saved["replay"])
@@ -238,20 +252,31 @@ class Trainer:
     def _update(self, *, logged: bool, first: int | None = None) -> None:
         """One SAC update and the intervention after it; ``logged``: the update a metrics row
         reports; ``first``: sample the first ``first`` transitions only (priming)."""
-        st = self.state
-        st.updates += 1
-        request = self.intervention.wants_fisher(st.updates)
+        assert isinstance(self.agent, SAC), "an ensemble member is updated by its ensemble"
+        self.state.updates += 1
+        request = self.intervention.wants_fisher(self.state.updates)
         t0 = time.perf_counter()
-        batch = self.buffer.sample(self.cfg.batch_size, self.rng, self.device, first)
         result = self.agent.update(
-            batch,
-            update_target=st.updates % self.target_every == 0,
+            self._sample(first),
+            update_target=self._target_due(),
             fisher=request,
             measure_kl=logged,
         )
+        self._after_update(result, logged=logged, seconds=time.perf_counter() - t0)
+
+    def _sample(self, first: int | None = None) -> Batch:
+        return self.buffer.sample(self.cfg.batch_size, self.rng, self.device, first)
+
+    def _target_due(self) -> bool:
+        return self.state.updates % self.target_every == 0
+
+    def _after_update(self, result: UpdateResult, *, logged: bool, seconds: float) -> None:
+        """Everything after the agent's step: timers, checks, the intervention, the loss sums;
+        ``seconds``: the update's time, its Fisher taping included."""
+        st = self.state
         if logged:
             self.diagnostics.logged_update(result)
-        st.timers["update"] += time.perf_counter() - t0 - result.fisher_seconds
+        st.timers["update"] += seconds - result.fisher_seconds
         st.timers["fisher"] += result.fisher_seconds
         for name, update in result.networks.items():
             self._check_finite("loss", update.loss, name)
@@ -339,6 +364,44 @@ class Trainer:
                 self._checkpoint(primed=st.primed)
         bar.set_description_str(self._label, refresh=False)
 
+    def _updates_due(self) -> Iterator[bool]:
+        """One item per update the replay ratio owes after this step: whether a metrics row
+        reports it (the last update of a logged step)."""
+        cfg, st = self.cfg, self.state
+        if st.step <= cfg.learning_starts:
+            return
+        st.update_credit += cfg.replay_ratio
+        while st.update_credit >= 1.0:
+            st.update_credit -= 1.0
+            yield st.step % cfg.log_every == 0 and st.update_credit < 1.0
+
+    def _end_step(self, bar: Any) -> None:
+        """Evaluation and metrics row when due, then the intervention's turn after the step."""
+        cfg, st = self.cfg, self.state
+        if st.step % cfg.eval_every == 0:
+            st.last_eval = self._evaluate()
+        if st.step % cfg.log_every == 0:
+            self._log(bar)
+        # After evaluating and logging step s: a reset at s acts on the steps that follow,
+        # so an evaluation never measures the brand-new agent of a reset at its own step.
+        with self._timed("scrub"):
+            if self.intervention.after_env_step(self.agent, st.step):
+                st.resets += 1
+
+    def _checkpoint_due(self) -> bool:
+        return self.state.step % self.cfg.checkpoint_every == 0 or self._stop_signal is not None
+
+    def _finish(self) -> dict[str, Any]:
+        """The last checkpoint (unless one of this step exists) and ``summary.json``."""
+        if (
+            not checkpoint.has_checkpoint(self.run_dir)
+            or self.state.step % self.cfg.checkpoint_every
+        ):
+            checkpoint.save(self.run_dir, self.state.step, self._payload())
+        summary = self.summary()
+        (self.run_dir / layout.SUMMARY).write_text(json.dumps(summary, indent=2))
+        return summary
+
     # --- the loop -------------------------------------------------------------------------
 
     def run(self) -> dict[str, Any]:
@@ -360,30 +423,14 @@ class Trainer:
             self._prime(bar)  # a run resumed in the middle of priming finishes it first
             while st.step < cfg.steps:
                 self._env_step()
-                if st.step > cfg.learning_starts:
-                    st.update_credit += cfg.replay_ratio
-                    while st.update_credit >= 1.0:
-                        st.update_credit -= 1.0
-                        # A metrics row reports the last update of its environment step.
-                        self._update(logged=st.step % cfg.log_every == 0 and st.update_credit < 1.0)
-                if st.step % cfg.eval_every == 0:
-                    st.last_eval = self._evaluate()
-                if st.step % cfg.log_every == 0:
-                    self._log(bar)
-                # After evaluating and logging step s: a reset at s acts on the steps that follow,
-                # so an evaluation never measures the brand-new agent of a reset at its own step.
-                with self._timed("scrub"):
-                    if self.intervention.after_env_step(self.agent, st.step):
-                        st.resets += 1
+                for logged in self._updates_due():
+                    self._update(logged=logged)
+                self._end_step(bar)
                 bar.update(1)
-                if st.step % cfg.checkpoint_every == 0 or self._stop_signal is not None:
+                if self._checkpoint_due():
                     self._checkpoint()
                 self._prime(bar)
-            if not checkpoint.has_checkpoint(self.run_dir) or st.step % cfg.checkpoint_every:
-                checkpoint.save(self.run_dir, st.step, self._payload())
-            summary = self.summary()
-            (self.run_dir / layout.SUMMARY).write_text(json.dumps(summary, indent=2))
-            return summary
+            return self._finish()
         finally:
             bar.close()
             self.log.close()
