@@ -94,7 +94,7 @@ def main() -> None:
     for k in args.ks:
         walls: dict[str, list[float]] = {c: [] for c in args.contenders}
         split: list[tuple[float, float]] = []
-        for r in range(args.rounds):
+        for _ in range(args.rounds):
             for c in args.contenders:
                 with tempfile.TemporaryDirectory() as d:
                     if c == "workers":

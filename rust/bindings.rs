@@ -301,6 +301,61 @@ fn scrub_<'py>(
     Ok(py_scrubbed(py, out))
 }
 
+/// [`scrub_`] on the `len(lams)` equal rows of `params` and `grads_sq` (flat views of `[K, P]`
+/// buffers): row k with `lams[k]` and the noise stream `seeds[k]`, exactly as `scrub_` on that
+/// row alone. Every row is checked before any is written.
+///
+/// Returns:
+///     Per row, what `scrub_` returns.
+#[pyfunction]
+#[allow(clippy::too_many_arguments, clippy::needless_pass_by_value)] // PyO3 extracts by value
+fn scrub_rows_<'py>(
+    py: Python<'py>,
+    params: Option<&Bound<'py, PyAny>>,
+    grads_sq: &Bound<'py, PyAny>,
+    lams: Vec<f64>,
+    sigma: f64,
+    damping: f64,
+    power: f64,
+    max_std: Option<f64>,
+    relative: Option<(f64, f64)>,
+    segments: Vec<usize>,
+    seeds: Vec<u64>,
+    stats: bool,
+) -> PyResult<Vec<(f64, PyStats<'py>)>> {
+    if seeds.len() != lams.len() {
+        return Err(PyValueError::new_err(format!(
+            "seeds has {} entries but lams has {}; one per row",
+            seeds.len(),
+            lams.len()
+        )));
+    }
+    let g = as_array(grads_sq, "grads_sq")?;
+    let p = params.map(|p| as_array(p, "params")).transpose()?;
+    if let Some(p) = p {
+        check_disjoint(&[(p, "params"), (g, "grads_sq")])?;
+    }
+    let mut p = p.map(|p| writable(p, "params")).transpose()?;
+    let g = readable(g, "grads_sq")?;
+    let p = p
+        .as_mut()
+        .map(|p| contiguous(p.as_slice_mut(), "params"))
+        .transpose()?;
+    let g = contiguous(g.as_slice(), "grads_sq")?;
+    let reqs: Vec<Request<'_>> = lams
+        .iter()
+        .zip(&seeds)
+        .map(|(&lam, &seed)| Request {
+            opts: options(lam, sigma, damping, power, max_std, relative),
+            segments: &segments,
+            seed,
+            stats,
+        })
+        .collect();
+    let out = on_pool(py, |par| scrub::scrub_rows(p, g, &reqs, par))?;
+    Ok(out.into_iter().map(|s| py_scrubbed(py, s)).collect())
+}
+
 /// Folds a batch of squared gradients into a Fisher buffer in place.
 ///
 /// Args:
@@ -460,6 +515,7 @@ fn kfac_scrub_(
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(scrub_, m)?)?;
+    m.add_function(wrap_pyfunction!(scrub_rows_, m)?)?;
     m.add_function(wrap_pyfunction!(accumulate_, m)?)?;
     m.add_function(wrap_pyfunction!(accumulate_scrub_, m)?)?;
     m.add_function(wrap_pyfunction!(kfac_root, m)?)?;

@@ -28,6 +28,19 @@ pub enum KernelError {
         index: usize,
         value: f32,
     },
+    /// One row of a batched call (an ensemble member) is at fault.
+    InRow { row: usize, error: Box<KernelError> },
+}
+
+impl KernelError {
+    /// This error, as that of row `row` of a batched call.
+    #[must_use]
+    pub fn in_row(self, row: usize) -> Self {
+        Self::InRow {
+            row,
+            error: Box::new(self),
+        }
+    }
 }
 
 impl fmt::Display for KernelError {
@@ -49,6 +62,7 @@ impl fmt::Display for KernelError {
             } => write!(f, "{name} must be {expected}, got {value}"),
             Self::InvalidFactor { name, reason } => write!(f, "{name} {reason}"),
             Self::InvalidSegments { reason } => write!(f, "segments {reason}"),
+            Self::InRow { row, error } => write!(f, "row {row}: {error}"),
             Self::InvalidEntry { name, index, value } => {
                 // Spelled as Python spells it, so both paths give one message.
                 let value = if value.is_nan() {

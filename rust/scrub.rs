@@ -264,37 +264,105 @@ pub fn scrub_with(
     if let Some(p) = &params {
         same_length("grads_sq", grads_sq.len(), "params", p.len())?;
     }
-    let lengths = segment_lengths(req.segments, grads_sq.len())?;
-    let scale = req.opts.noise_scale()?;
-    let summaries = summarize_fisher("grads_sq", grads_sq, &lengths, par)?;
-    let plan = scale.plan(&summaries)?;
-    let trace = summaries.iter().map(|s| s.sum).sum();
-    let stats = if scale.is_zero() {
-        req.stats.then(|| zero_stats(grads_sq.len()))
-    } else {
-        let seed = req.seed;
-        match (params, req.stats) {
-            (Some(p), false) => {
-                map_chunks((p, grads_sq), par, |k, (w, f)| {
-                    simd::scrub_chunk(w, f, &scale, &plan, k * CHUNK, chunk_key(seed, k as u64));
-                });
-                None
+    let checked = Checked::new(grads_sq, req, par)?;
+    Ok(checked.apply(params, grads_sq, req, par))
+}
+
+/// [`scrub_with`] on `rows` equal rows of `params` and `grads_sq` (an ensemble's `[K, P]`
+/// buffers), row k with `reqs[k]`: its own λ, law and noise stream, so row k gets exactly the
+/// noise of [`scrub_with`] on it alone. Every row is checked before any is written.
+///
+/// # Errors
+/// As [`scrub_with`], for the first bad row (its index in the message); then nothing is written.
+pub fn scrub_rows(
+    mut params: Option<&mut [f32]>,
+    grads_sq: &[f32],
+    reqs: &[Request<'_>],
+    par: Par<'_>,
+) -> Result<Vec<Scrubbed>, KernelError> {
+    if let Some(p) = &params {
+        same_length("grads_sq", grads_sq.len(), "params", p.len())?;
+    }
+    let rows = reqs.len().max(1);
+    if grads_sq.len() % rows != 0 {
+        return Err(KernelError::InvalidScalar {
+            name: "rows",
+            value: reqs.len() as f64,
+            expected: "a divisor of the buffers' length",
+        });
+    }
+    let width = grads_sq.len() / rows;
+    let row = |k: usize| k * width..(k + 1) * width;
+    let checked = reqs
+        .iter()
+        .enumerate()
+        .map(|(k, req)| Checked::new(&grads_sq[row(k)], req, par).map_err(|e| e.in_row(k)))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(checked
+        .iter()
+        .zip(reqs)
+        .enumerate()
+        .map(|(k, (c, req))| {
+            let p = params.as_deref_mut().map(|p| &mut p[row(k)]);
+            c.apply(p, &grads_sq[row(k)], req, par)
+        })
+        .collect())
+}
+
+/// Everything a scrub derives from its Fisher and options before it writes, all checked.
+struct Checked {
+    scale: NoiseScale,
+    plan: Vec<Segment>,
+    trace: f64,
+}
+
+impl Checked {
+    fn new(grads_sq: &[f32], req: &Request<'_>, par: Par<'_>) -> Result<Self, KernelError> {
+        let lengths = segment_lengths(req.segments, grads_sq.len())?;
+        let scale = req.opts.noise_scale()?;
+        let summaries = summarize_fisher("grads_sq", grads_sq, &lengths, par)?;
+        let plan = scale.plan(&summaries)?;
+        let trace = summaries.iter().map(|s| s.sum).sum();
+        Ok(Self { scale, plan, trace })
+    }
+
+    fn apply(
+        &self,
+        params: Option<&mut [f32]>,
+        grads_sq: &[f32],
+        req: &Request<'_>,
+        par: Par<'_>,
+    ) -> Scrubbed {
+        let (scale, plan, seed) = (&self.scale, &self.plan, req.seed);
+        let stats = if scale.is_zero() {
+            req.stats.then(|| zero_stats(grads_sq.len()))
+        } else {
+            match (params, req.stats) {
+                (Some(p), false) => {
+                    map_chunks((p, grads_sq), par, |k, (w, f)| {
+                        simd::scrub_chunk(w, f, scale, plan, k * CHUNK, chunk_key(seed, k as u64));
+                    });
+                    None
+                }
+                (Some(p), true) => Some(with_stats(|hist| {
+                    map_chunks((p, grads_sq), par, |k, (w, f)| {
+                        let key = chunk_key(seed, k as u64);
+                        hist.add(simd::stats_chunk(Some(w), f, scale, plan, k * CHUNK, key))
+                    })
+                })),
+                (None, true) => Some(with_stats(|hist| {
+                    map_chunks(grads_sq, par, |k, f| {
+                        hist.add(simd::stats_chunk(None, f, scale, plan, k * CHUNK, 0))
+                    })
+                })),
+                (None, false) => None,
             }
-            (Some(p), true) => Some(with_stats(|hist| {
-                map_chunks((p, grads_sq), par, |k, (w, f)| {
-                    let key = chunk_key(seed, k as u64);
-                    hist.add(simd::stats_chunk(Some(w), f, &scale, &plan, k * CHUNK, key))
-                })
-            })),
-            (None, true) => Some(with_stats(|hist| {
-                map_chunks(grads_sq, par, |k, f| {
-                    hist.add(simd::stats_chunk(None, f, &scale, &plan, k * CHUNK, 0))
-                })
-            })),
-            (None, false) => None,
+        };
+        Scrubbed {
+            trace: self.trace,
+            stats,
         }
-    };
-    Ok(Scrubbed { trace, stats })
+    }
 }
 
 /// Folds `grads_sq` into `fisher` (weight from [`Average::batch_weight`]) and returns the new

@@ -6,7 +6,8 @@
 //! have to be before a seed could hide it.
 
 use fgsf::{
-    accumulate, accumulate_scrub, scrub, Average, KernelError, Par, ScrubOptions, PARALLEL_MIN_LEN,
+    accumulate, accumulate_scrub, scrub, scrub_rows, scrub_with, Average, KernelError, Par,
+    Request, ScrubOptions, PARALLEL_MIN_LEN,
 };
 use rayon::ThreadPoolBuilder;
 
@@ -457,4 +458,41 @@ fn fused_accumulate_scrub_matches_the_two_calls() {
     let t2 = scrub(&mut p2, &f2, &opts, 5, Par::Seq).unwrap();
     assert_eq!((p1, f1), (p2, f2));
     assert!((t1 - t2).abs() <= 1e-12 * t2);
+}
+
+#[test]
+fn each_row_gets_its_own_scrub_and_a_bad_row_stops_them_all() {
+    let (rows, width) = (3, PARALLEL_MIN_LEN + 5); // rows span several chunks
+    let grads: Vec<f32> = (0..rows * width).map(|i| (i % 97) as f32 * 0.01).collect();
+    let params0: Vec<f32> = (0..rows * width).map(|i| (i % 13) as f32 - 6.0).collect();
+    let segments = [width / 3, width];
+    let reqs: Vec<Request<'_>> = [(1e-3, 7u64), (0.0, 8), (4e-2, 9)]
+        .iter()
+        .map(|&(lam, seed)| Request {
+            opts: ScrubOptions::new(lam),
+            segments: &segments,
+            seed,
+            stats: true,
+        })
+        .collect();
+    let mut params = params0.clone();
+    let all = scrub_rows(Some(&mut params), &grads, &reqs, Par::Seq).unwrap();
+    for (k, req) in reqs.iter().enumerate() {
+        let row = k * width..(k + 1) * width;
+        let mut alone = params0[row.clone()].to_vec();
+        let one = scrub_with(Some(&mut alone), &grads[row.clone()], req, Par::Seq).unwrap();
+        assert_eq!(one, all[k]);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&alone), bits(&params[row]), "row {k}");
+    }
+    let mut bad = grads.clone();
+    bad[2 * width + 4] = f32::NAN;
+    let mut untouched = params0.clone();
+    let err = scrub_rows(Some(&mut untouched), &bad, &reqs, Par::Seq).unwrap_err();
+    assert!(
+        err.to_string()
+            .starts_with("row 2: grads_sq must be finite"),
+        "{err}"
+    );
+    assert_eq!(untouched, params0);
 }

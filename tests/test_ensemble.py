@@ -20,16 +20,16 @@ import time
 import numpy as np
 import pytest
 import torch
-from conftest import TINY, run_cli
-from test_train_cli import assert_same_metrics
 
 import fgsf
+from conftest import TINY, run_cli
 from fgsf.rl.config import TrainConfig, to_flags
 from fgsf.rl.ensemble import EnsembleSAC
 from fgsf.rl.ensemble_train import EnsembleTrainer, compatible
 from fgsf.rl.replay import Batch, ReplayBuffer
 from fgsf.rl.sac import SAC, FisherRequest, SACConfig
 from fgsf.rl.train import Trainer
+from test_train_cli import assert_same_metrics
 
 
 def _members(tmp_path, methods, **overrides):
@@ -39,10 +39,11 @@ def _members(tmp_path, methods, **overrides):
     ]
 
 
-def _batch(rng, n, obs_dim, act_dim, k=None):
-    shape = (n,) if k is None else (k, n)
-    t = lambda *tail: torch.as_tensor(rng.standard_normal((*shape, *tail)), dtype=torch.float32)
-    return Batch(t(obs_dim), torch.tanh(t(act_dim)), t(), t(obs_dim), torch.zeros(shape))
+def _batch(rng, n, obs_dim, act_dim):
+    def t(*tail):
+        return torch.as_tensor(rng.standard_normal((n, *tail)), dtype=torch.float32)
+
+    return Batch(t(obs_dim), torch.tanh(t(act_dim)), t(), t(obs_dim), torch.zeros(n))
 
 
 def test_one_member_update_equals_the_single_run_update():
@@ -65,7 +66,10 @@ def test_one_member_update_equals_the_single_run_update():
         a = single.update(batch, update_target=True, fisher=ask, measure_kl=True)
         torch.manual_seed(100 + i)
         (b,) = ens.update(
-            Batch(*(x.unsqueeze(0) for x in batch)), update_target=True, fisher=[ask], measure_kl=True
+            Batch(*(x.unsqueeze(0) for x in batch)),
+            update_target=True,
+            fisher=[ask],
+            measure_kl=True,
         )
         for name in ("critic", "actor"):
             ua, ub = a.networks[name], b.networks[name]
@@ -148,9 +152,9 @@ def test_a_reset_or_a_divergence_in_one_member_leaves_the_others_bit_identical(t
     assert list(diverging.diverged) == [poisoned.run_dir]
     assert "a parameter of the critic is not finite" in diverging.diverged[poisoned.run_dir]
     assert not (poisoned.run_dir / "summary.json").exists()
-    assert json.loads((poisoned.run_dir / "checkpoints" / "LATEST.json").read_text())[0][
-        "step"
-    ] == 300  # its last good checkpoint: update 50 came at step 350
+    assert (
+        json.loads((poisoned.run_dir / "checkpoints" / "LATEST.json").read_text())[0]["step"] == 300
+    )  # its last good checkpoint: update 50 came at step 350
     for other in (reset, diverging):
         assert not torch.equal(_rows(other, 1)[0], _rows(plain, 1)[0])
         for k in (0, 2):
@@ -265,7 +269,7 @@ def test_replay_of_each_member_is_its_own():
     """The batch rows come from each member's own buffer and generator."""
     buffers = [ReplayBuffer(10, 2, 1) for _ in range(2)]
     for k, b in enumerate(buffers):
-        for i in range(10):
+        for _ in range(10):
             b.add(np.full(2, k, np.float32), np.zeros(1, np.float32), float(k), np.zeros(2), False)
     rows = [b.sample(4, np.random.default_rng(0), torch.device("cpu")) for b in buffers]
     stacked = Batch(*(torch.stack(f) for f in zip(*rows)))

@@ -11,7 +11,6 @@ import numpy as np
 from fgsf.rl.config import TrainConfig
 from fgsf.rl.ensemble_train import EnsembleTrainer
 from fgsf.rl.metrics import read_metrics
-
 from test_learning import THRESHOLD, learning_config
 
 

@@ -7,6 +7,7 @@ for correct noise); seeds are fixed, so every run checks the same draws.
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 import threading
@@ -18,7 +19,7 @@ import scipy.stats
 import torch
 
 import fgsf
-from fgsf.kernels import scrub_torch_
+from fgsf.kernels import scrub_rows_torch_, scrub_torch_
 
 LEVELS = np.array([0.0, 1e-6, 1e-3, 1.0, 1e3], dtype=np.float32)
 M = 100_000  # draws per level
@@ -351,3 +352,84 @@ def test_gil_is_released_during_a_long_scrub():
     assert len(inside) >= 5, (len(inside), duration)
     gaps = np.diff([span["start"], *inside, span["end"]])
     assert gaps.max() < duration / 2, (gaps.max(), duration)
+
+
+# --- an ensemble's [K, P] buffers in one call ------------------------------------------------
+
+
+def _rows(k=4, p=70_000, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(k, p, generator=g), torch.rand(k, p, generator=g) ** 4
+
+
+@pytest.mark.parametrize("law", [{}, {"law": "relative", "floor": 1e-3, "samples": 1e6}])
+def test_each_row_is_scrubbed_as_a_single_run_with_its_seed(law):
+    """Row k with lam[k] and seeds[k] gets exactly scrub_'s noise on that row alone, bit for
+    bit, statistics included; lam 0 leaves its row untouched."""
+    params, fisher = _rows()
+    lams, seeds, segments = [5e-7, 0.0, 5e-5, 1e-3], [3, 4, 5, 6], [1000, 20_000, 70_000]
+    batched = params.clone()
+    stats = fgsf.scrub_rows_(batched, fisher, lams, seeds=seeds, segments=segments, **law)
+    assert torch.equal(batched[1], params[1])
+    for k in range(4):
+        alone = params[k].clone()
+        one = fgsf.scrub_(
+            alone, fisher[k].clone(), lams[k], seed=seeds[k], segments=segments, stats=True, **law
+        )
+        assert torch.equal(batched[k], alone), k
+        assert (one.trace, one.capped, one.energy) == (
+            stats[k].trace,
+            stats[k].capped,
+            stats[k].energy,
+        )
+        assert np.array_equal(one.histogram, stats[k].histogram)
+
+
+def test_rows_take_the_package_generator_streams_in_order():
+    params, fisher = _rows(k=3, p=100)
+    fgsf.manual_seed(9)
+    batched = params.clone()
+    fgsf.scrub_rows_(batched, fisher, 1e-3)
+    fgsf.manual_seed(9)
+    for k in range(3):
+        alone = params[k].clone()
+        fgsf.scrub_(alone, fisher[k].clone(), 1e-3)
+        assert torch.equal(batched[k], alone)
+
+
+@pytest.mark.parametrize(
+    "poison,message",
+    [
+        ({"row": 2, "entry": float("nan")}, "row 2: grads_sq must be finite and non-negative"),
+        ({"lams": [1e-3, -1.0, 1e-3]}, "row 1: lam must be finite and >= 0"),
+        ({"lams": [1e-3, 1e-3]}, "lam has 2 entries for 3 rows"),
+        ({"seeds": [1, 2]}, "seeds has 2 entries for 3 rows"),
+        ({"shape": (3, 50, 2)}, "params must be [K, P]"),
+    ],
+)
+def test_a_bad_row_leaves_every_row_untouched(poison, message):
+    params, fisher = _rows(k=3, p=100)
+    if "row" in poison:
+        fisher[poison["row"], 17] = poison["entry"]
+    lams = poison.get("lams", [1e-3] * 3)
+    target = params.clone() if "shape" not in poison else params.clone().view(poison["shape"])
+    grads = fisher if "shape" not in poison else fisher.view(poison["shape"])
+    before = target.clone()
+    with pytest.raises(ValueError, match=re.escape(message)):
+        fgsf.scrub_rows_(target, grads, lams, seeds=poison.get("seeds"))
+    assert torch.equal(target, before)
+
+
+def test_the_torch_rows_path_matches_its_single_path():
+    params, fisher = _rows(k=3, p=500)
+    batched = params.clone()
+    scrub_rows_torch_(batched, fisher, [1e-3, 0.0, 1e-2], [1, 2, 3], law="relative")
+    for k, (lam, seed) in enumerate([(1e-3, 1), (0.0, 2), (1e-2, 3)]):
+        alone = params[k].clone()
+        scrub_torch_(alone, fisher[k].clone(), lam, seed=seed, law="relative")
+        assert torch.equal(batched[k], alone)
+    fisher[2, 3] = -1.0
+    before = batched.clone()
+    with pytest.raises(ValueError, match="row 2: grads_sq must be finite and non-negative"):
+        scrub_rows_torch_(batched, fisher, [1e-3] * 3, [1, 2, 3])
+    assert torch.equal(batched, before)

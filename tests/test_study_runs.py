@@ -247,6 +247,29 @@ def test_same_study_on_a_local_ray_instance_gives_the_same_runs(
         assert strip(rows) == strip(expected), path
 
 
+@pytest.mark.parametrize("backend", ["local", "ray"])
+def test_a_study_packs_its_runs_into_ensembles(
+    finished_study: Path, tmp_path: Path, backend: str
+) -> None:
+    """--ensemble 3: per task, 3 methods x 2 seeds share one schedule, so two packs of three;
+    every run still gets its own directory, and a rerun finds them done."""
+    out = tmp_path / backend
+    args = [str(finished_study / "tiny.toml"), "--out", str(out), "--ensemble", "3"]
+    args += ["--workers", "2"] if backend == "local" else ["--backend", "ray"]
+    result = _study(*args)
+    assert result.returncode == 0, result.stderr
+    assert "12/12 runs done" in result.stdout
+    assert len(_summaries(out)) == 12
+    logs = sorted((out / "logs").glob("*.log"))
+    assert len(logs) == 4 and all(" ensemble --members " in p.read_text() for p in logs)
+    listed = [json.loads(p.read_text()) for p in (out / "logs").glob("*.members.json")]
+    assert sorted(len(m) for m in listed) == [3, 3, 3, 3]
+    again = _study(*args)
+    assert again.returncode == 0 and "12/12 runs done" in again.stdout
+    report = _cli("report", str(out))
+    assert report.returncode == 0, report.stderr
+
+
 def test_a_private_ray_instance_listens_on_loopback_only() -> None:
     from fgsf.study.runner import RayBackend
 

@@ -40,6 +40,19 @@ def scrub_(
     seed: int,
     stats: bool,
 ) -> tuple[float, _Stats]: ...
+def scrub_rows_(
+    params: npt.NDArray[np.float32] | None,
+    grads_sq: npt.NDArray[np.float32],
+    lams: list[float],
+    sigma: float,
+    damping: float,
+    power: float,
+    max_std: float | None,
+    relative: tuple[float, float] | None,
+    segments: list[int],
+    seeds: list[int],
+    stats: bool,
+) -> list[tuple[float, _Stats]]: ...
 def accumulate_(
     fisher: npt.NDArray[np.float32],
     grads_sq: npt.NDArray[np.float32],

@@ -206,6 +206,15 @@ def _study_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     )
     p.add_argument("--workers", type=int, help="local: concurrent runs (default: the core count)")
     p.add_argument(
+        "--ensemble",
+        type=int,
+        default=1,
+        metavar="K",
+        help="train runs that can share a batched model (same task, architecture and schedule) "
+        "as ensembles of up to K, one fgsf ensemble process each, a worker or Ray task each "
+        "(default 1: every run its own process)",
+    )
+    p.add_argument(
         "--address",
         help="ray: address of an existing cluster (default: start a "
         "private instance on this machine, on loopback only)",
@@ -247,16 +256,18 @@ def _study(args: argparse.Namespace) -> int:
     with lock:
         (args.out / "study.json").write_text(study.to_json())
         try:
+            jobs = runner.pack(runs, args.ensemble)
             failed = runner.run_study(
-                runs, args.out, backend, retries=args.retries, progress=args.progress
+                jobs, args.out, backend, retries=args.retries, progress=args.progress
             )
         except runner.StudyInterrupted as e:
             print(f"fgsf study: {e}", file=sys.stderr)
             return 130
     for name, outcome in failed.items():
         print(f"fgsf study: {name} failed: {outcome.error}", file=sys.stderr)
+    lost = sum(len(runner.runs_of(j)) for j in jobs if j.name in failed)
     print(
-        f"{args.out}: {len(runs) - len(failed)}/{len(runs)} runs done; "
+        f"{args.out}: {len(runs) - lost}/{len(runs)} runs done; "
         f"tables: fgsf report {args.out}; figures: fgsf plot {args.out}"
     )
     return 1 if failed else 0
@@ -283,6 +294,8 @@ def _study_runs(args: argparse.Namespace) -> tuple[Study, list[Run], int]:
     )
     if args.retries < 0:
         raise ValueError(f"--retries must be >= 0, got {args.retries}")
+    if args.ensemble < 1:
+        raise ValueError(f"--ensemble must be >= 1, got {args.ensemble}")
     return study, plan(study, args.out, None if "torch_threads" in overrides else threads), threads
 
 

@@ -35,6 +35,8 @@ __all__ = [
     "manual_seed",
     "resolve_seed",
     "scrub_",
+    "scrub_rows_",
+    "scrub_rows_torch_",
     "scrub_stats",
     "scrub_torch_",
     "set_num_threads",
@@ -331,6 +333,84 @@ def scrub_(
         as_numpy(params), as_numpy(grads_sq), lam, *options.native(), ends, stream, stats
     )
     return _stats(trace, _numel(grads_sq), raw) if stats else trace
+
+
+def scrub_rows_(
+    params: Buffer,
+    grads_sq: Buffer,
+    lam: float | Sequence[float],
+    *,
+    segments: Sequence[int] | None = None,
+    seeds: Sequence[int] | None = None,
+    **law: Unpack[LawKeywords],
+) -> list[ScrubStats]:
+    """:func:`scrub_` on every row of ``[K, P]`` buffers in one call: an ensemble's members.
+
+    Row k is scrubbed with ``lam[k]`` (or ``lam`` for all) and its own noise stream
+    ``seeds[k]``, so it gets exactly the noise ``scrub_(params[k], grads_sq[k], lam[k],
+    seed=seeds[k], stats=True)`` would add, bit for bit; ``segments`` (of one row) and the
+    law's constants are the same for every row. ``seeds`` None takes K streams, in row order,
+    from the package generator. Every row is checked before any is written: a bad row is an
+    error naming it (``row 2: …``), and then no row is touched.
+
+    Returns:
+        Each row's :class:`ScrubStats`.
+    """
+    for name, x in (("params", params), ("grads_sq", grads_sq)):
+        if isinstance(x, (torch.Tensor, np.ndarray)) and x.ndim != 2:
+            raise ValueError(
+                f"{name} must be [K, P] (one row per member), got shape {tuple(x.shape)}"
+            )
+    device = check_buffers({"params": params, "grads_sq": grads_sq}, written=("params",))
+    rows = params.shape[0]
+    if tuple(params.shape) != tuple(grads_sq.shape):
+        raise ValueError(
+            f"params is {tuple(params.shape)} but grads_sq is {tuple(grads_sq.shape)}; "
+            "they must match"
+        )
+    lams = [float(lam)] * rows if isinstance(lam, (int, float)) else [float(v) for v in lam]
+    if len(lams) != rows:
+        raise ValueError(f"lam has {len(lams)} entries for {rows} rows; give one per row")
+    if seeds is not None and len(seeds) != rows:
+        raise ValueError(f"seeds has {len(seeds)} entries for {rows} rows; give one per row")
+    options, ends = ScrubOptions(**law), _segment_ends(segments)
+    for k, value in enumerate(lams):  # before any stream is taken
+        try:
+            options.check(value)
+        except ValueError as e:
+            raise ValueError(f"row {k}: {e}") from None
+    given: Sequence[int | None] = [None] * rows if seeds is None else seeds
+    streams = [resolve_seed(s) for s in given]
+    if device.type != "cpu":
+        assert isinstance(params, torch.Tensor) and isinstance(grads_sq, torch.Tensor)
+        return scrub_rows_torch_(params, grads_sq, lams, streams, segments=segments, **law)
+    out = _native.scrub_rows_(
+        as_numpy(params), as_numpy(grads_sq), lams, *options.native(), ends, streams, True
+    )
+    width = params.shape[1]
+    return [_stats(trace, width, raw) for trace, raw in out]
+
+
+def scrub_rows_torch_(
+    params: torch.Tensor,
+    grads_sq: torch.Tensor,
+    lams: Sequence[float],
+    seeds: Sequence[int],
+    *,
+    segments: Sequence[int] | None = None,
+    **law: Unpack[LawKeywords],
+) -> list[ScrubStats]:
+    """:func:`scrub_rows_` in torch (the CUDA path): row k as :func:`scrub_torch_` with
+    ``lams[k]`` and ``seeds[k]``; every row's checks run before the first write."""
+    for k in range(params.shape[0]):
+        try:
+            scrub_torch_(None, grads_sq[k], lams[k], segments=segments, **law)
+        except ValueError as e:
+            raise ValueError(f"row {k}: {e}") from None
+    return [
+        scrub_torch_(p, g, lam, segments=segments, seed=seed, stats=True, **law)
+        for p, g, lam, seed in zip(params, grads_sq, lams, seeds, strict=True)
+    ]
 
 
 def scrub_stats(

@@ -23,7 +23,11 @@ class Shrink(Intervention):
         self.shrinks = 0
 
     def after_update(
-        self, agent: Agent, result: UpdateResult, fishers: dict[str, torch.Tensor], update_index: int
+        self,
+        agent: Agent,
+        result: UpdateResult,
+        fishers: dict[str, torch.Tensor],
+        update_index: int,
     ) -> list[str]:
         if update_index % self.cfg.scrub_every:
             return []

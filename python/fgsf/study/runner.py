@@ -1,4 +1,6 @@
-"""Executing a study: every run is one ``fgsf train`` process, on local workers or as Ray tasks.
+"""Executing a study: every run is one ``fgsf train`` process, on local workers or as Ray tasks;
+with ``--ensemble K``, runs that can share a batched model go in packs of up to K, each pack one
+``fgsf ensemble`` process (:func:`pack`).
 
 The run directory is the source of truth. Before anything starts, each run is inspected: done
 (``summary.json`` reached the study's steps), resumable (a checkpoint exists: ``--resume``),
@@ -35,7 +37,10 @@ from fgsf.rl.process import PARENT_ENV
 from fgsf.study.spec import Run, identity
 
 __all__ = [
+    "Job",
     "Outcome",
+    "Pack",
+    "runs_of",
     "RunState",
     "StudyInterrupted",
     "execute",
@@ -68,12 +73,70 @@ class Outcome:
         return self.returncode == 0
 
 
+@dataclass(frozen=True)
+class Pack:
+    """Runs trained together as one ensemble (``fgsf ensemble``): one job of the study."""
+
+    members: tuple[Run, ...]
+
+    @property
+    def name(self) -> str:
+        return f"{self.members[0].name}+{len(self.members) - 1}"  # e.g. grid/TASK/sac/seed0+3
+
+    @property
+    def dir(self) -> Path:
+        return self.members[0].dir  # members move in lockstep: its metrics show the pack's
+
+    @property
+    def config(self) -> TrainConfig:
+        return self.members[0].config
+
+    @property
+    def size(self) -> int:
+        return len(self.members)
+
+
+Job = Run | Pack
+
+
+def runs_of(job: Job) -> tuple[Run, ...]:
+    return job.members if isinstance(job, Pack) else (job,)
+
+
+def pack(runs: list[Run], size: int) -> list[Job]:
+    """``runs`` with those that can share an ensemble (same shared settings, no priming, at
+    the same state on disk) grouped into packs of up to ``size``, in study order; the rest,
+    and groups of one, stay single runs."""
+    from fgsf.rl.ensemble_train import SHARED
+
+    groups: dict[tuple[Any, ...], list[Run]] = {}
+    jobs: list[Job] = []
+    for run in runs:
+        state = inspect(run)
+        if size < 2 or run.config.prime_updates or state.status == "done":
+            jobs.append(run)
+            continue
+        key = (*(getattr(run.config, f) for f in SHARED), state)
+        groups.setdefault(key, []).append(run)
+    for members in groups.values():
+        for i in range(0, len(members), size):
+            chunk = tuple(members[i : i + size])
+            jobs.append(chunk[0] if len(chunk) == 1 else Pack(chunk))
+    return jobs
+
+
 def usable_cpus() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
-def inspect(run: Run) -> RunState:
-    """Where ``run`` stands on disk; ``ValueError`` when its directory holds a different run."""
+def inspect(job: Job) -> RunState:
+    """Where ``job`` stands on disk; ``ValueError`` when a directory holds a different run. A
+    pack is done when all its members are, else where its unfinished members stand."""
+    if isinstance(job, Pack):
+        states = [inspect(r) for r in job.members]
+        left = [s for s in states if s.status != "done"]
+        return left[0] if left else states[0]
+    run = job
     path = run.dir / layout.CONFIG
     if not path.exists():
         return RunState("new", 0)
@@ -102,7 +165,7 @@ def inspect(run: Run) -> RunState:
     return RunState("new", 0)
 
 
-def latest_step(run: Run) -> int:
+def latest_step(run: Job) -> int:
     """The last logged step of a running run (from ``metrics.csv``; 0 before the first row)."""
     try:
         with (run.dir / "metrics.csv").open("rb") as f:
@@ -114,7 +177,10 @@ def latest_step(run: Run) -> int:
         return 0
 
 
-def _command(run: Run) -> list[str]:
+def _command(job: Job, log: Path) -> list[str]:
+    if isinstance(job, Pack):
+        return _ensemble_command(job, log)
+    run = job
     state = inspect(run)
     base = [sys.executable, "-m", "fgsf.cli", "train"]
     if state.status == "resumable":
@@ -124,16 +190,28 @@ def _command(run: Run) -> list[str]:
     return [*base, *to_flags(run.config)]
 
 
+def _ensemble_command(job: Pack, log: Path) -> list[str]:
+    """``fgsf ensemble`` for the pack's unfinished members, listed in a file beside its log;
+    it resumes them when they all hold checkpoints (a pack's members are at one state)."""
+    members = [r for r in job.members if inspect(r).status != "done"]
+    for run in members:
+        if inspect(run).status == "new" and run.dir.exists():
+            shutil.rmtree(run.dir)  # no checkpoint: nothing a fresh start would not rewrite
+    listing = log.with_suffix(".members.json")
+    listing.write_text(json.dumps([json.loads(r.config.to_json()) for r in members], indent=1))
+    return [sys.executable, "-m", "fgsf.cli", "ensemble", "--members", str(listing)]
+
+
 def _error_of(log: Path, start: int) -> str:
     """The attempt's ``fgsf train: error`` line, else its last non-empty line."""
     with log.open("rb") as f:
         f.seek(start)
         lines = [ln.strip() for ln in f.read().decode(errors="replace").splitlines() if ln.strip()]
-    errors = [ln for ln in lines if ln.startswith("fgsf train: error")]
+    errors = [ln for ln in lines if ln.startswith(("fgsf train: error", "fgsf ensemble: error"))]
     return (errors or lines or ["(no output)"])[-1][:500]
 
 
-def execute(run: Run, log: Path, threads: int, stop: threading.Event | None = None) -> Outcome:
+def execute(run: Job, log: Path, threads: int, stop: threading.Event | None = None) -> Outcome:
     """Runs (or resumes) ``run`` to its steps in a child process; blocks until it exits.
 
     The child gets its own session so that a terminal's Ctrl-C reaches it only through us,
@@ -148,7 +226,7 @@ def execute(run: Run, log: Path, threads: int, stop: threading.Event | None = No
         return Outcome(run.name, -1, False, f"{type(e).__name__}: {e}", time.monotonic() - t0)
 
 
-def _execute(run: Run, log: Path, threads: int, stop: threading.Event | None, t0: float) -> Outcome:
+def _execute(run: Job, log: Path, threads: int, stop: threading.Event | None, t0: float) -> Outcome:
     log.parent.mkdir(parents=True, exist_ok=True)
     env = {
         **os.environ,
@@ -159,7 +237,7 @@ def _execute(run: Run, log: Path, threads: int, stop: threading.Event | None, t0
     }
     with log.open("ab") as out:
         start = out.tell()
-        argv = _command(run)
+        argv = _command(run, log)
         out.write(f"== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(argv)}\n".encode())
         out.flush()
         proc = subprocess.Popen(
@@ -185,7 +263,7 @@ def _execute(run: Run, log: Path, threads: int, stop: threading.Event | None, t0
 class Backend(Protocol):
     slots: int
 
-    def submit(self, run: Run, log: Path) -> Any: ...
+    def submit(self, run: Job, log: Path) -> Any: ...
 
     def wait(self, timeout: float) -> list[tuple[Any, Outcome]]: ...
 
@@ -203,7 +281,7 @@ class LocalBackend:
         self.stop = threading.Event()
         self.pending: set[cf.Future[Outcome]] = set()
 
-    def submit(self, run: Run, log: Path) -> cf.Future[Outcome]:
+    def submit(self, run: Job, log: Path) -> cf.Future[Outcome]:
         future = self.pool.submit(execute, run, log, self.threads, self.stop)
         self.pending.add(future)
         return future
@@ -273,7 +351,7 @@ class RayBackend:
         self.threads = threads
         self.pending: list[Any] = []
 
-    def submit(self, run: Run, log: Path) -> Any:
+    def submit(self, run: Job, log: Path) -> Any:
         ref = self.task.remote(run, log, self.threads)
         self.pending.append(ref)
         return ref
@@ -312,7 +390,7 @@ def _sigterm_as_interrupt(_signum: int, _frame: object) -> None:
 
 
 def run_study(
-    runs: list[Run],
+    runs: list[Job],
     root: Path,
     backend: Backend,
     *,
@@ -320,7 +398,8 @@ def run_study(
     progress: bool | None = None,
     on_event: Callable[[str], None] | None = None,
 ) -> dict[str, Outcome]:
-    """Brings every run of ``runs`` to its steps; returns the final failed outcomes by run name.
+    """Brings every job of ``runs`` (runs, or packs of them) to its steps; returns the final
+    failed outcomes by job name. Counts and progress are in runs and their steps.
 
     Raises :class:`StudyInterrupted` on Ctrl-C/SIGTERM after the running runs checkpointed.
     """
@@ -328,14 +407,18 @@ def run_study(
 
     states = {r.name: inspect(r) for r in runs}  # every conflict is reported before any start
     todo = collections.deque(r for r in runs if states[r.name].status != "done")
-    tally = Tally(done=len(runs) - len(todo), queued=len(todo))
-    total = sum(r.config.steps for r in runs)
+    size = {r.name: len(runs_of(r)) for r in runs}
+    count = sum(size.values())
+    queued = sum(size[r.name] for r in todo)
+    tally = Tally(done=count - queued, queued=queued)
+    total = sum(r.config.steps * size[r.name] for r in runs)
     baseline = {
-        r.name: (r.config.steps if states[r.name].status == "done" else states[r.name].step)
+        r.name: size[r.name]
+        * (r.config.steps if states[r.name].status == "done" else states[r.name].step)
         for r in runs
     }
     attempts: collections.Counter[str] = collections.Counter()
-    running: dict[Any, Run] = {}
+    running: dict[Any, Job] = {}
     failed: dict[str, Outcome] = {}
     bar = tqdm(
         total=total,
@@ -351,20 +434,21 @@ def run_study(
     def show() -> None:
         now = dict(baseline)
         for run in running.values():
-            now[run.name] = max(now[run.name], latest_step(run))
+            now[run.name] = max(now[run.name], size[run.name] * latest_step(run))
         bar.update(sum(now.values()) - bar.n)
         bar.set_postfix_str(
-            f"runs {tally.done}/{len(runs)} done, {tally.running} running, "
+            f"runs {tally.done}/{count} done, {tally.running} running, "
             f"{tally.failed} failed, {tally.queued} queued"
         )
 
     def finished(item: Iterable[tuple[Any, Outcome]]) -> None:
         for handle, outcome in item:
             run = running.pop(handle)
-            tally.running -= 1
+            n = size[run.name]
+            tally.running -= n
             if outcome.ok:
-                tally.done += 1
-                baseline[run.name] = run.config.steps
+                tally.done += n
+                baseline[run.name] = n * run.config.steps
                 say(f"done    {run.name} ({outcome.seconds:.0f} s)")
                 continue
             if outcome.interrupted:
@@ -373,9 +457,9 @@ def run_study(
             if attempts[run.name] <= retries:
                 say(f"retry   {run.name}: exit {outcome.returncode}: {outcome.error}")
                 todo.append(run)
-                tally.queued += 1
+                tally.queued += n
             else:
-                tally.failed += 1
+                tally.failed += n
                 failed[run.name] = outcome
                 say(
                     f"FAILED  {run.name}: exit {outcome.returncode}: {outcome.error} "
@@ -389,15 +473,15 @@ def run_study(
                 run = todo.popleft()
                 attempts[run.name] += 1
                 running[backend.submit(run, _log_path(root, run))] = run
-                tally.queued -= 1
-                tally.running += 1
+                tally.queued -= size[run.name]
+                tally.running += size[run.name]
             finished(backend.wait(1.0))
             show()
     except KeyboardInterrupt:
         say(f"stopping: checkpointing {len(running)} running runs ...")
         finished(backend.interrupt())
         raise StudyInterrupted(
-            f"stopped with {tally.done}/{len(runs)} runs done; rerun the same command to continue"
+            f"stopped with {tally.done}/{count} runs done; rerun the same command to continue"
         ) from None
     finally:
         signal.signal(signal.SIGTERM, previous)
@@ -406,7 +490,7 @@ def run_study(
     return failed
 
 
-def _log_path(root: Path, run: Run) -> Path:
+def _log_path(root: Path, run: Job) -> Path:
     return root / "logs" / (run.name.replace("/", "__") + ".log")
 
 
