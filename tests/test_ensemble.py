@@ -275,3 +275,23 @@ def test_replay_of_each_member_is_its_own():
     stacked = Batch(*(torch.stack(f) for f in zip(*rows)))
     assert stacked.obs.shape == (2, 4, 2)
     assert torch.equal(stacked.reward[1], torch.ones(4))
+
+
+def test_a_study_packs_what_can_share_an_ensemble_evenly(tmp_path):
+    from fgsf.study.runner import Pack, pack
+    from fgsf.study.spec import Run
+
+    def run(task="cartpole-balance", seed=0, **kw):
+        cfg = TrainConfig(**{**TINY, "task": task, "seed": seed, "out": str(tmp_path), **kw})
+        return Run("default", cfg)
+
+    runs = [run(seed=s) for s in range(5)]
+    runs += [run(task="pendulum-swingup", seed=s) for s in range(2)]
+    runs += [run(seed=9, prime_updates=10), run(seed=10, hidden=(64, 64))]
+    jobs = pack(runs, 3)
+    sizes = [j.size if isinstance(j, Pack) else 1 for j in jobs]
+    assert sorted(sizes) == [1, 1, 2, 2, 3]  # 5 → 3 + 2, pendulum 2, primed and 64×64 alone
+    assert sum(sizes) == len(runs)
+    packed = [r.config.seed for j in jobs if isinstance(j, Pack) for r in j.members][:5]
+    assert packed == [0, 1, 2, 3, 4]  # study order
+    assert pack(runs, 1) == runs

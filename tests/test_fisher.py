@@ -9,7 +9,7 @@ from torch import nn
 from fgsf.fisher import LayerTape, sum_grad_squared
 from fgsf.rl.config import TrainConfig
 from fgsf.rl.replay import Batch
-from fgsf.rl.sac import SAC
+from fgsf.rl.sac import SAC, critic_output_grads
 
 
 def reference(model: nn.Module, inputs: tuple, per_sample_loss) -> torch.Tensor:
@@ -117,7 +117,7 @@ def test_sac_critic_and_actor_fisher_match_their_definitions(kind):
     critic, actor = agent.critic.module, agent.actor.module
     q1, q2 = critic(batch.obs, batch.action)
     _, _, u, _, _ = actor.sample(batch.obs)
-    g1, g2 = agent._critic_output_grads(q1, q2, y, kind)
+    g1, g2 = critic_output_grads(q1, q2, y, kind)
     want = reference(critic, (batch.obs, batch.action), lambda out: out[0] * g1 + out[1] * g2) / B
     assert_close(critic_f, want)
 

@@ -336,6 +336,13 @@ def _dry_run(runs: list[Run], args: argparse.Namespace) -> None:
         )
         + " (measured here on the CPU; see fgsf.study.estimate)"
     )
+    if args.ensemble > 1:
+        jobs = runner.pack(runs, args.ensemble)
+        packs = [j for j in jobs if isinstance(j, runner.Pack)]
+        print(
+            f"--ensemble {args.ensemble}: {len(jobs)} processes, "
+            f"{sum(p.size for p in packs)} runs in {len(packs)} ensembles"
+        )
 
 
 def _hours(seconds: float) -> str:

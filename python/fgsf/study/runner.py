@@ -105,8 +105,8 @@ def runs_of(job: Job) -> tuple[Run, ...]:
 
 def pack(runs: list[Run], size: int) -> list[Job]:
     """``runs`` with those that can share an ensemble (same shared settings, no priming, at
-    the same state on disk) grouped into packs of up to ``size``, in study order; the rest,
-    and groups of one, stay single runs."""
+    the same state on disk) grouped into as few packs of at most ``size`` as they fit in, of
+    sizes as even as possible, in study order; the rest, and packs of one, stay single runs."""
     from fgsf.rl.ensemble_train import SHARED
 
     groups: dict[tuple[Any, ...], list[Run]] = {}
@@ -119,8 +119,9 @@ def pack(runs: list[Run], size: int) -> list[Job]:
         key = (*(getattr(run.config, f) for f in SHARED), state)
         groups.setdefault(key, []).append(run)
     for members in groups.values():
-        for i in range(0, len(members), size):
-            chunk = tuple(members[i : i + size])
+        count = -(-len(members) // size)  # as few packs as fit, as even as they can be
+        for i in range(count):
+            chunk = tuple(members[i * len(members) // count : (i + 1) * len(members) // count])
             jobs.append(chunk[0] if len(chunk) == 1 else Pack(chunk))
     return jobs
 
