@@ -279,6 +279,25 @@ fn scrub_<'py>(
     seed: u64,
     stats: bool,
 ) -> PyResult<(f64, PyStats<'py>)> {
+    let req = Request {
+        opts: options(lam, sigma, damping, power, max_std, relative),
+        segments: &segments,
+        seed,
+        stats,
+    };
+    let out = with_scrub_buffers(params, grads_sq, |p, g| {
+        on_pool(py, |par| scrub::scrub_with(p, g, &req, par))
+    })?;
+    Ok(py_scrubbed(py, out))
+}
+
+/// Checks `params` (optional, written) and `grads_sq` (read) as a scrub's buffers, and runs
+/// `scrub` on their slices.
+fn with_scrub_buffers<T>(
+    params: Option<&Bound<'_, PyAny>>,
+    grads_sq: &Bound<'_, PyAny>,
+    scrub: impl FnOnce(Option<&mut [f32]>, &[f32]) -> PyResult<T>,
+) -> PyResult<T> {
     let g = as_array(grads_sq, "grads_sq")?;
     let p = params.map(|p| as_array(p, "params")).transpose()?;
     if let Some(p) = p {
@@ -291,14 +310,7 @@ fn scrub_<'py>(
         .map(|p| contiguous(p.as_slice_mut(), "params"))
         .transpose()?;
     let g = contiguous(g.as_slice(), "grads_sq")?;
-    let req = Request {
-        opts: options(lam, sigma, damping, power, max_std, relative),
-        segments: &segments,
-        seed,
-        stats,
-    };
-    let out = on_pool(py, |par| scrub::scrub_with(p, g, &req, par))?;
-    Ok(py_scrubbed(py, out))
+    scrub(p, g)
 }
 
 /// [`scrub_`] on the `len(lams)` equal rows of `params` and `grads_sq` (flat views of `[K, P]`
@@ -330,18 +342,6 @@ fn scrub_rows_<'py>(
             lams.len()
         )));
     }
-    let g = as_array(grads_sq, "grads_sq")?;
-    let p = params.map(|p| as_array(p, "params")).transpose()?;
-    if let Some(p) = p {
-        check_disjoint(&[(p, "params"), (g, "grads_sq")])?;
-    }
-    let mut p = p.map(|p| writable(p, "params")).transpose()?;
-    let g = readable(g, "grads_sq")?;
-    let p = p
-        .as_mut()
-        .map(|p| contiguous(p.as_slice_mut(), "params"))
-        .transpose()?;
-    let g = contiguous(g.as_slice(), "grads_sq")?;
     let reqs: Vec<Request<'_>> = lams
         .iter()
         .zip(&seeds)
@@ -352,7 +352,9 @@ fn scrub_rows_<'py>(
             stats,
         })
         .collect();
-    let out = on_pool(py, |par| scrub::scrub_rows(p, g, &reqs, par))?;
+    let out = with_scrub_buffers(params, grads_sq, |p, g| {
+        on_pool(py, |par| scrub::scrub_rows(p, g, &reqs, par))
+    })?;
     Ok(out.into_iter().map(|s| py_scrubbed(py, s)).collect())
 }
 

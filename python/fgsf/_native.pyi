@@ -17,6 +17,7 @@ __all__ = [
     "manual_seed",
     "next_seed",
     "scrub_",
+    "scrub_rows_",
     "set_num_threads",
     "set_rng_state",
     "simd_backend",

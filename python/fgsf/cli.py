@@ -25,6 +25,15 @@ if TYPE_CHECKING:  # the study modules load only for the commands that use them
 __all__ = ["main"]
 
 
+def _progress_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="show a progress bar (default: when stderr is a terminal)",
+    )
+
+
 def _train_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "train",
@@ -39,12 +48,7 @@ def _train_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         help="continue the run in RUN_DIR from its last checkpoint (only --steps may "
         "change, to extend it)",
     )
-    p.add_argument(
-        "--progress",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="show a progress bar (default: when stderr is a terminal)",
-    )
+    _progress_flag(p)
     add_arguments(p)
     p.set_defaults(run=_train)
 
@@ -123,12 +127,7 @@ def _ensemble_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -
         metavar="FILE.json",
         help="a JSON list of the members' configs (config.json's fields) instead",
     )
-    p.add_argument(
-        "--progress",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="show a progress bar (default: when stderr is a terminal)",
-    )
+    _progress_flag(p)
     add_arguments(p, skip=("seed", "method"))
     p.set_defaults(run=_ensemble)
 
