@@ -114,9 +114,8 @@ def test_a_member_starts_and_scrubs_as_the_single_run_of_its_seed(tmp_path):
             assert not torch.equal(changed, ensemble.members[0].agent.networks[name].flat.params)
             assert torch.equal(changed, net.flat.params), name
     finally:
-        ensemble._release(ensemble.members)
-        alone.lock.release()
-        alone.log.close()
+        for trainer in (*ensemble.members, alone):
+            trainer.close()
 
 
 def _rows(trainer: EnsembleTrainer, k: int) -> list[torch.Tensor]:

@@ -146,10 +146,14 @@ def save(
     return path
 
 
+def _existing(folder: Path) -> list[Entry]:
+    """The indexed checkpoints whose files exist, newest first."""
+    return [e for e in _index(folder) if (folder / str(e["file"])).exists()]
+
+
 def steps(run_dir: Path) -> list[int]:
     """The steps of the indexed checkpoints whose files exist, newest first."""
-    folder = run_dir / "checkpoints"
-    return [int(e["step"]) for e in _index(folder) if (folder / str(e["file"])).exists()]
+    return [int(e["step"]) for e in _existing(run_dir / "checkpoints")]
 
 
 def load_latest(
@@ -158,7 +162,7 @@ def load_latest(
     """The newest checkpoint whose file exists (of ``step``, if given), verified; raises
     :class:`CheckpointError`."""
     folder = run_dir / "checkpoints"
-    entries = [e for e in _index(folder) if (folder / str(e["file"])).exists()]
+    entries = _existing(folder)
     if step is not None:
         entries = [e for e in entries if int(e["step"]) == step]
     if not entries:

@@ -194,7 +194,8 @@ class EnsembleTrainer:
             for k, cfg in enumerate(cfgs):
                 self.members.append(Member(cfg, k, self._build, step))
         except BaseException:
-            self._release(self.members)
+            for m in self.members:
+                m.close()
             raise
         self.generators = Generators(self.device)
         if step is None:  # the update's own stream, from every member's seed
@@ -217,19 +218,13 @@ class EnsembleTrainer:
             self.sac = EnsembleSAC(self.size, obs_dim, act_dim, cfg, self.device)
         return self.sac
 
-    @staticmethod
-    def _release(members: list[Member]) -> None:
-        for m in members:
-            m.log.close()
-            m.lock.release()
-
     # --- the loop -------------------------------------------------------------------------
 
     def _stop(self, member: Member, error: TrainingDiverged) -> None:
         """Stops a diverged member: its directory keeps its last good checkpoint."""
         self.live.remove(member)
         self.diverged[member.run_dir] = str(error)
-        self._release([member])
+        member.close()
 
     def _update(self, *, logged: bool) -> None:
         """One batched update of every member, then each live member's intervention."""
@@ -310,6 +305,7 @@ class EnsembleTrainer:
             return summaries
         finally:
             bar.close()
-            self._release(self.live)
+            for m in self.live:
+                m.close()
             for s, h in handlers.items():
                 signal.signal(s, h)

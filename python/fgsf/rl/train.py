@@ -391,6 +391,11 @@ class Trainer:
     def _checkpoint_due(self) -> bool:
         return self.state.step % self.cfg.checkpoint_every == 0 or self._stop_signal is not None
 
+    def close(self) -> None:
+        """Closes the metrics log and lets go of the run directory's lock."""
+        self.log.close()
+        self.lock.release()
+
     def _finish(self) -> dict[str, Any]:
         """The last checkpoint (unless one of this step exists) and ``summary.json``."""
         if (
@@ -433,8 +438,7 @@ class Trainer:
             return self._finish()
         finally:
             bar.close()
-            self.log.close()
-            self.lock.release()
+            self.close()
             for s, h in handlers.items():
                 signal.signal(s, h)
 

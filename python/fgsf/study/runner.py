@@ -194,9 +194,10 @@ def _command(job: Job, log: Path) -> list[str]:
 def _ensemble_command(job: Pack, log: Path) -> list[str]:
     """``fgsf ensemble`` for the pack's unfinished members, listed in a file beside its log;
     it resumes them when they all hold checkpoints (a pack's members are at one state)."""
-    members = [r for r in job.members if inspect(r).status != "done"]
+    states = {r.name: inspect(r).status for r in job.members}
+    members = [r for r in job.members if states[r.name] != "done"]
     for run in members:
-        if inspect(run).status == "new" and run.dir.exists():
+        if states[run.name] == "new" and run.dir.exists():
             shutil.rmtree(run.dir)  # no checkpoint: nothing a fresh start would not rewrite
     listing = log.with_suffix(".members.json")
     listing.write_text(json.dumps([json.loads(r.config.to_json()) for r in members], indent=1))
