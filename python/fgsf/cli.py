@@ -1,8 +1,8 @@
 """The ``fgsf`` command.
 
 - ``fgsf train`` runs (or resumes) one training run;
-- ``fgsf ensemble`` trains several runs of one task as one batched model
-  (:mod:`fgsf.rl.ensemble_train`);
+- ``fgsf ensemble`` trains several runs of one task as one batched model; both are the one
+  loop of :mod:`fgsf.rl.train`, with one exit-code rule (:func:`fgsf.rl.train.exit_code`);
 - ``fgsf study`` runs a grid of them (:mod:`fgsf.study.spec`, :mod:`fgsf.study.runner`);
 - ``fgsf report`` and ``fgsf plot`` turn a study directory into tables and figures.
 """
@@ -13,6 +13,7 @@ import argparse
 import dataclasses
 import sys
 from pathlib import Path
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from fgsf.rl import layout
@@ -83,30 +84,45 @@ def _resumed_config(args: argparse.Namespace) -> TrainConfig:
 
 
 def _train(args: argparse.Namespace) -> int:
+    return _run_trainer(
+        "fgsf train",
+        lambda: [_resumed_config(args) if args.resume else from_arguments(args)],
+        resume=args.resume is not None,
+        progress=args.progress,
+    )
+
+
+def _run_trainer(
+    command: str,
+    configs: Callable[[], list[TrainConfig]],
+    *,
+    resume: bool | None,
+    progress: bool | None,
+) -> int:
+    """Sets up and runs the one training loop; what ``fgsf train`` and ``fgsf ensemble`` do."""
     from fgsf.rl.checkpoint import CheckpointError
     from fgsf.rl.process import DirectoryLocked, die_with_parent
-    from fgsf.rl.train import RunInterrupted, Trainer, TrainingDiverged
+    from fgsf.rl.train import RunInterrupted, Trainer, exit_code
 
     die_with_parent()
     try:
-        cfg = _resumed_config(args) if args.resume else from_arguments(args)
-        trainer = Trainer(cfg, resume=args.resume is not None, progress=args.progress)
+        trainer = Trainer(configs(), resume=resume, progress=progress)
     except (ValueError, FileExistsError, CheckpointError, DirectoryLocked) as e:
-        print(f"fgsf train: error: {e}", file=sys.stderr)
+        print(f"{command}: error: {e}", file=sys.stderr)
         return 2
     try:
-        summary = trainer.run()
+        summaries = trainer.run()
     except RunInterrupted as e:
-        print(f"fgsf train: {e}", file=sys.stderr)
-        return 128 + e.signum
-    except TrainingDiverged as e:
-        print(f"fgsf train: error: {e}", file=sys.stderr)
-        return 1
-    print(
-        f"{cfg.run_dir()}: {summary['steps']} steps, final eval return "
-        f"{summary['final_eval_return']:.1f}"
-    )
-    return 0
+        print(f"{command}: {e}", file=sys.stderr)
+        return exit_code(e, bool(trainer.diverged))
+    for run_dir, summary in summaries.items():
+        print(
+            f"{run_dir}: {summary['steps']} steps, final eval return "
+            f"{summary['final_eval_return']:.1f}"
+        )
+    for run_dir, error in trainer.diverged.items():
+        print(f"{command}: error: {run_dir} stopped: {error}", file=sys.stderr)
+    return exit_code(None, bool(trainer.diverged))
 
 
 def _ensemble_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -151,29 +167,9 @@ def _ensemble_members(args: argparse.Namespace) -> list[TrainConfig]:
 
 
 def _ensemble(args: argparse.Namespace) -> int:
-    from fgsf.rl.checkpoint import CheckpointError
-    from fgsf.rl.ensemble_train import EnsembleInterrupted, EnsembleTrainer
-    from fgsf.rl.process import DirectoryLocked, die_with_parent
-
-    die_with_parent()
-    try:
-        trainer = EnsembleTrainer(_ensemble_members(args), progress=args.progress)
-    except (ValueError, FileExistsError, CheckpointError, DirectoryLocked) as e:
-        print(f"fgsf ensemble: error: {e}", file=sys.stderr)
-        return 2
-    try:
-        summaries = trainer.run()
-    except EnsembleInterrupted as e:
-        print(f"fgsf ensemble: {e}", file=sys.stderr)
-        return 130
-    for run_dir, summary in summaries.items():
-        print(
-            f"{run_dir}: {summary['steps']} steps, final eval return "
-            f"{summary['final_eval_return']:.1f}"
-        )
-    for run_dir, error in trainer.diverged.items():
-        print(f"fgsf ensemble: error: {run_dir} stopped: {error}", file=sys.stderr)
-    return 1 if trainer.diverged else 0
+    return _run_trainer(
+        "fgsf ensemble", lambda: _ensemble_members(args), resume=None, progress=args.progress
+    )
 
 
 def _study_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

@@ -5,7 +5,7 @@ fsynced and renamed into place; then ``LATEST.json`` (the newest few files with 
 written the same way) points at it. Loading checks the hash and uses
 ``torch.load(weights_only=True)``, which admits tensors and plain containers only, so a run
 directory from someone else cannot run code. A damaged newest checkpoint is an error naming it;
-the previous one is kept on disk, and deleting the damaged file resumes from it.
+the previous one is kept on disk, and a resume falls back to it (:func:`fgsf.rl.train.load_checkpoints`).
 """
 
 from __future__ import annotations
@@ -26,10 +26,11 @@ import fgsf
 __all__ = [
     "FORMAT",
     "CheckpointError",
+    "CorruptedCheckpoint",
     "capture_rng",
     "has_checkpoint",
     "latest_step",
-    "load_latest",
+    "load",
     "restore_rng",
     "save",
     "steps",
@@ -38,13 +39,19 @@ __all__ = [
 KEEP = 2
 # The payload's "format" field. 2: scrub diagnostics and squared step norms in the loop state,
 # a fresh probe per metrics row; 3: the priming count in the loop state and the ``priming``
-# metrics column. A checkpoint of another format is refused, not misread.
-FORMAT = "fgsf-train-3"
+# metrics column; 4: one learner for one run and for K (the critic one twin-critic row, one Adam
+# with per-element ages, the agent's own update generator). A checkpoint of another format is
+# refused, not misread.
+FORMAT = "fgsf-train-4"
 _INDEX = "LATEST.json"
 
 
 class CheckpointError(RuntimeError):
     """A checkpoint is missing, truncated, corrupted or not a fgsf checkpoint."""
+
+
+class CorruptedCheckpoint(CheckpointError):
+    """A checkpoint's file does not match its recorded hash, or cannot be read."""
 
 
 def _sha256(path: Path) -> str:
@@ -156,11 +163,11 @@ def steps(run_dir: Path) -> list[int]:
     return [int(e["step"]) for e in _existing(run_dir / "checkpoints")]
 
 
-def load_latest(
+def load(
     run_dir: Path, map_location: str | torch.device = "cpu", *, step: int | None = None
 ) -> dict[str, Any]:
     """The newest checkpoint whose file exists (of ``step``, if given), verified; raises
-    :class:`CheckpointError`."""
+    :class:`CorruptedCheckpoint` for a damaged file, :class:`CheckpointError` otherwise."""
     folder = run_dir / "checkpoints"
     entries = _existing(folder)
     if step is not None:
@@ -169,28 +176,17 @@ def load_latest(
         raise CheckpointError(
             f"no checkpoint in {folder}" + ("" if step is None else f" of step {step}")
         )
-    entry, previous = entries[0], entries[1:]
-    path = folder / str(entry["file"])
-    hint = (
-        (
-            f"; the previous checkpoint {folder / str(previous[0]['file'])} "
-            f"(step {previous[0]['step']}) is intact: delete {path} to resume from it"
-        )
-        if previous
-        else ""
-    )
-    if _sha256(path) != entry["sha256"]:
-        raise CheckpointError(
-            f"checkpoint {path} is corrupted or truncated (SHA-256 mismatch){hint}"
-        )
+    path = folder / str(entries[0]["file"])
+    if _sha256(path) != entries[0]["sha256"]:
+        raise CorruptedCheckpoint(f"checkpoint {path} is corrupted or truncated (SHA-256 mismatch)")
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:
-        raise CheckpointError(f"checkpoint {path} cannot be read: {e}{hint}") from e
+        raise CorruptedCheckpoint(f"checkpoint {path} cannot be read: {e}") from e
     if not isinstance(payload, dict) or not str(payload.get("format", "")).startswith(
         "fgsf-train-"
     ):
-        raise CheckpointError(f"{path} is not a fgsf training checkpoint{hint}")
+        raise CheckpointError(f"{path} is not a fgsf training checkpoint")
     if payload["format"] != FORMAT:
         raise CheckpointError(
             f"{path} was written by another version of fgsf (checkpoint format "

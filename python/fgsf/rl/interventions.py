@@ -40,7 +40,7 @@ from fgsf.kernels import ScrubStats
 from fgsf.kronecker import KroneckerFisher
 from fgsf.rl.config import TrainConfig
 from fgsf.rl.metrics import SCRUB_COLUMNS
-from fgsf.rl.networks import BaseNetwork
+from fgsf.rl.networks import Network
 from fgsf.rl.sac import Agent, FisherRequest, UpdateResult
 from fgsf.rl.schedule import make_schedule
 
@@ -131,7 +131,7 @@ class _Periodic(Intervention):
         self.last: dict[str, dict[str, float]] = {}
         self.energy = dict.fromkeys(NETWORKS, 0.0)
 
-    def _networks(self, agent: Agent) -> dict[str, BaseNetwork]:
+    def _networks(self, agent: Agent) -> dict[str, Network]:
         return {
             name: net for name, net in agent.networks.items() if self.cfg.scrub in ("both", name)
         }
@@ -214,7 +214,7 @@ class FisherScrub(_Periodic):
     def fisher(self, agent: Agent, result: UpdateResult) -> Fishers:
         return {} if self._kfac else super().fisher(agent, result)  # K-FAC uses the layers
 
-    def _kronecker(self, net: BaseNetwork, name: str) -> KroneckerFisher:
+    def _kronecker(self, net: Network, name: str) -> KroneckerFisher:
         if name not in self.kfac:
             kf = KroneckerFisher(
                 net.module, decay=self.cfg.kfac_decay, refresh_every=self.cfg.kfac_every
@@ -280,7 +280,7 @@ class GaussianNoise(_Periodic):
     def wants_fisher(self, update_index: int) -> FisherRequest:
         return self._request(self.matched and self._due(update_index))
 
-    def _std(self, name: str, net: BaseNetwork, fishers: Fishers) -> float:
+    def _std(self, name: str, net: Network, fishers: Fishers) -> float:
         flat = net.flat
         if self.matched:  # the fgsf scrub's expected energy, spread evenly over the weights
             assert name in fishers, f"the update has no {name} Fisher"

@@ -1,24 +1,28 @@
-"""SAC's networks: a tanh-Gaussian actor and twin Q critics, plain MLPs of nn.Linear and ReLU,
-each trained as one :class:`Network` (module, flat buffer, optimiser, optional target).
+"""SAC's networks: a tanh-Gaussian actor and twin Q critics, plain MLPs of nn.Linear and ReLU.
 
-Only ``nn.Linear`` carries parameters, so the per-sample Fisher rule of :mod:`fgsf.fisher`
-covers them exactly, and ReLU outputs are what the dormant-neuron diagnostic reads.
+Every network of K members is stored once, member-major (:class:`NetworkRows`: weights
+``[K, P]``, the Polyak target's, one :class:`~fgsf.rl.adam.RowAdam`), and member k sees it as
+a :class:`Network`: a module whose parameters are views of row k, laid out as
+``module.parameters()``. Acting, the per-sample Fisher (:mod:`fgsf.fisher`), the diagnostics and
+every intervention work on that module; the batched update (:mod:`fgsf.rl.sac`) works on the
+rows. Only ``nn.Linear`` carries parameters, so the Fisher rule covers them exactly, and ReLU
+outputs are what the dormant-neuron diagnostic reads.
 """
 
 from __future__ import annotations
 
-import abc
 import math
-from typing import Any, Generic, TypeVar
+from collections.abc import Sequence
+from typing import Generic, TypeVar
 
 import torch
 from torch import nn
 
 from fgsf.fisher import LayerGrad, LayerTape
-from fgsf.flat import FlatParameters, flatten_parameters
-from fgsf.rl.metrics import layer_gaussians, weight_kl
+from fgsf.flat import FlatParameters, flatten_parameters, parameter_offsets
+from fgsf.rl.adam import RowAdam
 
-__all__ = ["Actor", "BaseNetwork", "Network", "TwinCritic", "mlp"]
+__all__ = ["Actor", "Network", "NetworkRows", "TwinCritic", "mlp"]
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
@@ -60,19 +64,21 @@ class Actor(nn.Module):
     def sample(
         self, obs: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """A reparameterised action with its log-probability.
+        """A reparameterised action with its log-probability, its noise from torch's generator.
 
         Returns ``(action, log_prob, u, mean, log_std)``: ``u`` is the pre-tanh sample, which
         the actor's Fisher needs.
         """
-        return self.sample_from(*self(obs))
+        mean, log_std = self(obs)
+        return self.sample_from(mean, log_std, torch.randn_like(mean))
 
     @classmethod
     def sample_from(
-        cls, mean: torch.Tensor, log_std: torch.Tensor
+        cls, mean: torch.Tensor, log_std: torch.Tensor, eps: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """:meth:`sample` given the policy's ``mean`` and ``log_std`` (of any batch shape)."""
-        u = mean + torch.exp(log_std) * torch.randn_like(mean)
+        """:meth:`sample` given the policy's ``mean`` and ``log_std`` (of any batch shape) and
+        the standard normal noise ``eps`` of their shape."""
+        u = mean + torch.exp(log_std) * eps
         action = torch.tanh(u)
         # log|d tanh(u)/du| = 2 (log 2 - u - softplus(-2u)), stable for large |u|.
         log_det = (2.0 * (math.log(2.0) - u - nn.functional.softplus(-2.0 * u))).sum(-1)
@@ -92,6 +98,11 @@ class TwinCritic(nn.Module):
         return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
 
 
+    # The critic axis: Q1's parameters then Q2's, equal in shape, so a member's row is
+    # ``[2, P / 2]`` and both critics run as one batched MLP.
+    HEADS = 2
+
+
 M = TypeVar("M", bound=nn.Module)
 
 
@@ -99,96 +110,171 @@ def _linears(module: nn.Module) -> list[nn.Linear]:
     return [m for m in module.modules() if isinstance(m, nn.Linear)]
 
 
-class BaseNetwork(abc.ABC, Generic[M]):
-    """What an intervention sees of a network: its module, flat parameter buffer, the tape that
-    records its layers for the Fisher, and (for the critic) its Polyak target.
+class BatchTape:
+    """The layer inputs and pre-activation outputs of one batched forward (:meth:`NetworkRows.mlp`),
+    from which each member's :class:`~fgsf.fisher.LayerGrad` list is cut."""
 
-    :class:`Network` adds a single run's Adam optimiser; an ensemble member's network
-    (:class:`fgsf.rl.ensemble.MemberNetwork`) is the same view onto row k of the ensemble's
-    buffers, which the ensemble steps.
-    """
+    def __init__(self) -> None:
+        self.inputs: list[torch.Tensor] = []
+        self.outputs: list[torch.Tensor] = []
+
+    def grads(
+        self, outputs: Sequence[torch.Tensor], grad_outputs: Sequence[torch.Tensor]
+    ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Each layer's ``(inputs [B, N, in], per-sample output gradients [B, N, out])``."""
+        deltas = torch.autograd.grad(
+            list(outputs), self.outputs, list(grad_outputs), retain_graph=True
+        )
+        return [(a.detach(), d) for a, d in zip(self.inputs, deltas, strict=True)]
+
+
+class NetworkRows:
+    """One network of all K members: weights ``[K, P]`` (the autograd leaf), their Adam, and
+    the Polyak target's ``[K, P]`` when the network has one. ``template`` gives the layout;
+    a network of ``heads`` equal MLPs side by side (the twin critic) runs as ``K · heads``."""
 
     def __init__(
         self,
-        module: M,
-        target: M | None,
-        out: torch.Tensor | None = None,
-        target_out: torch.Tensor | None = None,
+        template: nn.Module,
+        members: int,
+        lr: float,
+        *,
+        target: bool,
+        heads: int,
+        device: torch.device,
     ) -> None:
-        self.module = module
+        _, numel = parameter_offsets(template)
+        self.members, self.heads = members, heads
+        self.params = torch.zeros(members, numel, device=device, requires_grad=True)
+        self.target = torch.zeros(members, numel, device=device) if target else None
+        self.adam = RowAdam((members, numel), lr, device)
+        head = list(template.parameters())[: len(list(template.parameters())) // heads]
+        self._shapes = [p.shape for p in head]
+        self._sizes = [p.numel() for p in head]
+
+    def layers(self, flat: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Each ``nn.Linear``'s ``(weight [K·heads, out, in], bias [K·heads, out])``, views of
+        ``flat`` (``[K, P]``): member k's head h is row ``k · heads + h``."""
+        rows = flat.reshape(flat.shape[0] * self.heads, -1)
+        pieces = [
+            t.view(rows.shape[0], *shape)
+            for t, shape in zip(rows.split(self._sizes, dim=1), self._shapes, strict=True)
+        ]
+        return list(zip(pieces[0::2], pieces[1::2], strict=True))
+
+    def mlp(self, flat: torch.Tensor, x: torch.Tensor, tape: BatchTape | None) -> torch.Tensor:
+        """:func:`mlp`'s forward of every member (and head) at once; ``x``: ``[K·heads, N, in]``."""
+        layers = self.layers(flat)
+        for i, (w, b) in enumerate(layers):
+            z = torch.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2))
+            if tape is not None:
+                tape.inputs.append(x)
+                tape.outputs.append(z)
+            x = torch.relu(z) if i < len(layers) - 1 else z
+        return x
+
+    @torch.no_grad()
+    def step(self, grad: torch.Tensor) -> torch.Tensor:
+        """One Adam step of every member; returns each member's Σ‖Δθ‖² (float64, ``[K]``)."""
+        before = self.params.detach().clone()
+        self.adam.step(self.params, grad)
+        return before.sub_(self.params).square_().sum(1, dtype=torch.float64)
+
+    @torch.no_grad()
+    def polyak(self, tau: float) -> None:
+        assert self.target is not None, "this network has no target"
+        self.target.lerp_(self.params, tau)
+
+
+class Network(Generic[M]):
+    """Member ``k``'s view of a :class:`NetworkRows`: ``module``'s parameters (and its
+    ``target``'s) are views of row k, so writing the module writes the rows; the tape that
+    records its layers for the Fisher; and the re-initialisation hooks, which keep the
+    optimiser's moments and the target in step with what they change."""
+
+    def __init__(self, module: M, rows: NetworkRows, k: int, target: M | None = None) -> None:
+        self.module, self.rows, self.k = module, rows, k
         if target is not None:
-            target.load_state_dict(module.state_dict())
             target.requires_grad_(False)
         self.target = target
-        self.flat: FlatParameters = flatten_parameters(module, out)
-        self.target_flat = flatten_parameters(target, target_out) if target is not None else None
+        self.flat: FlatParameters = flatten_parameters(module, rows.params.detach()[k])
+        self.target_flat = (
+            flatten_parameters(target, rows.target[k])
+            if target is not None and rows.target is not None
+            else None
+        )
+        if self.target_flat is not None:
+            self.target_flat.params.copy_(self.flat.params)
         self.tape = LayerTape(module)
+        self._offsets, _ = parameter_offsets(module)
 
     @property
     def layers(self) -> list[nn.Linear]:
         """The network's ``nn.Linear`` layers, in forward order."""
         return _linears(self.module)
 
+    def hidden_layers(self) -> list[int]:
+        """The indices (into :attr:`layers`) of the layers followed by a ReLU and another
+        layer: those whose units :meth:`reinit_units` can recycle (never an output layer)."""
+        index, hidden = 0, []
+        for seq in (m for m in self.module.modules() if isinstance(m, nn.Sequential)):
+            width = len(_linears(seq))
+            hidden += range(index, index + width - 1)
+            index += width
+        return hidden
+
     def diagonal_fisher(self, layers: list[LayerGrad]) -> torch.Tensor:
         """The diagonal Fisher (mean over the batch) from a taped forward's layers."""
         return self.tape.squares(layers).div_(layers[0].inputs.shape[0])
 
-    @abc.abstractmethod
-    def forget_moments(self, params: list[nn.Parameter]) -> None:
-        """Makes the optimiser start these parameters' moments afresh."""
+    def _columns(self, param: nn.Parameter, index: torch.Tensor | slice) -> torch.Tensor | slice:
+        start = self._offsets[param]
+        if isinstance(index, slice):
+            return slice(start, start + param.numel())
+        return index + start
+
+    @torch.no_grad()
+    def _sync_target(self, columns: list[torch.Tensor | slice]) -> None:
+        if self.target_flat is not None:
+            for c in columns:
+                self.target_flat.params[c] = self.flat.params[c]
 
     @torch.no_grad()
     def reinit_layer(self, index: int) -> None:
         """Re-initialises ``layers[index]`` as a new ``nn.Linear`` would be (torch's generator),
-        forgets its Adam moments, and copies it into the target; the other layers stay as
-        they are."""
+        gives its weights a fresh optimiser (moments zero, bias correction from their next
+        step), and copies it into the target; the other layers stay as they are."""
         layer = self.layers[index]
         layer.reset_parameters()  # in place: the parameters stay views of the flat buffer
-        self.forget_moments(list(layer.parameters()))
-        if self.target is not None:
-            twin = _linears(self.target)[index]
-            twin.load_state_dict(layer.state_dict())
-
-
-class Network(BaseNetwork[M]):
-    """One trained network of a single run: :class:`BaseNetwork` and its Adam optimiser.
-
-    The target module is built by the caller, so that building an agent draws its initial
-    weights from the torch generator in one fixed order.
-    """
-
-    def __init__(self, module: M, lr: float, target: M | None = None) -> None:
-        super().__init__(module, target)
-        self.lr = lr
-        self.optimizer = torch.optim.Adam(module.parameters(), lr=lr)
-
-    def forget_moments(self, params: list[nn.Parameter]) -> None:
-        for p in params:
-            self.optimizer.state.pop(p, None)
+        columns = [self._columns(p, slice(None)) for p in layer.parameters()]
+        for c in columns:
+            self.rows.adam.forget(self.k, c)
+        self._sync_target(columns)
 
     @torch.no_grad()
-    def step(self, measure_kl: bool) -> tuple[float, float]:
-        """``optimizer.step()``; returns Σ‖Δθ‖² of the step (float64) and, with ``measure_kl``,
-        the KL between its layers' weight distributions before and after (else NaN)."""
-        before = self.flat.params.clone()
-        fits = layer_gaussians(self.module) if measure_kl else None
-        self.optimizer.step()
-        kl = math.nan if fits is None else weight_kl(fits, layer_gaussians(self.module))
-        return float(before.sub_(self.flat.params).square_().sum(dtype=torch.float64)), kl
-
-    @torch.no_grad()
-    def polyak(self, tau: float) -> None:
-        assert self.target_flat is not None, "this network has no target"
-        self.target_flat.params.lerp_(self.flat.params, tau)
-
-    def state_dict(self, name: str) -> dict[str, Any]:
-        state = {name: self.module.state_dict(), f"{name}_opt": self.optimizer.state_dict()}
-        if self.target is not None:
-            state[f"{name}_target"] = self.target.state_dict()
-        return state
-
-    def load_state_dict(self, name: str, state: dict[str, Any]) -> None:
-        self.module.load_state_dict(state[name])
-        self.optimizer.load_state_dict(state[f"{name}_opt"])
-        if self.target is not None:
-            self.target.load_state_dict(state[f"{name}_target"])
+    def reinit_units(self, index: int, units: torch.Tensor) -> None:
+        """Recycles hidden units ``units`` of ``layers[index]`` (ReDo, Sokar et al. 2023): their
+        incoming weights and biases re-drawn from the layer's initialiser (torch's generator,
+        a whole fresh layer drawn and these rows taken), their outgoing weights in the next
+        layer zeroed; a fresh optimiser for every weight changed, and the target copied."""
+        if index not in self.hidden_layers():
+            raise ValueError(
+                f"layer {index} has no next layer to zero (hidden layers: {self.hidden_layers()})"
+            )
+        units = torch.as_tensor(units, dtype=torch.long, device=self.flat.params.device).unique()
+        layer, following = self.layers[index], self.layers[index + 1]
+        fresh = nn.Linear(layer.in_features, layer.out_features, device=layer.weight.device)
+        layer.weight[units] = fresh.weight[units]
+        layer.bias[units] = fresh.bias[units]
+        following.weight[:, units] = 0.0
+        width_in, width_next = layer.in_features, following.in_features
+        incoming = (units[:, None] * width_in + torch.arange(width_in, device=units.device)).ravel()
+        outgoing = (torch.arange(following.out_features, device=units.device)[:, None] * width_next + units).ravel()
+        columns = [
+            self._columns(layer.weight, incoming),
+            self._columns(layer.bias, units),
+            self._columns(following.weight, outgoing),
+        ]
+        for c in columns:
+            self.rows.adam.forget(self.k, c)
+        self._sync_target(columns)

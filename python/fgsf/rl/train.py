@@ -1,91 +1,92 @@
-"""One training run: environment → replay → SAC update → intervention → metrics → run directory.
+"""The one training loop: K runs of one task in lockstep, one :class:`~fgsf.rl.sac.Learner`
+updating all their agents at once. ``fgsf train`` is K = 1; ``fgsf ensemble`` and a study's
+packs are the same loop with more runs.
 
-The run directory (:mod:`fgsf.rl.layout`) holds ``config.json``, ``metrics.csv``,
-``tensorboard/``, ``checkpoints/`` and, at the end, ``summary.json``. A run stopped by SIGINT
-or SIGTERM checkpoints first; one killed outright resumes from its last checkpoint. Either way
-``--resume`` continues it exactly: on the CPU, ``metrics.csv`` comes out as an uninterrupted
-run's, apart from the wall-clock ``time_*`` columns.
+Each run (:class:`~fgsf.rl.run.Run`) keeps its own directory, environment, replay buffer,
+generators, intervention, diagnostics, metrics and checkpoints; the members' updates are one
+batched forward and backward. Since every draw a run makes comes from its own streams, a run's
+``metrics.csv`` is the same, apart from the wall-clock ``time_*`` columns, whether it trains
+alone or in a pack, in any position (on one thread, on the CPU).
 
-Determinism: every random draw comes from a generator seeded from ``--seed`` and saved in each
-checkpoint (python, numpy, torch, the task's random state, the scrub kernel's generator).
-A checkpoint taken mid-episode stores the episode's actions; resuming replays them in a task
-reset from the saved random state, which recreates the physics exactly
-(:class:`fgsf.rl.envs.Episode`).
+A run whose loss or weights stop being finite is stopped (its directory keeps its last good
+checkpoint) and reported in :attr:`Trainer.diverged`; the others go on. SIGINT or SIGTERM
+checkpoints every run and raises :class:`RunInterrupted`. Runs checkpoint together; resuming
+loads every run at the newest step all of them hold intact (each keeps two), so a SIGKILL in
+the middle of writing them, or a corrupted newest checkpoint, loses nothing: on the CPU every
+``metrics.csv`` comes out as an uninterrupted run's.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import json
-import math
-import random
 import signal
+import sys
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
-from dataclasses import dataclass, field
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 import fgsf
-from fgsf.rl import checkpoint, layout, methods
+from fgsf.rl import checkpoint
 from fgsf.rl.config import TrainConfig
-from fgsf.rl.diagnostics import Diagnostics
-from fgsf.rl.envs import DMCEnv, Episode, evaluate
-from fgsf.rl.metrics import (
-    MetricsLog,
-    read_metrics,
-    scrub_summary,
-    segment_phases,
-    training_rows,
+from fgsf.rl.replay import Batch
+from fgsf.rl.run import Run, TrainingDiverged
+from fgsf.rl.sac import Agent, FisherRequest, Learner
+
+__all__ = [
+    "SHARED",
+    "RunInterrupted",
+    "Trainer",
+    "TrainingDiverged",
+    "compatible",
+    "exit_code",
+    "resolve_device",
+]
+
+# The settings every run of one learner must share: the architecture and optimiser (one
+# batched model) and the step schedule (runs move in lockstep). Seeds, methods and their
+# settings, buffer sizes, evaluation episodes and output folders may differ.
+SHARED = (
+    "task",
+    "steps",
+    "replay_ratio",
+    "lr",
+    "gamma",
+    "tau",
+    "batch_size",
+    "hidden",
+    "learning_starts",
+    "prime_updates",
+    "prime_transitions",
+    "fisher",
+    "eval_every",
+    "log_every",
+    "checkpoint_every",
+    "device",
+    "torch_threads",
 )
-from fgsf.rl.process import DirectoryLock
-from fgsf.rl.replay import Batch, ReplayBuffer
-from fgsf.rl.sac import SAC, Agent, UpdateResult
-
-__all__ = ["LoopState", "RunInterrupted", "Trainer", "TrainingDiverged", "resolve_device"]
-
-TIMERS = ("env", "update", "fisher", "scrub", "eval", "diagnostics")
-
-
-def _zero_sums() -> dict[str, float]:
-    """What the updates since the last metrics row add up: losses, squared step norms, count."""
-    return dict.fromkeys(("critic_loss", "actor_loss", "step_sq_critic", "step_sq_actor", "n"), 0.0)
-
-
-@dataclass
-class LoopState:
-    """Where the loop stands, saved in every checkpoint as is (plain values and dicts)."""
-
-    step: int = 0  # environment steps taken
-    updates: int = 0  # SAC updates, priming's included
-    primed: int = 0  # priming updates done
-    resets: int = 0
-    evals: int = 0
-    update_credit: float = 0.0  # replay ratio's fractional updates owed
-    episode_return: float = 0.0
-    last_return: float = math.nan
-    last_eval: float = math.nan
-    timers: dict[str, float] = field(default_factory=lambda: dict.fromkeys(TIMERS, 0.0))
-    loss_sums: dict[str, float] = field(default_factory=_zero_sums)
-
-
-class TrainingDiverged(RuntimeError):
-    """A loss or a parameter became NaN or infinite; the last good checkpoint is kept."""
 
 
 class RunInterrupted(Exception):
-    """SIGINT or SIGTERM arrived; a checkpoint of the current step was written."""
+    """SIGINT or SIGTERM arrived; every run's checkpoint of the current step was written."""
 
-    def __init__(self, signum: int, step: int, run_dir: Path) -> None:
-        super().__init__(
-            f"stopped by {signal.Signals(signum).name} at step {step}; "
-            f"resume with: fgsf train --resume {run_dir}"
+    def __init__(self, signum: int, step: int, run_dirs: list[Path]) -> None:
+        again = (
+            f"resume with: fgsf train --resume {run_dirs[0]}"
+            if len(run_dirs) == 1
+            else "run the same command again to resume"
         )
+        super().__init__(f"stopped by {signal.Signals(signum).name} at step {step}; {again}")
         self.signum = signum
+
+
+def exit_code(error: RunInterrupted | None, diverged: bool) -> int:
+    """The exit status of ``fgsf train``, ``fgsf ensemble`` and a study's workers alike:
+    128 + the signal when stopped by one, 1 when a run diverged, else 0."""
+    if error is not None:
+        return 128 + error.signum
+    return 1 if diverged else 0
 
 
 def resolve_device(name: str) -> torch.device:
@@ -97,370 +98,239 @@ def resolve_device(name: str) -> torch.device:
     return device
 
 
+def compatible(cfgs: Sequence[TrainConfig]) -> None:
+    """``ValueError`` naming what keeps ``cfgs`` from training in one learner."""
+    if not cfgs:
+        raise ValueError("a training needs at least one run")
+    first = cfgs[0]
+    for cfg in cfgs[1:]:
+        differ = [k for k in SHARED if getattr(cfg, k) != getattr(first, k)]
+        if differ:
+            detail = ", ".join(f"{k} {getattr(first, k)!r} vs {getattr(cfg, k)!r}" for k in differ)
+            raise ValueError(
+                f"{cfg.run_dir()} cannot share an ensemble with {first.run_dir()}: {detail}"
+            )
+    dirs = [cfg.run_dir() for cfg in cfgs]
+    twice = sorted({str(d) for d in dirs if dirs.count(d) > 1})
+    if twice:
+        raise ValueError(f"two members would write the same run directory: {', '.join(twice)}")
+
+
+def resume_steps(cfgs: Sequence[TrainConfig]) -> list[int]:
+    """The steps every run holds a checkpoint of, newest first (empty when none has one);
+    ``ValueError`` when only some runs have one, or they hold no step in common."""
+    held = [set(checkpoint.steps(cfg.run_dir())) for cfg in cfgs]
+    if not any(held):
+        return []
+    if not all(held):
+        fresh = [str(c.run_dir()) for c, h in zip(cfgs, held, strict=True) if not h]
+        raise ValueError(
+            f"some members have no checkpoint ({', '.join(fresh)}) while others do; an "
+            "ensemble resumes only members that were trained together"
+        )
+    common = sorted(set.intersection(*held), reverse=True)
+    if not common:
+        detail = ", ".join(f"{c.run_dir()}: {sorted(h)}" for c, h in zip(cfgs, held, strict=True))
+        raise ValueError(f"the members hold no checkpoint of a common step ({detail})")
+    return common
+
+
+def load_checkpoints(cfgs: Sequence[TrainConfig], device: torch.device) -> list[dict[str, Any]]:
+    """Every run's checkpoint of the newest step all of them hold intact: a corrupted or
+    unreadable one makes every run fall back to the previous common step, said on stderr;
+    a checkpoint of another format is refused, not fallen back from."""
+    candidates = resume_steps(cfgs)
+    if not candidates:
+        raise checkpoint.CheckpointError(
+            f"no checkpoint in {', '.join(str(c.run_dir() / 'checkpoints') for c in cfgs)}"
+        )
+    for i, step in enumerate(candidates):
+        try:
+            return [checkpoint.load(c.run_dir(), map_location=device, step=step) for c in cfgs]
+        except checkpoint.CorruptedCheckpoint as e:
+            if i + 1 == len(candidates):
+                raise
+            print(f"fgsf: {e}; resuming from step {candidates[i + 1]} instead", file=sys.stderr)
+    raise AssertionError("unreachable: the last candidate raises")
+
+
 class Trainer:
-    """Sets up (or resumes) a run and trains it to ``cfg.steps`` environment steps."""
+    """Sets up (or resumes) the runs ``cfgs`` and trains them together to their steps.
+
+    ``resume``: False starts every run (a directory holding one is refused), True resumes
+    every run from its checkpoints, None resumes when every run has checkpoints and starts
+    when none has.
+    """
 
     def __init__(
-        self, cfg: TrainConfig, *, resume: bool = False, progress: bool | None = None
+        self,
+        cfgs: TrainConfig | Sequence[TrainConfig],
+        *,
+        resume: bool | None = False,
+        progress: bool | None = None,
     ) -> None:
-        cfg.validate()
-        self.cfg, self.run_dir, self.progress = cfg, cfg.run_dir(), progress
-        self.device = resolve_device(cfg.device)
-        # One writer per run directory: a second fgsf train (or a study) on it is refused.
-        self.lock = DirectoryLock(self.run_dir, "run directory")
+        cfgs = [cfgs] if isinstance(cfgs, TrainConfig) else list(cfgs)
+        for cfg in cfgs:
+            cfg.validate()
+        compatible(cfgs)
+        self.cfg, self.progress = cfgs[0], progress
+        self.device = resolve_device(self.cfg.device)
+        torch.set_num_threads(self.cfg.torch_threads)
+        fgsf.set_num_threads(self.cfg.torch_threads)
+        saved: list[dict[str, Any] | None] = [None] * len(cfgs)
+        if resume or (resume is None and resume_steps(cfgs)):
+            saved = list(load_checkpoints(cfgs, self.device))
+        self.learner: Learner | None = None
+        self.size = len(cfgs)
+        self.runs: list[Run] = []
+        self.live: list[Run] = []  # the runs still training
         try:
-            self._setup(resume)
+            for cfg, state in zip(cfgs, saved, strict=True):
+                self.runs.append(Run(cfg, self._make_agent, self.device, saved=state))
+                self.live.append(self.runs[-1])
         except BaseException:
-            self.lock.release()
+            self.close()
             raise
-
-    def _setup(self, resume: bool) -> None:
-        cfg = self.cfg
-        torch.set_num_threads(cfg.torch_threads)
-        fgsf.set_num_threads(cfg.torch_threads)
-        random.seed(cfg.seed)
-        torch.manual_seed(cfg.seed)
-        fgsf.manual_seed(cfg.seed)
-        self.rng = np.random.default_rng(cfg.seed)  # exploration and replay sampling
-        self.env = DMCEnv(cfg.task, cfg.seed)
-        self.eval_env = DMCEnv(cfg.task, cfg.seed + 1)
-        self.buffer = ReplayBuffer(cfg.buffer_size, self.env.obs_dim, self.env.act_dim)
-        self.agent = self._make_agent()
-        self.intervention = methods.make_intervention(cfg)
-        self.counters = tuple(c for m in methods.parts(cfg.method) for c in m.counters)
-        self.diagnostics = Diagnostics(cfg.seed, cfg.probe_size, cfg.batch_size, self.device)
-        self.target_every = max(1, round(cfg.replay_ratio))
-        self.state = LoopState()
+        self.diverged: dict[Path, str] = {}
+        self._batches: dict[int, Batch] = {}  # each run's last batch, which a stopped run keeps
         self._stop_signal: int | None = None
-        if resume:
-            self._restore()
-        else:
-            self._start()
 
-    def _make_agent(self) -> Agent:
-        """The run's agent, drawn from torch's generator as seeded for the run."""
-        return SAC(self.env.obs_dim, self.env.act_dim, self.cfg.agent_config(), self.device)
+    def _make_agent(self, obs_dim: int, act_dim: int) -> Agent:
+        """The next run's agent; the learner is made with the first (it knows the task's
+        dimensions)."""
+        if self.learner is None:
+            cfg = self.cfg.agent_config()
+            self.learner = Learner(self.size, obs_dim, act_dim, cfg, self.device)
+        return self.learner.member(len(self.learner.members))
 
     @property
-    def diag_rng(self) -> np.random.Generator:
-        return self.diagnostics.rng
+    def label(self) -> str:
+        """The progress bar's name of the training."""
+        if self.size == 1:
+            return self.runs[0].label
+        return f"{self.cfg.task} ensemble of {self.size}"
 
-    # --- setup and checkpoints ------------------------------------------------------------
-
-    def _start(self) -> None:
-        if (self.run_dir / layout.CONFIG).exists():
-            raise FileExistsError(
-                f"{self.run_dir} already holds a run; resume it with "
-                f"fgsf train --resume {self.run_dir}, or choose another --out"
-            )
-        (self.run_dir / layout.CONFIG).write_text(self.cfg.to_json())
-        self.log = MetricsLog(
-            self.run_dir, tensorboard=self.cfg.tensorboard, counters=self.counters
-        )
-        self.episode = Episode(self.env)
-
-    def _generators(self) -> dict[str, np.random.Generator]:
-        return {"numpy": self.rng, "diag": self.diagnostics.rng}
-
-    def _load(self) -> dict[str, Any]:
-        """The checkpoint to resume from: the newest."""
-        saved = checkpoint.load_latest(self.run_dir, map_location=self.device)
-        if "ensemble_rng" in saved:
-            raise checkpoint.CheckpointError(
-                f"{self.run_dir} was trained in an ensemble; resume it with the fgsf ensemble "
-                "command that trained it"
-            )
-        return saved
-
-    def _restore(self) -> None:
-        saved = self._load()
-        self.agent.load_state_dict(saved["agent"])
-        self.intervention.load_state_dict(saved.get("intervention", {}))
-        self.buffer.load_state_dict(saved["replay"])
-        self.state = LoopState(**{f.name: saved[f.name] for f in dataclasses.fields(LoopState)})
-        self.diagnostics.load_state_dict(saved)
-        checkpoint.restore_rng(saved["rng"], self._generators())
-        self.episode = Episode(self.env)
-        try:
-            self.episode.load_state_dict(saved)
-        except ValueError as e:
-            raise checkpoint.CheckpointError(f"{self.run_dir}: {e}") from None
-        self.log = MetricsLog(
-            self.run_dir,
-            rows=int(saved["metrics_rows"]),
-            tensorboard=self.cfg.tensorboard,
-            counters=self.counters,
-        )
-
-    def _payload(self) -> dict[str, Any]:
-        return {
-            "format": checkpoint.FORMAT,
-            "config": dataclasses.asdict(self.cfg),
-            "agent": self.agent.state_dict(),
-            "intervention": self.intervention.state_dict(),
-            "replay": self.buffer.state_dict(),
-            **dataclasses.asdict(self.state),  # copies: later steps do not reach the payload
-            **self.diagnostics.state_dict(),
-            "metrics_rows": self.log.rows,
-            **self.episode.state_dict(),
-            "rng": checkpoint.capture_rng(self._generators()),
-        }
-
-    def _checkpoint(self, primed: int | None = None) -> None:
-        """Saves a checkpoint; raises :class:`RunInterrupted` after it when a signal came."""
-        checkpoint.save(self.run_dir, self.state.step, self._payload(), primed=primed)
-        if self._stop_signal is not None:
-            raise RunInterrupted(self._stop_signal, self.state.step, self.run_dir)
-
-    def _on_signal(self, signum: int, _frame: object) -> None:
+    def stop(self, signum: int) -> None:
+        """Asks the loop to checkpoint every run and stop, as SIGINT or SIGTERM do."""
         self._stop_signal = signum
 
-    # --- the parts of a step --------------------------------------------------------------
+    def close(self) -> None:
+        """Closes every live run's log and lock (the loop does this itself when it ends)."""
+        for r in self.live:
+            r.close()
+        self.live = []
 
-    @contextmanager
-    def _timed(self, name: str) -> Iterator[None]:
-        t0 = time.perf_counter()
-        try:
-            yield
-        finally:
-            self.state.timers[name] += time.perf_counter() - t0
+    # --- the loop -------------------------------------------------------------------------
 
-    def _env_step(self) -> None:
-        st = self.state
-        with self._timed("env"):
-            if st.step < self.cfg.learning_starts:
-                action = self.rng.uniform(-1.0, 1.0, self.env.act_dim).astype(np.float32)
-            else:
-                action = self.agent.act(self.episode.obs, deterministic=False)
-            obs = self.episode.obs
-            result = self.episode.step(action)
-            self.buffer.add(obs, action, result.reward, result.obs, result.terminated)
-            st.episode_return += result.reward
-            st.step += 1
-            if result.terminated or result.truncated:
-                st.last_return, st.episode_return = st.episode_return, 0.0
-                self.episode.start()
-
-    def _check_finite(self, what: str, value: float | torch.Tensor, network: str) -> None:
-        ok = math.isfinite(value) if isinstance(value, float) else bool(torch.isfinite(value).all())
-        if not ok:
-            raise TrainingDiverged(
-                f"step {self.state.step}: {what} of the {network} is not finite; "
-                f"the last good checkpoint in {self.run_dir / 'checkpoints'} is kept"
-            )
+    def _halt(self, run: Run, error: TrainingDiverged) -> None:
+        """Stops a diverged run: its directory keeps its last good checkpoint."""
+        self.live.remove(run)
+        self.diverged[run.run_dir] = str(error)
+        run.close()
 
     def _update(self, *, logged: bool, first: int | None = None) -> None:
-        """One SAC update and the intervention after it; ``logged``: the update a metrics row
-        reports; ``first``: sample the first ``first`` transitions only (priming)."""
-        assert isinstance(self.agent, SAC), "an ensemble member is updated by its ensemble"
-        self.state.updates += 1
-        request = self.intervention.wants_fisher(self.state.updates)
+        """One update of every run's agent, then each live run's intervention."""
+        assert self.learner is not None
+        requests, target_due = [], False
+        for k, r in enumerate(self.runs):
+            if r in self.live:
+                self._batches[k], request, target_due = r.next_update(first)
+            else:  # its row still steps, alone, on its last batch; nobody reads it
+                request = FisherRequest()
+            requests.append(request)
+        batches = [self._batches[k] for k in range(self.size)]
         t0 = time.perf_counter()
-        result = self.agent.update(
-            self._sample(first),
-            update_target=self._target_due(),
-            fisher=request,
-            measure_kl=logged,
+        results = self.learner.update(
+            batches, requests, update_target=target_due, measure_kl=logged
         )
-        self._after_update(result, logged=logged, seconds=time.perf_counter() - t0)
+        share = (time.perf_counter() - t0) / self.size
+        for r, result in zip(self.runs, results, strict=True):
+            if r in self.live:
+                try:
+                    r.after_update(result, logged=logged, seconds=share)
+                except TrainingDiverged as e:
+                    self._halt(r, e)
 
-    def _sample(self, first: int | None = None) -> Batch:
-        return self.buffer.sample(self.cfg.batch_size, self.rng, self.device, first)
-
-    def _target_due(self) -> bool:
-        return self.state.updates % self.target_every == 0
-
-    def _after_update(self, result: UpdateResult, *, logged: bool, seconds: float) -> None:
-        """Everything after the agent's step: timers, checks, the intervention, the loss sums;
-        ``seconds``: the update's time, its Fisher taping included."""
-        st = self.state
-        if logged:
-            self.diagnostics.logged_update(result)
-        st.timers["update"] += seconds - result.fisher_seconds
-        st.timers["fisher"] += result.fisher_seconds
-        for name, update in result.networks.items():
-            self._check_finite("loss", update.loss, name)
-        with self._timed("fisher"):
-            fishers = self.intervention.fisher(self.agent, result)
-        with self._timed("scrub"):
-            changed = self.intervention.after_update(self.agent, result, fishers, st.updates)
-        for name in changed:
-            self._check_finite("a parameter", self.agent.networks[name].flat.params, name)
-        for name, update in result.networks.items():
-            st.loss_sums[f"{name}_loss"] += update.loss
-            st.loss_sums[f"step_sq_{name}"] += update.step_sq
-        st.loss_sums["n"] += 1
-
-    def _evaluate(self) -> float:
-        with self._timed("eval"):
-            index, self.state.evals = self.state.evals, self.state.evals + 1
-            return evaluate(
-                self.eval_env,
-                lambda obs: self.agent.act(obs, deterministic=True),
-                episodes=self.cfg.eval_episodes,
-                seed=self.cfg.seed,
-                index=index,
-            )
-
-    def _log(self, bar: Any, *, priming: bool = False) -> None:
-        st, sums = self.state, self.state.loss_sums
-        n = sums["n"]
-        with self._timed("diagnostics"):
-            diagnostics = self.diagnostics.row(self.agent, self.buffer)
-        step_sq = {"critic": sums["step_sq_critic"], "actor": sums["step_sq_actor"]}
-        row = {
-            "step": st.step,
-            "updates": st.updates,
-            "priming": float(priming),
-            "episode_return": st.last_return,
-            "eval_return": st.last_eval,
-            **diagnostics,
-            "alpha": self.agent.alpha,
-            "critic_loss": sums["critic_loss"] / n if n else math.nan,
-            "actor_loss": sums["actor_loss"] / n if n else math.nan,
-            **{f"time_{k}": v for k, v in st.timers.items()},
-            "time_total": sum(st.timers.values()),
-            "resets": st.resets,
-            "lam": self.intervention.lam,
-            **self.intervention.scrub_metrics(step_sq),
-            **self.intervention.counters(),
-        }
-        st.loss_sums = _zero_sums()
-        self.log.write(row)
-        bar.set_postfix(
-            ret=f"{row['episode_return']:.1f}",
-            eval=f"{row['eval_return']:.1f}",
-            trF=f"{row['trace_critic']:.3g}",
-            refresh=False,
-        )
-
-    @property
-    def _label(self) -> str:
-        """The progress bar's name of the run."""
-        return f"{self.cfg.task} {self.cfg.method} seed{self.cfg.seed}"
+    def _checkpoint(self, primed: int | None = None) -> None:
+        """Every live run's checkpoint; raises :class:`RunInterrupted` after it when a signal
+        came."""
+        for r in self.live:
+            r.checkpoint(primed=primed)
+        if self._stop_signal is not None:
+            step = self.live[0].state.step if self.live else 0
+            raise RunInterrupted(self._stop_signal, step, [r.run_dir for r in self.runs])
 
     def _prime(self, bar: Any) -> None:
         """Priming, when due: at step ``learning_starts``, the updates left of
         ``prime_updates`` on the first ``prime_transitions`` transitions, a metrics row (marked
         ``priming``) every ``log_every`` of them and at the last, a checkpoint every
-        ``checkpoint_every``; then the intervention's reply to priming (a reset's reset)."""
-        cfg, st = self.cfg, self.state
-        if st.step != cfg.learning_starts or st.primed >= cfg.prime_updates:
+        ``checkpoint_every``; then the interventions' reply to priming (a reset's reset)."""
+        if not self.live or not self.live[0].priming_due():
             return
+        cfg = self.cfg
         first = cfg.prime_transitions or cfg.learning_starts
-        bar.set_description_str(f"{self._label} priming")  # shown now: priming adds no steps
-        while st.primed < cfg.prime_updates:
-            st.primed += 1
-            done = st.primed == cfg.prime_updates
-            logged = done or st.primed % cfg.log_every == 0
+        bar.set_description_str(f"{self.label} priming")  # shown now: priming adds no steps
+        while self.live and self.live[0].state.primed < cfg.prime_updates:
+            for r in self.live:
+                r.state.primed += 1
+            primed = self.live[0].state.primed
+            done = primed == cfg.prime_updates
+            logged = done or primed % cfg.log_every == 0
             self._update(logged=logged, first=first)
-            if logged:
-                self._log(bar, priming=True)
-            if done:
-                with self._timed("scrub"):
-                    if self.intervention.after_priming(self.agent):
-                        st.resets += 1
-            if st.primed % cfg.checkpoint_every == 0 or self._stop_signal is not None:
-                self._checkpoint(primed=st.primed)
-        bar.set_description_str(self._label, refresh=False)
+            for r in self.live:
+                if logged:
+                    r.log(priming=True)
+                if done:
+                    r.after_priming()
+            if primed % cfg.checkpoint_every == 0 or self._stop_signal is not None:
+                self._checkpoint(primed=primed)
+        bar.set_description_str(self.label, refresh=False)
 
-    def _updates_due(self) -> Iterator[bool]:
-        """One item per update the replay ratio owes after this step: whether a metrics row
-        reports it (the last update of a logged step)."""
-        cfg, st = self.cfg, self.state
-        if st.step <= cfg.learning_starts:
-            return
-        st.update_credit += cfg.replay_ratio
-        while st.update_credit >= 1.0:
-            st.update_credit -= 1.0
-            yield st.step % cfg.log_every == 0 and st.update_credit < 1.0
+    def _step(self, bar: Any) -> None:
+        """One environment step of every live run, the updates it owes, rows and checkpoints."""
+        for r in self.live:
+            r.step_env()
+        for flags in zip(*(r.updates_due() for r in self.live), strict=True):
+            self._update(logged=flags[0])
+        rows = [r.end_step() for r in self.live]
+        bar.update(1)
+        if rows and rows[0] is not None:
+            row = rows[0]
+            bar.set_postfix(
+                ret=f"{row['episode_return']:.1f}",
+                eval=f"{row['eval_return']:.1f}",
+                trF=f"{row['trace_critic']:.3g}",
+                refresh=False,
+            )
+        if self.live and (self.live[0].checkpoint_due() or self._stop_signal is not None):
+            self._checkpoint()
 
-    def _end_step(self, bar: Any) -> None:
-        """Evaluation and metrics row when due, then the intervention's turn after the step."""
-        cfg, st = self.cfg, self.state
-        if st.step % cfg.eval_every == 0:
-            st.last_eval = self._evaluate()
-        if st.step % cfg.log_every == 0:
-            self._log(bar)
-        # After evaluating and logging step s: a reset at s acts on the steps that follow,
-        # so an evaluation never measures the brand-new agent of a reset at its own step.
-        with self._timed("scrub"):
-            if self.intervention.after_env_step(self.agent, st.step):
-                st.resets += 1
-
-    def _checkpoint_due(self) -> bool:
-        return self.state.step % self.cfg.checkpoint_every == 0 or self._stop_signal is not None
-
-    def close(self) -> None:
-        """Closes the metrics log and lets go of the run directory's lock."""
-        self.log.close()
-        self.lock.release()
-
-    def _finish(self) -> dict[str, Any]:
-        """The last checkpoint (unless one of this step exists) and ``summary.json``."""
-        if (
-            not checkpoint.has_checkpoint(self.run_dir)
-            or self.state.step % self.cfg.checkpoint_every
-        ):
-            checkpoint.save(self.run_dir, self.state.step, self._payload())
-        summary = self.summary()
-        (self.run_dir / layout.SUMMARY).write_text(json.dumps(summary, indent=2))
-        return summary
-
-    # --- the loop -------------------------------------------------------------------------
-
-    def run(self) -> dict[str, Any]:
-        """Trains to ``cfg.steps``; returns (and writes) the run's summary."""
+    def run(self) -> dict[Path, dict[str, Any]]:
+        """Trains every run to its steps; returns (and writes) each finished run's summary by
+        run directory. Diverged runs are in :attr:`diverged`."""
         from tqdm import tqdm
 
-        cfg, st = self.cfg, self.state
-        handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        handlers = {
+            s: signal.signal(s, lambda n, _f: self.stop(n)) for s in (signal.SIGINT, signal.SIGTERM)
+        }
         # progress None: a bar on a terminal only (tqdm's own rule).
         bar = tqdm(
-            total=cfg.steps,
-            initial=st.step,
+            total=self.cfg.steps,
+            initial=self.runs[0].state.step,
             unit="step",
-            desc=self._label,
+            desc=self.label,
             disable=None if self.progress is None else not self.progress,
             dynamic_ncols=True,
         )
         try:
             self._prime(bar)  # a run resumed in the middle of priming finishes it first
-            while st.step < cfg.steps:
-                self._env_step()
-                for logged in self._updates_due():
-                    self._update(logged=logged)
-                self._end_step(bar)
-                bar.update(1)
-                if self._checkpoint_due():
-                    self._checkpoint()
+            # The live runs' step counts are the same at every moment.
+            while self.live and self.live[0].state.step < self.cfg.steps:
+                self._step(bar)
                 self._prime(bar)
-            return self._finish()
+            return {r.run_dir: r.finish() for r in self.live}
         finally:
             bar.close()
             self.close()
             for s, h in handlers.items():
                 signal.signal(s, h)
-
-    def summary(self) -> dict[str, Any]:
-        """Final evaluation, the primacy-bias phase analysis of both traces, the scrub
-        diagnostics after learning starts, overhead fractions."""
-        st = self.state
-        data = training_rows(read_metrics(self.log.path))  # as the report reads the run
-        total = sum(st.timers.values())
-        return {
-            "task": self.cfg.task,
-            "method": self.cfg.method,
-            "seed": self.cfg.seed,
-            "steps": st.step,
-            "updates": st.updates,
-            "resets": st.resets,
-            "final_eval_return": st.last_eval,
-            "phases": segment_phases(data, self.cfg.learning_starts),
-            "scrub": scrub_summary(data),
-            "time_seconds": dict(st.timers, total=total),
-            "overhead_fraction": {
-                k: (v / total if total else math.nan) for k, v in st.timers.items()
-            },
-            "columns": list(self.log.columns),
-        }

@@ -104,16 +104,16 @@ def runs_of(job: Job) -> tuple[Run, ...]:
 
 
 def pack(runs: list[Run], size: int) -> list[Job]:
-    """``runs`` with those that can share an ensemble (same shared settings, no priming, at
-    the same state on disk) grouped into as few packs of at most ``size`` as they fit in, of
+    """``runs`` with those that can share an ensemble (same shared settings, at the same
+    state on disk) grouped into as few packs of at most ``size`` as they fit in, of
     sizes as even as possible, in study order; the rest, and packs of one, stay single runs."""
-    from fgsf.rl.ensemble_train import SHARED
+    from fgsf.rl.train import SHARED
 
     groups: dict[tuple[Any, ...], list[Run]] = {}
     jobs: list[Job] = []
     for run in runs:
         state = inspect(run)
-        if size < 2 or run.config.prime_updates or state.status == "done":
+        if size < 2 or state.status == "done":
             jobs.append(run)
             continue
         key = (*(getattr(run.config, f) for f in SHARED), state)
