@@ -24,7 +24,7 @@ def test_round_trip_and_only_the_newest_two_kept(tmp_path):
         checkpoint.save(tmp_path, step, payload(step))
     files = sorted(p.name for p in (tmp_path / "checkpoints").glob("step_*.pt"))
     assert files == ["step_000000020.pt", "step_000000030.pt"]
-    loaded = checkpoint.load_latest(tmp_path)
+    loaded = checkpoint.load(tmp_path)
     assert loaded["step"] == 30 and torch.equal(loaded["weights"], torch.full((100,), 30.0))
     assert loaded["nested"] == {"list": [1, 2.5, None], "big": 2**70}
     assert not list((tmp_path / "checkpoints").glob(".*tmp"))
@@ -41,12 +41,13 @@ def test_damaged_checkpoint_is_named_and_the_previous_one_survives(tmp_path, dam
         data[len(data) // 2] ^= 0xFF
     newest.write_bytes(bytes(data))
     with pytest.raises(
-        checkpoint.CheckpointError,
+        checkpoint.CorruptedCheckpoint,
         match=rf"{newest.name} is corrupted.*step_000000010.pt \(step 10\) is intact",
     ):
-        checkpoint.load_latest(tmp_path)
-    newest.unlink()  # what the message says to do: the previous checkpoint then loads
-    assert checkpoint.load_latest(tmp_path)["step"] == 10
+        checkpoint.load(tmp_path)
+    assert checkpoint.load(tmp_path, step=10)["step"] == 10  # what a resume falls back to
+    newest.unlink()
+    assert checkpoint.load(tmp_path)["step"] == 10
 
 
 class Evil:
@@ -65,19 +66,19 @@ def test_pickled_objects_are_refused(tmp_path):
         )
     )
     with pytest.raises(checkpoint.CheckpointError, match="cannot be read"):
-        checkpoint.load_latest(tmp_path)
+        checkpoint.load(tmp_path)
     assert pickle.loads(pickle.dumps(1)) == 1
 
 
 def test_missing_and_foreign_checkpoints(tmp_path):
     with pytest.raises(checkpoint.CheckpointError, match="no checkpoint"):
-        checkpoint.load_latest(tmp_path)
+        checkpoint.load(tmp_path)
     checkpoint.save(tmp_path, 1, {"something": "else"})
     with pytest.raises(checkpoint.CheckpointError, match="not a fgsf training checkpoint"):
-        checkpoint.load_latest(tmp_path)
+        checkpoint.load(tmp_path)
     checkpoint.save(tmp_path, 2, {"format": "fgsf-train-1"})
     with pytest.raises(checkpoint.CheckpointError, match="written by another version of fgsf"):
-        checkpoint.load_latest(tmp_path)
+        checkpoint.load(tmp_path)
     (tmp_path / "checkpoints" / "LATEST.json").write_text("{nonsense")
     with pytest.raises(checkpoint.CheckpointError, match="not a valid checkpoint index"):
-        checkpoint.load_latest(tmp_path)
+        checkpoint.load(tmp_path)

@@ -1,15 +1,18 @@
-"""Ensembles: K runs as one batched model (fgsf.rl.ensemble, fgsf.rl.ensemble_train).
+"""One SAC for one run and for K (fgsf.rl.sac.Learner, fgsf.rl.train.Trainer).
 
-Each member must be a single run in all but the update: the same initial weights and scrub
-noise as a single run of its seed, bit for bit; the batched update equal to SAC's to float32
-rounding; nothing one member does (a reset, a divergence) reaching another's numbers; and
-exact resume after SIGKILL.
+The update is SAC written directly, to float32 rounding; a member's numbers are bit-identical
+whatever shares its learner: the update, the initial weights and scrub noise, the whole
+``metrics.csv`` alone or in packs of two and eight in any position; nothing one member does
+(a reset, a divergence) reaches another's numbers; exact resume after SIGKILL, and a run's
+checkpoints resume alone or in a pack alike.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
+import math
 import random
 import shutil
 import signal
@@ -24,11 +27,10 @@ import torch
 import fgsf
 from conftest import TINY, run_cli
 from fgsf.rl.config import TrainConfig, to_flags
-from fgsf.rl.ensemble import EnsembleSAC
-from fgsf.rl.ensemble_train import EnsembleTrainer, compatible
+from fgsf.rl.networks import Actor
 from fgsf.rl.replay import Batch, ReplayBuffer
-from fgsf.rl.sac import SAC, FisherRequest, SACConfig
-from fgsf.rl.train import Trainer
+from fgsf.rl.sac import SAC, FisherRequest, Learner, SACConfig
+from fgsf.rl.train import Trainer, compatible
 from test_train_cli import assert_same_metrics
 
 
@@ -46,57 +48,122 @@ def _batch(rng, n, obs_dim, act_dim):
     return Batch(t(obs_dim), torch.tanh(t(act_dim)), t(), t(obs_dim), torch.zeros(n))
 
 
-def test_one_member_update_equals_the_single_run_update():
-    """K = 1 draws the same noise as SAC.update (same shapes, same order), so the batched
-    arithmetic must give SAC's losses, steps, weights and per-sample Fisher to rounding."""
-    cfg = SACConfig(hidden=(16, 16), critic_fisher="mc")
-    cpu = torch.device("cpu")
+def _reference_update(
+    actor: torch.nn.Module,
+    critic: torch.nn.Module,
+    target: torch.nn.Module,
+    log_alpha: torch.Tensor,
+    opts: list[torch.optim.Optimizer],
+    batch: Batch,
+    next_eps: torch.Tensor,
+    eps: torch.Tensor,
+    cfg: SACConfig,
+) -> tuple[float, float]:
+    """SAC's update written directly, on nn.Modules with torch.optim.Adam (Haarnoja et al.
+    2018b's losses); the update's noise given."""
+    actor_opt, critic_opt, alpha_opt = opts
+    with torch.no_grad():
+        next_action, next_logp, *_ = Actor.sample_from(*actor(batch.next_obs), next_eps)
+        tq1, tq2 = target(batch.next_obs, next_action)
+        soft = torch.min(tq1, tq2) - log_alpha.exp() * next_logp
+        y = batch.reward + cfg.gamma * (1 - batch.terminated) * soft
+    q1, q2 = critic(batch.obs, batch.action)
+    critic_loss = 0.5 * ((q1 - y).square().mean() + (q2 - y).square().mean())
+    critic_opt.zero_grad()
+    critic_loss.backward()
+    critic_opt.step()
+    action, logp, *_ = Actor.sample_from(*actor(batch.obs), eps)
+    qa1, qa2 = critic(batch.obs, action)
+    actor_loss = (log_alpha.detach().exp() * logp - torch.min(qa1, qa2)).mean()
+    actor_opt.zero_grad()
+    actor_loss.backward()
+    actor_opt.step()
+    alpha_loss = -(log_alpha * (logp.detach() - 2.0)).mean()
+    alpha_opt.zero_grad()
+    alpha_loss.backward()
+    alpha_opt.step()
+    with torch.no_grad():
+        for t, p in zip(target.parameters(), critic.parameters(), strict=True):
+            t.lerp_(p, cfg.tau)
+    return critic_loss.item(), actor_loss.item()
+
+
+def test_the_update_is_sac_written_directly_with_torch_adam():
+    """The batched update (twin critics on one critic axis, RowAdam) of a one-member learner
+    equals SAC on plain modules and torch.optim.Adam, given the same noise, to float32
+    rounding over 5 updates (tolerances: a few ulps of accumulated reduction order)."""
+    cfg = SACConfig(hidden=(16, 16))
     torch.manual_seed(3)
-    single = SAC(5, 2, cfg, cpu)
-    torch.manual_seed(3)
-    ens = EnsembleSAC(1, 5, 2, cfg, cpu)
-    member = ens.member(0)
-    assert torch.equal(member.critic.flat.params, single.critic.flat.params)
-    assert torch.equal(member.actor.flat.params, single.actor.flat.params)
+    agent = SAC(5, 2, cfg, torch.device("cpu"))
+    actor, critic = copy.deepcopy(agent.actor.module), copy.deepcopy(agent.critic.module)
+    target = copy.deepcopy(agent.critic.target)
+    log_alpha = torch.zeros(1, requires_grad=True)
+    opts = [torch.optim.Adam(m.parameters(), lr=cfg.lr) for m in (actor, critic)]
+    opts.append(torch.optim.Adam([log_alpha], lr=cfg.lr))
     rng = np.random.default_rng(0)
-    for i in range(5):
+    for _ in range(5):
         batch = _batch(rng, 32, 5, 2)
-        ask = FisherRequest(critic=True, actor=True)
-        torch.manual_seed(100 + i)
-        a = single.update(batch, update_target=True, fisher=ask, measure_kl=True)
-        torch.manual_seed(100 + i)
-        (b,) = ens.update(
-            Batch(*(x.unsqueeze(0) for x in batch)),
-            update_target=True,
-            fisher=[ask],
-            measure_kl=True,
-        )
-        for name in ("critic", "actor"):
-            ua, ub = a.networks[name], b.networks[name]
-            assert ub.loss == pytest.approx(ua.loss, rel=1e-5)
-            assert ub.step_sq == pytest.approx(ua.step_sq, rel=1e-3)
-            assert ub.update_kl == pytest.approx(ua.update_kl, rel=1e-2, abs=1e-12)
-            fa = single.networks[name].diagonal_fisher(ua.layers)
-            fb = member.networks[name].diagonal_fisher(ub.layers)
-            torch.testing.assert_close(fb, fa, rtol=1e-4, atol=1e-9)
-        assert b.alpha == pytest.approx(a.alpha, rel=1e-6)
-    for name in ("critic", "actor"):
-        torch.testing.assert_close(
-            member.networks[name].flat.params, single.networks[name].flat.params, rtol=0, atol=2e-6
-        )
-    torch.testing.assert_close(
-        member.critic.target_flat.params, single.critic.target_flat.params, rtol=0, atol=2e-6
-    )
-    assert member.alpha == pytest.approx(single.alpha, rel=1e-6)
+        noise = torch.Generator().set_state(agent.noise.get_state())
+        next_eps, eps = torch.randn(32, 2, generator=noise), torch.randn(32, 2, generator=noise)
+        got = agent.update(batch, update_target=True)
+        want = _reference_update(actor, critic, target, log_alpha, opts, batch, next_eps, eps, cfg)
+        assert got.critic.loss == pytest.approx(want[0], rel=1e-5)
+        assert got.actor.loss == pytest.approx(want[1], rel=1e-5, abs=1e-6)
+    for mine, theirs in ((agent.actor.module, actor), (agent.critic.module, critic)):
+        for p, q in zip(mine.parameters(), theirs.parameters(), strict=True):
+            torch.testing.assert_close(p, q, rtol=0, atol=2e-6)
+    assert agent.critic.target is not None
+    for p, q in zip(agent.critic.target.parameters(), target.parameters(), strict=True):
+        torch.testing.assert_close(p, q, rtol=0, atol=2e-6)
+    assert agent.alpha == pytest.approx(float(log_alpha.exp()), rel=1e-6)
+
+
+def test_a_members_update_is_bit_identical_in_any_learner():
+    """Member seed 0's losses, Fisher tapes, KLs, weights, target and moments over 12 updates
+    are the same bits alone, second of four, and first of two."""
+    cfg = SACConfig(hidden=(16, 16))
+
+    def train(seeds: list[int]) -> tuple[Learner, list[list]]:
+        learner = Learner(len(seeds), 5, 2, cfg, torch.device("cpu"))
+        for s in seeds:
+            torch.manual_seed(s)
+            learner.member(len(learner.members))
+        results = []
+        for i in range(12):
+            ask = FisherRequest(i % 3 == 0, i % 4 == 0)
+            batches = [_batch(np.random.default_rng([s, i]), 32, 5, 2) for s in seeds]
+            results.append(
+                learner.update(
+                    batches, [ask] * len(seeds), update_target=True, measure_kl=i % 5 == 0
+                )
+            )
+        return learner, results
+
+    alone, alone_results = train([0])
+    for seeds in ([3, 0, 7, 1], [0, 9]):
+        other, results = train(seeds)
+        k = seeds.index(0)
+        for a, b in zip(alone_results, results, strict=True):
+            for name in ("critic", "actor"):
+                ua, ub = a[0].networks[name], b[k].networks[name]
+                assert (ua.loss, ua.step_sq) == (ub.loss, ub.step_sq)
+                assert ua.update_kl == ub.update_kl or math.isnan(ua.update_kl)
+                for la, lb in zip(ua.layers or [], ub.layers or [], strict=True):
+                    assert torch.equal(la.inputs, lb.inputs) and torch.equal(la.delta, lb.delta)
+        for rows in ("actor", "critic"):
+            ra, rb = getattr(alone, rows), getattr(other, rows)
+            assert torch.equal(ra.params[0], rb.params[k])
+            assert torch.equal(ra.adam.m[0], rb.adam.m[k])
+        assert torch.equal(alone.critic.target[0], other.critic.target[k])
 
 
 def test_a_member_starts_and_scrubs_as_the_single_run_of_its_seed(tmp_path):
     """Same initial weights; then one scrub through each one's own intervention, with the same
     Fisher, adds the same noise, bit for bit."""
     cfgs = _members(tmp_path / "ens", ["fgsf", "fgsf", "fgsf"])
-    ensemble = EnsembleTrainer(cfgs)
-    alone = Trainer(dataclasses.replace(cfgs[1], out=str(tmp_path / "alone")), progress=False)
-    member = ensemble.members[1]
+    ensemble = Trainer(cfgs)
+    alone = Trainer(dataclasses.replace(cfgs[1], out=str(tmp_path / "alone"))).runs[0]
+    member = ensemble.runs[1]
     try:
         gen = torch.Generator().manual_seed(0)
         fishers = {
@@ -111,15 +178,15 @@ def test_a_member_starts_and_scrubs_as_the_single_run_of_its_seed(tmp_path):
         alone.intervention.after_update(alone.agent, None, dict(fishers), due)
         for name, net in alone.agent.networks.items():
             changed = member.agent.networks[name].flat.params
-            assert not torch.equal(changed, ensemble.members[0].agent.networks[name].flat.params)
+            assert not torch.equal(changed, ensemble.runs[0].agent.networks[name].flat.params)
             assert torch.equal(changed, net.flat.params), name
     finally:
-        for trainer in (*ensemble.members, alone):
-            trainer.close()
+        ensemble.close()
+        alone.close()
 
 
-def _rows(trainer: EnsembleTrainer, k: int) -> list[torch.Tensor]:
-    sac = trainer.sac
+def _rows(trainer: Trainer, k: int) -> list[torch.Tensor]:
+    sac = trainer.learner
     assert sac is not None and sac.critic.target is not None
     return [
         sac.actor.params.detach()[k],
@@ -132,13 +199,13 @@ def _rows(trainer: EnsembleTrainer, k: int) -> list[torch.Tensor]:
 
 
 def test_a_reset_or_a_divergence_in_one_member_leaves_the_others_bit_identical(tmp_path):
-    plain = EnsembleTrainer(_members(tmp_path / "plain", ["sac", "sac", "sac"]))
+    plain = Trainer(_members(tmp_path / "plain", ["sac", "sac", "sac"]))
     plain.run()
-    reset = EnsembleTrainer(_members(tmp_path / "reset", ["sac", "reset", "sac"]))
+    reset = Trainer(_members(tmp_path / "reset", ["sac", "reset", "sac"]))
     reset.run()
-    assert reset.members[1].state.resets == 1  # reset_every 500 of 900 steps
-    diverging = EnsembleTrainer(_members(tmp_path / "nan", ["sac", "sac", "sac"]))
-    poisoned = diverging.members[1]
+    assert reset.runs[1].state.resets == 1  # reset_every 500 of 900 steps
+    diverging = Trainer(_members(tmp_path / "nan", ["sac", "sac", "sac"]))
+    poisoned = diverging.runs[1]
 
     def poison(agent, result, fishers, update_index):
         if update_index == 50:
@@ -159,8 +226,8 @@ def test_a_reset_or_a_divergence_in_one_member_leaves_the_others_bit_identical(t
         for k in (0, 2):
             for a, b in zip(_rows(plain, k), _rows(other, k), strict=True):
                 assert torch.equal(a, b)
-            assert_same_metrics(plain.members[k].run_dir, other.members[k].run_dir)
-            assert (other.members[k].run_dir / "summary.json").exists()
+            assert_same_metrics(plain.runs[k].run_dir, other.runs[k].run_dir)
+            assert (other.runs[k].run_dir / "summary.json").exists()
 
 
 def _ensemble_flags(cfgs: list[TrainConfig]) -> list[str]:
@@ -224,22 +291,49 @@ def test_what_cannot_share_an_ensemble_is_refused(tmp_path):
         compatible([base[0], dataclasses.replace(base[1], hidden=(64, 64))])
     with pytest.raises(ValueError, match="the same run directory"):
         compatible([base[0], base[0]])
-    with pytest.raises(ValueError, match="priming is not supported"):
-        compatible([dataclasses.replace(base[0], prime_updates=10)])
+    with pytest.raises(ValueError, match="prime_updates 0 vs 10"):  # priming is in lockstep
+        compatible([base[0], dataclasses.replace(base[1], prime_updates=10)])
     result = run_cli("ensemble", "--members", str(tmp_path / "x.json"), "--seeds", "1")
     assert result.returncode == 2 and "give no other settings" in result.stderr
 
 
-def test_members_trained_apart_do_not_resume_as_one(tmp_path):
-    cfgs = _members(tmp_path, ["sac", "sac"], steps=300, checkpoint_every=300)
+def test_runs_trained_apart_resume_together_as_if_never_apart(tmp_path):
+    """Since a run's numbers do not depend on its pack, a run trained alone resumes in a pack
+    (and back) to the metrics of an uninterrupted single run; members of which only some hold
+    checkpoints are still refused."""
+    straight = _members(tmp_path / "straight", ["sac", "fgsf"], steps=600, checkpoint_every=300)
+    for cfg in straight:
+        assert run_cli("train", *to_flags(cfg)).returncode == 0
+    cfgs = _members(tmp_path / "apart", ["sac", "fgsf"], steps=300, checkpoint_every=300)
     assert run_cli("train", *to_flags(cfgs[0])).returncode == 0
     mixed = run_cli("ensemble", *_ensemble_flags(cfgs))
     assert mixed.returncode == 2 and "some members have no checkpoint" in mixed.stderr
-    single = run_cli("ensemble", *_ensemble_flags(cfgs[:1]))
-    assert single.returncode == 2 and "trained as a single run" in single.stderr
-    EnsembleTrainer(cfgs[1:]).run()
-    back = run_cli("train", "--resume", str(cfgs[1].run_dir()), "--steps", "600")
-    assert back.returncode == 2 and "was trained in an ensemble" in back.stderr
+    assert run_cli("train", *to_flags(cfgs[1])).returncode == 0
+    together = run_cli("ensemble", *_ensemble_flags(cfgs), "--steps", "600")
+    assert together.returncode == 0, together.stderr
+    for a, b in zip(straight, cfgs, strict=True):
+        assert_same_metrics(a.run_dir(), b.run_dir())
+
+
+def test_a_runs_metrics_are_the_same_alone_and_in_any_pack(tmp_path):
+    """fgsf/seed0 and reset/seed1, alone, in packs of two beside other methods, and in a pack of
+    eight (sac, fgsf, reset, gaussian × two seeds) in shuffled positions: every metrics.csv
+    column but the wall-clock ones is the same, bit for bit."""
+
+    def cfg(out: str, method: str, seed: int) -> TrainConfig:
+        return TrainConfig(**{**TINY, "out": str(tmp_path / out), "method": method, "seed": seed})
+
+    for method, seed in (("fgsf", 0), ("reset", 1)):
+        Trainer(cfg("alone", method, seed), progress=False).run()
+    Trainer([cfg("two", "sac", 3), cfg("two", "fgsf", 0)], progress=False).run()
+    Trainer([cfg("two", "reset", 1), cfg("two", "gaussian", 2)], progress=False).run()
+    eight = [(m, s) for m in ("gaussian", "reset", "sac", "fgsf") for s in (1, 0)]
+    random.Random(5).shuffle(eight)
+    Trainer([cfg("eight", m, s) for m, s in eight], progress=False).run()
+    for method, seed in (("fgsf", 0), ("reset", 1)):
+        alone = cfg("alone", method, seed).run_dir()
+        for pack in ("two", "eight"):
+            assert_same_metrics(alone, cfg(pack, method, seed).run_dir())
 
 
 def test_members_share_no_generator_with_the_global_one(tmp_path):
@@ -247,16 +341,16 @@ def test_members_share_no_generator_with_the_global_one(tmp_path):
     global ones in between changes nothing."""
     runs = []
     for name, disturb in (("a", False), ("b", True)):
-        trainer = EnsembleTrainer(_members(tmp_path / name, ["fgsf", "sac"], steps=600))
+        trainer = Trainer(_members(tmp_path / name, ["fgsf", "sac"], steps=600))
         if disturb:
-            original = trainer._update
+            original = trainer.learner.update
 
-            def update(*, logged, original=original):
+            def update(*args, original=original, **kwargs):
                 torch.randn(17)
                 fgsf.manual_seed(123)
-                original(logged=logged)
+                return original(*args, **kwargs)
 
-            trainer._update = update
+            trainer.learner.update = update
         trainer.run()
         runs.append(trainer)
     for k in (0, 1):

@@ -9,15 +9,15 @@ import dataclasses
 import numpy as np
 
 from fgsf.rl.config import TrainConfig
-from fgsf.rl.ensemble_train import EnsembleTrainer
 from fgsf.rl.metrics import read_metrics
+from fgsf.rl.train import Trainer
 from test_learning import THRESHOLD, learning_config
 
 
 def test_ensemble_members_learn_cartpole_balance(tmp_path):
     base: TrainConfig = learning_config(tmp_path)
     cfgs = [dataclasses.replace(base, seed=s) for s in range(4)]
-    summaries = EnsembleTrainer(cfgs, progress=False).run()
+    summaries = Trainer(cfgs, progress=False).run()
     finals = [s["final_eval_return"] for s in summaries.values()]
     best = [np.nanmax(read_metrics(c.run_dir() / "metrics.csv")["eval_return"]) for c in cfgs]
     print("final", finals, "best", best)

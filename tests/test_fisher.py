@@ -113,11 +113,11 @@ def test_sac_critic_and_actor_fisher_match_their_definitions(kind):
     torch.set_rng_state(rng_state)
     # Replay the same draws in the same order: the TD target's next actions, the actor's
     # sampled actions, then the critic's output gradients.
-    y = agent._td_target(batch)
+    y = agent.td_target(batch)
     critic, actor = agent.critic.module, agent.actor.module
     q1, q2 = critic(batch.obs, batch.action)
     _, _, u, _, _ = actor.sample(batch.obs)
-    g1, g2 = critic_output_grads(q1, q2, y, kind)
+    g1, g2 = critic_output_grads(torch.stack([q1, q2]), y, kind)
     want = reference(critic, (batch.obs, batch.action), lambda out: out[0] * g1 + out[1] * g2) / B
     assert_close(critic_f, want)
 

@@ -7,6 +7,7 @@ import math
 import torch
 
 from fgsf.rl.config import TrainConfig
+from fgsf.rl.interventions import FGSFOptions
 from fgsf.rl.methods import make_intervention
 from fgsf.rl.replay import Batch
 from fgsf.rl.sac import SAC, FisherRequest
@@ -56,7 +57,10 @@ def test_reset_builds_a_brand_new_agent_on_schedule():
     assert not torch.equal(agent.critic.flat.params, old[1])
     assert torch.equal(agent.critic.flat.params, agent.critic.target_flat.params)
     assert agent.alpha == 1.0 and old[2] != 1.0
-    assert agent.critic.optimizer.state_dict()["state"] == {}  # optimiser state is gone too
+    for adam in (agent.learner.critic.adam, agent.learner.actor.adam, agent.learner.alpha_adam):
+        state = adam.state_dict(agent.k)  # optimiser state is gone too: a new optimiser's
+        assert state.keys() == {"m", "v", "steps"}
+        assert all(not t.any() for t in state.values())
 
 
 def test_fgsf_scrubs_every_n_updates_only_the_chosen_networks():
@@ -89,7 +93,11 @@ def test_fgsf_noise_is_the_fisher_shaped_scrub():
     fgsf.manual_seed(9)
     # The harness's default law: relative, per weight and bias tensor of the critic.
     fgsf.scrub_(
-        twin, fishers["critic"], cfg.lam, segments=agent.critic.flat.segments(), **cfg.law_options()
+        twin,
+        fishers["critic"],
+        cfg.lam,
+        segments=agent.critic.flat.segments(),
+        **FGSFOptions.parse(cfg.options).law_options(),
     )
     assert torch.equal(agent.critic.flat.params, twin)
     assert float(delta.abs().max()) <= 0.05 * 6  # capped std: no draw beyond 6 sigma here
@@ -119,7 +127,9 @@ def test_kfac_scrub_is_the_kronecker_fisher_scrub_at_the_scheduled_lambda():
         twin = before.clone()
         twin_kf.update_(result.critic.layers)
         fgsf.manual_seed(i)
-        trace = twin_kf.scrub_(twin, intervention.lam, **cfg.law_options())
+        trace = twin_kf.scrub_(
+            twin, intervention.lam, **FGSFOptions.parse(cfg.options).law_options()
+        )
         assert torch.equal(agent.critic.flat.params, twin)
     assert intervention.schedule.seen == 2 and intervention.schedule.history[-1] == math.log10(
         trace

@@ -9,6 +9,7 @@ with probability above 1 - 1e-6 (fixed seeds).
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -170,7 +171,7 @@ def test_scrub_metrics_are_the_last_scrubs_figures_and_the_energy_ratio() -> Non
     fisherscrub = make_intervention(cfg)
     for update in (1, 2):
         fisherscrub.after_update(agent, result, fishers, update)
-    row = fisherscrub.scrub_metrics({"critic": 4.0, "actor": 1.0})
+    row = fisherscrub.metrics({"critic": 4.0, "actor": 1.0})
     for net, fisher, flat, step_sq in (
         ("critic", fishers["critic"], agent.critic.flat, 4.0),
         ("actor", fishers["actor"], agent.actor.flat, 1.0),
@@ -183,11 +184,8 @@ def test_scrub_metrics_are_the_last_scrubs_figures_and_the_energy_ratio() -> Non
             assert want / BIN <= row[f"scrub_std_p{q}_{net}"] <= want * BIN
         # Two scrubs since the last row, over the optimiser's Σ‖Δθ‖² of the same updates.
         assert row[f"scrub_energy_{net}"] == pytest.approx(2 * np.sum(stds**2) / step_sq, rel=1e-5)
-    assert math.isnan(
-        make_intervention(TrainConfig(method="sac")).scrub_metrics({"critic": 1.0, "actor": 1.0})[
-            "scrub_energy_critic"
-        ]
-    )
+    # A method without noise records no scrub figures (an open metrics schema).
+    assert make_intervention(TrainConfig(method="sac")).metrics({"critic": 1.0, "actor": 1.0}) == {}
 
 
 def test_matched_gaussian_adds_exactly_the_energy_fgsf_would() -> None:
@@ -213,9 +211,13 @@ def test_matched_gaussian_adds_exactly_the_energy_fgsf_would() -> None:
 
 
 def test_old_configs_keep_the_absolute_law() -> None:
-    old = TrainConfig(method="fgsf", max_std=1e-3).to_json().replace('"law": "relative",', "")
-    assert TrainConfig.from_json(old).law == "absolute"
-    assert TrainConfig().law == "relative" and TrainConfig().max_std is None
+    new = json.loads(TrainConfig(method="fgsf", max_std=1e-3).to_json())
+    old = {**{k: v for k, v in new.items() if k != "options"}, **new["options"]}  # were flat
+    del old["law"]
+    assert TrainConfig.from_json(json.dumps(old)).law == "absolute"
+    assert TrainConfig.from_json(json.dumps(old)).max_std == 1e-3
+    fresh = TrainConfig(method="fgsf")
+    assert fresh.law == "relative" and fresh.max_std is None
 
 
 def test_the_law_keywords_are_one_record() -> None:

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +18,9 @@ from fgsf.rl import methods
 from fgsf.rl.config import TrainConfig, to_flags
 from fgsf.rl.metrics import COLUMNS, read_metrics
 from fgsf.rl.networks import Network, TwinCritic
+from fgsf.rl.options import Options, setting
+from fgsf.rl.replay import Batch
+from fgsf.rl.sac import SAC, SACConfig
 from fgsf.rl.train import Trainer
 
 PLUGINS = Path(__file__).parent / "plugins"
@@ -44,19 +49,20 @@ def fgsf_cli(env: dict[str, str], *args: str) -> subprocess.CompletedProcess[str
 
 
 def test_a_plugin_method_runs_through_train_report_and_plot(tiny_config, tmp_path) -> None:
+    importlib.import_module("plugins.toy_method")  # its configs are built here too
     env = plugin_env(tmp_path)
     study = tmp_path / "study"
     out = str(study / "runs" / "default")
     help_text = fgsf_cli(env, "train", "--help").stdout
     assert "--shrink" in help_text and "method shrink: weight factor" in help_text
     runs = {}
-    for method, extra in (("sac", []), ("shrink", ["--shrink", "0.9"])):
-        cfg = tiny_config(method=method, scrub_every=50, out=out)
+    for method, extra in (("sac", []), ("shrink", ["--shrink", "0.9", "--shrink-every", "50"])):
+        cfg = tiny_config(method=method, out=out)
         result = fgsf_cli(env, "train", *to_flags(cfg), *extra)
         assert result.returncode == 0, result.stderr
         runs[method] = cfg.run_dir()
     config = json.loads((runs["shrink"] / "config.json").read_text())
-    assert config["method"] == "shrink" and config["options"] == {"shrink": 0.9}
+    assert config["method"] == "shrink" and config["options"] == {"shrink": 0.9, "shrink_every": 50}
     assert "options" not in json.loads((runs["sac"] / "config.json").read_text())
     m = read_metrics(runs["shrink"] / "metrics.csv")
     assert list(m) == [*COLUMNS, "shrinks"]
@@ -83,7 +89,7 @@ def test_a_plugin_method_runs_through_train_report_and_plot(tiny_config, tmp_pat
 
 def test_without_the_plugin_its_method_is_unknown(tiny_config) -> None:
     result = subprocess.run(
-        [sys.executable, "-m", "fgsf.cli", "train", *to_flags(tiny_config(method="shrink"))],
+        [sys.executable, "-m", "fgsf.cli", "train", *to_flags(tiny_config()), "--method", "shrink"],
         capture_output=True,
         text=True,
         timeout=120,
@@ -116,6 +122,11 @@ def test_bad_compositions_are_refused(method, message) -> None:
         TrainConfig(method=method).validate()
 
 
+@dataclass(frozen=True)
+class _Clash(Options):
+    lam: int = setting(1, "a different lam")
+
+
 def test_registering_a_taken_name_or_option_is_refused() -> None:
     with pytest.raises(ValueError, match="already registered"):
         methods.register(methods.Method("fgsf", methods.get("sac").intervention, "again"))
@@ -125,7 +136,7 @@ def test_registering_a_taken_name_or_option_is_refused() -> None:
                 "x",
                 methods.get("sac").intervention,
                 "x",
-                options=(methods.Option("lam", 1.0, "clash"),),
+                options=_Clash,
             )
         )
     assert "x" not in methods.names()
@@ -136,21 +147,39 @@ def test_a_plugin_colour_is_fixed_and_builtins_keep_the_thesis_colours() -> None
     assert methods.colour_of("shrink") == methods.colour_of("shrink") in methods.CYCLE
 
 
-def test_reinit_layer_renews_one_layer_its_adam_moments_and_its_target() -> None:
+def _trained_critic() -> tuple[SAC, Network[TwinCritic]]:
+    """A small agent after three updates, so every parameter has Adam moments."""
     torch.manual_seed(0)
-    critic = Network(TwinCritic(4, 2, (8, 8)), 1e-3, target=TwinCritic(4, 2, (8, 8)))
-    obs, act = torch.randn(16, 4), torch.rand(16, 2)
-    for _ in range(3):  # Adam moments for every parameter
-        critic.flat.zero_grad()
-        sum(q.square().mean() for q in critic.module(obs, act)).backward()
-        critic.step(measure_kl=False)
+    agent = SAC(4, 2, SACConfig(hidden=(8, 8)), torch.device("cpu"))
+    g = torch.Generator().manual_seed(1)
+    for _ in range(3):
+        batch = Batch(
+            torch.randn(16, 4, generator=g),
+            torch.rand(16, 2, generator=g) * 2 - 1,
+            torch.randn(16, generator=g),
+            torch.randn(16, 4, generator=g),
+            torch.zeros(16),
+        )
+        agent.update(batch, update_target=True)
+    return agent, agent.critic
+
+
+def test_reinit_layer_renews_one_layer_its_adam_moments_and_its_target() -> None:
+    agent, critic = _trained_critic()
+    adam = agent.learner.critic.adam
     before = critic.flat.params.clone()
     first, last = critic.layers[0], critic.layers[-1]
+    slices = critic.flat.slices()
     critic.reinit_layer(len(critic.layers) - 1)
     assert torch.equal(first.weight, before[: first.weight.numel()].view_as(first.weight))
     assert not torch.equal(critic.flat.params, before)
-    assert all(p not in critic.optimizer.state for p in last.parameters())
-    assert all(p in critic.optimizer.state for p in first.parameters())
+    renewed = [slices[n] for n in slices if n.startswith("q2.4.")]  # the last nn.Linear's
+    kept = [slices[n] for n in slices if not n.startswith("q2.4.")]
+    for s in renewed:  # a fresh optimiser's: no moments, its bias correction from step 1
+        assert not adam.m[0, s].any() and not adam.v[0, s].any()
+        assert torch.equal(adam.born[0][s], adam.steps[0].expand(s.stop - s.start))
+    for s in kept:
+        assert adam.m[0, s].any() and not adam.born[0][s].any()
     assert critic.target is not None
     twin = [m for m in critic.target.modules() if isinstance(m, torch.nn.Linear)][-1]
     assert torch.equal(twin.weight, last.weight) and torch.equal(twin.bias, last.bias)

@@ -45,7 +45,7 @@ def test_builtin_studies_expand_to_the_thesis_grids(tmp_path: Path) -> None:
     }
     assert "fisher_structure=kfac,lam_schedule=adaptive" in {r.variant for r in structure}
     noise = BUILTIN["noise"].runs(tmp_path)
-    matched = [r for r in noise if r.config.noise_match == "fgsf"]
+    matched = [r for r in noise if r.config.options.get("noise_match") == "fgsf"]
     assert {r.config.method for r in matched} == {"gaussian"} and len(matched) == 55
     assert (
         matched[0].dir
@@ -124,7 +124,10 @@ def test_identity_ignores_execution_settings_and_steps() -> None:
     cfg = study.runs(Path("/x"))[0].config
     same = dataclasses.replace(cfg, torch_threads=7, device="cpu", steps=5, out="/elsewhere")
     assert identity(same) == identity(cfg)
-    assert identity(dataclasses.replace(cfg, lam=1e-9)) != identity(cfg)
+    assert identity(dataclasses.replace(cfg, method="fgsf", lam=1e-9)) != identity(
+        dataclasses.replace(cfg, method="fgsf")
+    )
+    assert identity(dataclasses.replace(cfg, lam=1e-9)) == identity(cfg)  # sac has no lam
 
 
 def test_estimate_scales_with_the_remaining_steps(tmp_path: Path) -> None:
@@ -169,9 +172,9 @@ def test_the_readme_study_file_is_valid(tmp_path: Path) -> None:
     # fgsf × 2 tasks × 3 seeds × 2 λ, and the arm: gaussian × 2 tasks × 3 seeds.
     assert len(runs) == 1 * 2 * 3 * 2 + 2 * 3 and {r.config.learning_starts for r in runs} == {2000}
     arm = [r for r in runs if r.variant == "matched"]
-    assert len(arm) == 6 and {(r.config.method, r.config.noise_match) for r in arm} == {
-        ("gaussian", "fgsf")
-    }
+    assert len(arm) == 6 and {
+        (r.config.method, r.config.options.get("noise_match")) for r in arm
+    } == {("gaussian", "fgsf")}
 
 
 def test_bad_arms_are_refused_with_their_label(tmp_path: Path) -> None:

@@ -12,12 +12,19 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
-from pathlib import Path
 from collections.abc import Callable
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from fgsf.rl import layout
-from fgsf.rl.config import TrainConfig, add_arguments, field_names, from_arguments
+from fgsf.rl.config import (
+    TrainConfig,
+    add_arguments,
+    field_names,
+    from_arguments,
+    given_settings,
+    unowned,
+)
 
 if TYPE_CHECKING:  # the study modules load only for the commands that use them
     from fgsf.study.runner import Backend
@@ -55,11 +62,25 @@ def _train_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
 
 
 def _settings_given(args: argparse.Namespace) -> dict[str, Any]:
-    """The run settings given on the command line: config fields and methods' options."""
-    from fgsf.rl import methods
+    """The run settings given on the command line: shared fields and methods' settings."""
+    shared = {k: getattr(args, k) for k in field_names() if hasattr(args, k)}
+    return {**shared, **given_settings(args)}
 
-    options = methods.all_options()
-    return {k: getattr(args, k) for k in (*field_names(), *options) if hasattr(args, k)}
+
+def _owned(args: argparse.Namespace, method_names: list[str]) -> None:
+    """``ValueError`` for a method setting given that none of ``method_names`` has."""
+    foreign = unowned(given_settings(args), method_names)
+    if foreign:
+        which = f"--method {method_names[0]}" if len(method_names) == 1 else "any --methods"
+        raise ValueError(f"{', '.join(foreign)} is not an option of {which}")
+
+
+def _train_config(args: argparse.Namespace) -> TrainConfig:
+    if args.resume:
+        return _resumed_config(args)
+    cfg = from_arguments(args)
+    _owned(args, [cfg.method])
+    return cfg
 
 
 def _resumed_config(args: argparse.Namespace) -> TrainConfig:
@@ -86,7 +107,7 @@ def _resumed_config(args: argparse.Namespace) -> TrainConfig:
 def _train(args: argparse.Namespace) -> int:
     return _run_trainer(
         "fgsf train",
-        lambda: [_resumed_config(args) if args.resume else from_arguments(args)],
+        lambda: [_train_config(args)],
         resume=args.resume is not None,
         progress=args.progress,
     )
@@ -158,11 +179,14 @@ def _ensemble_members(args: argparse.Namespace) -> list[TrainConfig]:
         if not isinstance(listed, list):
             raise ValueError(f"--members {args.members}: expected a JSON list of configs")
         return [TrainConfig.from_json(json.dumps(c)) for c in listed]
-    base = from_arguments(args)
+    base = dataclasses.asdict(from_arguments(args))
+    chosen = args.methods or [base["method"]]
+    _owned(args, chosen)
+    given = given_settings(args)  # each member keeps those its method has
     return [
-        dataclasses.replace(base, method=m, seed=s)
-        for m in args.methods or [base.method]
-        for s in args.seeds or [base.seed]
+        TrainConfig(**{**base, "method": m, "seed": s, "options": given})
+        for m in chosen
+        for s in args.seeds or [base["seed"]]
     ]
 
 

@@ -66,7 +66,11 @@ class RowAdam:
         born[columns] = self.steps[row]
 
     def state_dict(self, row: int) -> dict[str, torch.Tensor]:
-        state = {"m": self.m[row].clone(), "v": self.v[row].clone(), "steps": self.steps[row].clone()}
+        state = {
+            "m": self.m[row].clone(),
+            "v": self.v[row].clone(),
+            "steps": self.steps[row].clone(),
+        }
         if row in self.born:
             state["born"] = self.born[row].clone()
         return state

@@ -5,7 +5,8 @@ fsynced and renamed into place; then ``LATEST.json`` (the newest few files with 
 written the same way) points at it. Loading checks the hash and uses
 ``torch.load(weights_only=True)``, which admits tensors and plain containers only, so a run
 directory from someone else cannot run code. A damaged newest checkpoint is an error naming it;
-the previous one is kept on disk, and a resume falls back to it (:func:`fgsf.rl.train.load_checkpoints`).
+the previous one is kept on disk, and a resume falls back to it
+(:func:`fgsf.rl.train.load_checkpoints`).
 """
 
 from __future__ import annotations
@@ -177,12 +178,21 @@ def load(
             f"no checkpoint in {folder}" + ("" if step is None else f" of step {step}")
         )
     path = folder / str(entries[0]["file"])
+    older = [e for e in _existing(folder) if int(e["step"]) < int(entries[0]["step"])]
+    hint = (
+        f"; the previous checkpoint {folder / str(older[0]['file'])} (step {older[0]['step']}) "
+        "is intact, and a resume falls back to it"
+        if older
+        else ""
+    )
     if _sha256(path) != entries[0]["sha256"]:
-        raise CorruptedCheckpoint(f"checkpoint {path} is corrupted or truncated (SHA-256 mismatch)")
+        raise CorruptedCheckpoint(
+            f"checkpoint {path} is corrupted or truncated (SHA-256 mismatch){hint}"
+        )
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:
-        raise CorruptedCheckpoint(f"checkpoint {path} cannot be read: {e}") from e
+        raise CorruptedCheckpoint(f"checkpoint {path} cannot be read: {e}{hint}") from e
     if not isinstance(payload, dict) or not str(payload.get("format", "")).startswith(
         "fgsf-train-"
     ):

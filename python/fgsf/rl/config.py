@@ -1,8 +1,9 @@
-"""One typed configuration for a training run; every field is a `fgsf train` flag.
+"""One typed configuration for a training run: the settings every run has, and its method's own.
 
-Field docstrings live in ``metadata["help"]`` and become the CLI's ``--help``. ``validate``
-refuses bad values before any work starts. Settings of a registered method of its own
-(:class:`fgsf.rl.methods.Option`) are flags too and live in ``options``.
+The shared fields are ``fgsf train`` flags; their help lives in ``metadata["help"]`` and becomes
+the CLI's ``--help``. A method's settings are its record's (:mod:`fgsf.rl.options`), kept by
+name in :attr:`TrainConfig.options` (``config.json``'s ``options``) and readable as attributes
+(``cfg.lam``). ``validate`` refuses bad values before any work starts.
 """
 
 from __future__ import annotations
@@ -15,34 +16,62 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from fgsf.kernels import LAWS, LawKeywords, ScrubOptions
-from fgsf.rl import layout
-from fgsf.rl.sac import SACConfig
+from fgsf.rl import layout, methods
+from fgsf.rl.options import coerce
+from fgsf.rl.sac import CRITIC_FISHERS, SACConfig
 
-__all__ = ["TrainConfig", "add_arguments", "field_names", "from_arguments", "to_flags"]
+__all__ = [
+    "TrainConfig",
+    "add_arguments",
+    "field_names",
+    "from_arguments",
+    "given_settings",
+    "to_flags",
+    "unowned",
+]
 
-SCRUB_TARGETS = ("both", "critic", "actor")
-FISHER_KINDS = ("mc", "exact", "empirical")
-FISHER_STRUCTURES = ("diag", "kfac")
-LAM_SCHEDULES = ("constant", "adaptive")
-NOISE_MATCHES = ("none", "fgsf")
-
-# The noise law and its constants, chosen by the calibration in README.md ("Choosing the noise
-# law"); the absolute law's damping is Golatkar et al.'s.
-DEFAULT_LAW = "relative"
-DEFAULT_FLOOR = 1e-3
-DEFAULT_SAMPLES = 1e7
-DEFAULT_DAMPING = 1e-8
-DEFAULT_MAX_STD: float | None = None
+FISHER_KINDS = CRITIC_FISHERS
+POSITIVE = (
+    "steps",
+    "batch_size",
+    "buffer_size",
+    "eval_every",
+    "eval_episodes",
+    "log_every",
+    "checkpoint_every",
+    "probe_size",
+    "torch_threads",
+)
 
 
 def _f(default: object, help: str, **kw: object) -> typing.Any:
     return field(default=default, metadata={"help": help, **kw})
 
 
-@dataclass
+def _settings_for(method: str, given: dict[str, typing.Any]) -> dict[str, typing.Any]:
+    """``method``'s settings: ``given`` values (coerced) over its record's defaults. Settings of
+    other registered methods are dropped (a study's overrides and an ensemble's flags reach
+    the methods that have them); names no method has are kept, for :meth:`validate` to name."""
+    try:
+        owned = methods.options_of(method)
+    except ValueError:
+        return dict(given)  # an unknown method: validate says so
+    known = methods.all_options()
+    out = {
+        name: coerce(s.hint, given[name], name) if name in given else s.default
+        for name, s in owned.items()
+    }
+    out.update({k: v for k, v in given.items() if k not in owned and k not in known})
+    return out
+
+
+@dataclass(init=False)
 class TrainConfig:
-    """Everything that defines a run; written to ``config.json`` in the run directory."""
+    """Everything that defines a run; written to ``config.json`` in the run directory.
+
+    ``TrainConfig(**values)`` takes the shared fields and any method's settings by name; each
+    value is coerced to its declared type (:func:`fgsf.rl.options.coerce`, the one place).
+    """
 
     task: str = _f("cheetah-run", "dm-control suite task as domain-task, e.g. walker-walk")
     method: str = _f(
@@ -50,7 +79,9 @@ class TrainConfig:
         "intervention: a registered method (fgsf.rl.methods), or several joined by + (reset+fgsf)",
     )
     steps: int = _f(1_000_000, "environment steps to train for")
-    seed: int = _f(0, "seeds python, numpy, torch, the environment and the scrub noise")
+    seed: int = _f(
+        0, "seeds python, numpy, torch, the environment, the update's and the scrub's noise"
+    )
     replay_ratio: float = _f(1.0, "SAC updates per environment step (0.5, 1, 2, 4, ...)")
     lr: float = _f(3e-4, "Adam learning rate of actor, critics and temperature")
     gamma: float = _f(0.99, "discount factor")
@@ -69,73 +100,11 @@ class TrainConfig:
         0,
         "priming: the first this many transitions (0: all those collected before learning starts)",
     )
-    reset_every: int = _f(200_000, "method reset: environment steps between full agent resets")
-    lam: float = _f(5e-7, "method fgsf: forgetting strength lambda")
-    sigma: float = _f(1.0, "method fgsf: sigma of the scrub, enters as (lam sigma^2)^(1/4)")
-    scrub_every: int = _f(10, "methods fgsf, gaussian: updates between two noise injections")
-    scrub: str = _f(
-        "both", "method fgsf: networks to scrub: " + ", ".join(SCRUB_TARGETS), choices=SCRUB_TARGETS
-    )
     fisher: str = _f(
         "mc",
         "critic Fisher: mc (sampled Gaussian targets), exact (Gauss-Newton), "
         "empirical (replay TD targets)",
         choices=FISHER_KINDS,
-    )
-    fisher_structure: str = _f(
-        "diag",
-        "method fgsf: the Fisher that shapes the noise: diag (per "
-        "weight) or kfac (Kronecker-factored per nn.Linear)",
-        choices=FISHER_STRUCTURES,
-    )
-    kfac_every: int = _f(
-        20,
-        "fisher structure kfac: scrubs between two samples of the factors "
-        "(and recomputations of their inverse fourth roots); noise every scrub",
-    )
-    kfac_decay: typing.Optional[float] = _f(
-        0.9,
-        "fisher structure kfac: EMA decay of the factors over their samples (none: running mean)",
-    )
-    lam_schedule: str = _f(
-        "constant",
-        "method fgsf: constant lambda, or adaptive (follows the "
-        "Fisher-trace phases, see fgsf.rl.schedule)",
-        choices=LAM_SCHEDULES,
-    )
-    law: str = _f(
-        DEFAULT_LAW,
-        "method fgsf: noise law: relative, std = c (samples max(F / "
-        "layer mean of F, floor))^(-1/4), or absolute, the thesis's c (F + damping)^(-1/4); "
-        "c = (lam sigma^2)^(1/4)",
-        choices=LAWS,
-    )
-    floor: float = _f(
-        DEFAULT_FLOOR,
-        "law relative: lower bound on F / (the layer's mean F); "
-        "the largest std is floor^(-1/4) times that at mean F",
-    )
-    samples: float = _f(
-        DEFAULT_SAMPLES,
-        "law relative: the layer-mean Fisher counts as that of "
-        "this many samples: a weight of mean F gets std c samples^(-1/4)",
-    )
-    damping: float = _f(
-        DEFAULT_DAMPING,
-        "method fgsf, law absolute: added to every Fisher entry "
-        "(kfac: split between the two factors)",
-    )
-    max_std: typing.Optional[float] = _f(
-        DEFAULT_MAX_STD, "method fgsf: cap on the per-weight noise std (none: no cap)"
-    )
-    noise_std: typing.Optional[float] = _f(
-        None, "method gaussian: noise std (none: sqrt(0.001 |mean of the network's parameters|))"
-    )
-    noise_match: str = _f(
-        "none",
-        "method gaussian: none, or fgsf: at each scrub isotropic noise "
-        "with the energy the fgsf scrub (same Fisher, law and lam) would add",
-        choices=NOISE_MATCHES,
     )
     eval_every: int = _f(10_000, "environment steps between evaluations")
     eval_episodes: int = _f(10, "episodes per evaluation, with the mean action")
@@ -150,17 +119,32 @@ class TrainConfig:
     device: str = _f("auto", "torch device: auto (cuda when present), cpu, cuda, cuda:1, ...")
     torch_threads: int = _f(2, "torch intra-op threads (the scrub kernel uses as many)")
     tensorboard: bool = _f(True, "also write TensorBoard events")
-    # The settings of registered methods' own options (fgsf.rl.methods.Option), by name.
+    # The method's settings by name, every one of them (its record's defaults filled in).
     options: dict[str, typing.Any] = field(default_factory=dict, metadata={"help": ""})
 
-    def option(self, name: str) -> typing.Any:
-        """A method option's value in this run: as given, else its registered default."""
-        from fgsf.rl import methods
+    def __init__(self, options: dict[str, typing.Any] | None = None, **values: typing.Any):
+        hints = _hints()
+        for f in dataclasses.fields(TrainConfig):
+            if f.name != "options":
+                value = values.pop(f.name) if f.name in values else f.default
+                setattr(self, f.name, coerce(hints[f.name], value, f.name))
+        self.options = _settings_for(self.method, {**(options or {}), **values})
 
-        found = methods.option_of(name)
-        if found is None:
-            raise KeyError(f"no registered method has an option {name!r}")
-        return self.options.get(name, found.default)
+    def __getattr__(self, name: str) -> typing.Any:
+        """A setting of the run's method by attribute: ``cfg.lam``."""
+        options = self.__dict__.get("options", {})
+        if name in options:
+            return options[name]
+        owners = methods.owners(name) if not name.startswith("_") else []
+        detail = f": a setting of {', '.join(owners)}" if owners else ""
+        method = self.__dict__.get("method")
+        raise AttributeError(f"the config of method {method!r} has no {name!r}{detail}")
+
+    def option(self, name: str) -> typing.Any:
+        """A setting of the run's method, by name."""
+        if name not in self.options:
+            raise KeyError(f"method {self.method!r} has no setting {name!r}")
+        return self.options[name]
 
     def agent_config(self) -> SACConfig:
         """The agent's own settings."""
@@ -171,17 +155,6 @@ class TrainConfig:
             tau=self.tau,
             critic_fisher=self.fisher,
         )
-
-    def law_options(self) -> LawKeywords:
-        """The keywords of :func:`fgsf.scrub_` that this run's noise law takes."""
-        return {
-            "sigma": self.sigma,
-            "damping": self.damping,
-            "max_std": self.max_std,
-            "law": self.law,
-            "floor": self.floor,
-            "samples": self.samples,
-        }
 
     def run_dir(self) -> Path:
         return layout.run_dir(self.out, self.task, self.method, self.seed)
@@ -201,57 +174,22 @@ class TrainConfig:
             "task",
             f"must be a dm-control suite task ({', '.join(task_names())})",
         )
-        from fgsf.rl import methods
-
         try:
             parts = methods.parts(self.method)
         except ValueError as e:
             problems.append(f"--method: {e}")
             parts = []
-        own = {o.name: o for m in parts for o in m.options}
-        for name, value in self.options.items():
-            if name not in own:
+        owned = {s for m in parts for s in methods.options_of(m.name)}
+        for name in self.options:
+            if parts and name not in owned:
                 problems.append(
                     f"--{name.replace('_', '-')} is not an option of --method {self.method}"
                 )
-                continue
-            try:
-                own[name].parse(value)
-            except ValueError as e:
-                problems.append(str(e))
-        for m in parts:
-            problems += m.check(self) if m.check is not None else []
-        need(self.scrub in SCRUB_TARGETS, "scrub", f"must be one of {', '.join(SCRUB_TARGETS)}")
+        if parts and set(self.options) <= owned:
+            for m in parts:
+                problems += m.options.parse(self.options).problems()
         need(self.fisher in FISHER_KINDS, "fisher", f"must be one of {', '.join(FISHER_KINDS)}")
-        need(
-            self.fisher_structure in FISHER_STRUCTURES,
-            "fisher_structure",
-            f"must be one of {', '.join(FISHER_STRUCTURES)}",
-        )
-        need(
-            self.lam_schedule in LAM_SCHEDULES,
-            "lam_schedule",
-            f"must be one of {', '.join(LAM_SCHEDULES)}",
-        )
-        need(
-            self.kfac_decay is None or 0 <= self.kfac_decay < 1,
-            "kfac_decay",
-            "must be in [0, 1) or none",
-        )
-        for name in (
-            "steps",
-            "batch_size",
-            "buffer_size",
-            "reset_every",
-            "scrub_every",
-            "kfac_every",
-            "eval_every",
-            "eval_episodes",
-            "log_every",
-            "checkpoint_every",
-            "probe_size",
-            "torch_threads",
-        ):
+        for name in POSITIVE:
             need(getattr(self, name) >= 1, name, "must be >= 1")
         need(self.learning_starts >= 0, "learning_starts", "must be >= 0")
         need(self.prime_updates >= 0, "prime_updates", "must be >= 0")
@@ -282,126 +220,108 @@ class TrainConfig:
         )
         need(self.batch_size <= self.buffer_size, "batch_size", "must not exceed --buffer-size")
         need(
-            self.noise_std is None or (math.isfinite(self.noise_std) and self.noise_std > 0),
-            "noise_std",
-            "must be > 0 or none",
-        )
-        need(self.law in LAWS, "law", f"must be one of {', '.join(LAWS)}")
-        need(
-            self.noise_match in NOISE_MATCHES,
-            "noise_match",
-            f"must be one of {', '.join(NOISE_MATCHES)}",
-        )
-        need(
-            self.noise_match == "none" or self.noise_std is None,
-            "noise_std",
-            "must be none with --noise-match fgsf (the match sets the std)",
-        )
-        need(
             self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda"),
             "device",
             "must be auto, cpu or cuda[:N]",
         )
-        try:
-            ScrubOptions(**self.law_options()).check(self.lam)
-        except ValueError as e:
-            problems.append(f"scrub settings: {e}")
         if problems:
             raise ValueError("invalid configuration:\n  " + "\n  ".join(problems))
 
     def to_json(self) -> str:
         data = dataclasses.asdict(self)
         if not data["options"]:
-            del data["options"]  # the built-in methods' configs read as they always have
+            del data["options"]  # a method without settings: as configs always read
         return json.dumps(data, indent=2)
 
     @classmethod
     def from_json(cls, text: str) -> TrainConfig:
+        """A ``config.json``, of this version or an earlier one, whose settings were all flat
+        fields (each method's among them, for every run): those of other methods are dropped,
+        and a run from before the relative law ran the absolute one."""
         data = json.loads(text)
-        known = {f.name for f in dataclasses.fields(cls)}
+        flat = "options" not in data
+        options = dict(data.pop("options", {}))
+        known = set(field_names()) | set(methods.all_options())
         unknown = sorted(set(data) - known)
         if unknown:
             raise ValueError(f"unknown config keys {unknown}")
-        data["hidden"] = tuple(data.get("hidden", cls.hidden))
-        data.setdefault("law", "absolute")  # configs from before the relative law ran this one
-        return cls(**data)
+        options.update({k: data.pop(k) for k in list(data) if k not in field_names()})
+        if flat:
+            options.setdefault("law", "absolute")
+        return cls(options=options, **data)
 
 
-def _optional_float(text: str) -> float | None:
-    return None if text.lower() == "none" else float(text)
+def _hints() -> dict[str, typing.Any]:
+    return typing.get_type_hints(TrainConfig)
+
+
+def unowned(given: typing.Iterable[str], method_names: typing.Iterable[str]) -> list[str]:
+    """The settings in ``given`` that none of ``method_names`` has, as flags."""
+    owned = {s for m in method_names for s in methods.options_of(m)}
+    return [f"--{g.replace('_', '-')}" for g in given if g not in owned]
+
+
+def _flag_type(hint: typing.Any) -> dict[str, typing.Any]:
+    """argparse keywords of a field: values stay text (nargs for tuples), coerced later."""
+    if hint is bool:
+        return {"action": argparse.BooleanOptionalAction}
+    if hint == tuple[int, ...]:
+        return {"nargs": "+", "metavar": "N"}
+    if hint == typing.Optional[float] or hint == float | None:
+        return {"metavar": "X|none"}
+    return {}
 
 
 def add_arguments(parser: argparse._ActionsContainer, *, skip: tuple[str, ...] = ()) -> None:
-    """One flag per field, with its type, default and help; defaults print in ``--help``.
+    """One flag per shared field and per registered method setting, with its help and default.
 
     Flags left out do not appear in the parsed namespace (``SUPPRESS``), so an explicit
     ``--max-std none`` still overrides a base config.
     """
-    from fgsf.rl import methods
-
-    hints = typing.get_type_hints(TrainConfig)
+    hints = _hints()
     for f in dataclasses.fields(TrainConfig):
         if f.name in skip or f.name == "options":
             continue
-        flag = "--" + f.name.replace("_", "-")
-        kind = hints[f.name]
         help_text = f"{f.metadata['help']} (default: {f.default})"
         if f.name == "method":  # the registry's methods, plugins included, as registered now
             listed = "; ".join(f"{m}: {methods.get(m).description}" for m in methods.names())
             listed = listed.replace("%", "%%")  # argparse formats help with %
             help_text = f"{listed}; or several joined by + (reset+fgsf) (default: {f.default})"
-        if kind is bool:
-            parser.add_argument(
-                flag,
-                action=argparse.BooleanOptionalAction,
-                default=argparse.SUPPRESS,
-                help=help_text,
-            )
-        elif kind == tuple[int, ...]:
-            parser.add_argument(
-                flag, type=int, nargs="+", default=argparse.SUPPRESS, metavar="N", help=help_text
-            )
-        elif kind == typing.Optional[float]:
-            parser.add_argument(
-                flag,
-                type=_optional_float,
-                default=argparse.SUPPRESS,
-                metavar="X|none",
-                help=help_text,
-            )
-        else:
-            parser.add_argument(
-                flag,
-                type=kind,
-                default=argparse.SUPPRESS,
-                choices=f.metadata.get("choices"),
-                help=help_text,
-            )
-    for name in methods.names():
-        for o in methods.get(name).options:
-            parser.add_argument(
-                "--" + o.name.replace("_", "-"),
-                dest=o.name,
-                type=type(o.default),
-                default=argparse.SUPPRESS,
-                help=f"method {name}: {o.help} (default: {o.default})",
-            )
+        parser.add_argument(
+            "--" + f.name.replace("_", "-"),
+            default=argparse.SUPPRESS,
+            choices=f.metadata.get("choices"),
+            help=help_text,
+            **_flag_type(hints[f.name]),
+        )
+    for s in methods.all_options().values():
+        owners = ", ".join(methods.owners(s.name))
+        parser.add_argument(
+            "--" + s.name.replace("_", "-"),
+            dest=s.name,
+            default=argparse.SUPPRESS,
+            choices=s.choices,
+            help=f"method {owners}: {s.help} (default: {s.default})".replace("%", "%%"),
+            **_flag_type(s.hint),
+        )
+
+
+def given_settings(args: argparse.Namespace) -> dict[str, typing.Any]:
+    """The methods' settings given as flags."""
+    return {name: getattr(args, name) for name in methods.all_options() if hasattr(args, name)}
 
 
 def from_arguments(args: argparse.Namespace, base: TrainConfig | None = None) -> TrainConfig:
     """The config from parsed flags: the ones given override ``base`` (or the defaults)."""
-    from fgsf.rl import methods
-
     base = base or TrainConfig()
     given = {name: getattr(args, name) for name in field_names() if hasattr(args, name)}
-    if "hidden" in given:
-        given["hidden"] = tuple(given["hidden"])
-    options = {name: getattr(args, name) for name in methods.all_options() if hasattr(args, name)}
-    return dataclasses.replace(base, **given, options={**base.options, **options})
+    merged = {**dataclasses.asdict(base), **given}
+    merged["options"] = {**base.options, **given_settings(args)}
+    return TrainConfig(**merged)
 
 
 def field_names() -> tuple[str, ...]:
-    """The settings every run has (a method's own options aside)."""
+    """The settings every run has (a method's own aside)."""
     return tuple(f.name for f in dataclasses.fields(TrainConfig) if f.name != "options")
 
 

@@ -22,8 +22,8 @@
   the Fisher's shaping: at each scrub, isotropic noise with exactly the expected energy
   Σ std_i² the fgsf scrub would add to that network at that update (same Fisher, law and λ).
 
-Both noise methods keep the statistics of their last scrub of each network and the noise
-energy since the previous metrics row (:meth:`Intervention.scrub_metrics`). Each method is
+Both noise methods record the statistics of their last scrub of each network and the noise
+energy since the previous metrics row (:meth:`Intervention.metrics`; FGSF its λ too). Each method is
 registered, with its settings and colour, in :mod:`fgsf.rl.methods`; :class:`Composite` runs
 several in one run (``--method reset+fgsf``).
 """
@@ -31,36 +31,194 @@ several in one run (``--method reset+fgsf``).
 from __future__ import annotations
 
 import math
-from typing import Any
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
 import torch
 
 import fgsf
-from fgsf.kernels import ScrubStats
+from fgsf.kernels import LAWS, LawKeywords, ScrubOptions, ScrubStats
 from fgsf.kronecker import KroneckerFisher
-from fgsf.rl.config import TrainConfig
-from fgsf.rl.metrics import SCRUB_COLUMNS
 from fgsf.rl.networks import Network
+from fgsf.rl.options import Options, at_least, in_range, positive, setting
+from fgsf.rl.replay import Batch
 from fgsf.rl.sac import Agent, FisherRequest, UpdateResult
 from fgsf.rl.schedule import make_schedule
 
-__all__ = ["Composite", "FisherScrub", "GaussianNoise", "Intervention", "Reset"]
+if TYPE_CHECKING:
+    from fgsf.rl.config import TrainConfig
+
+__all__ = [
+    "Composite",
+    "FGSFOptions",
+    "FisherScrub",
+    "GaussianNoise",
+    "GaussianOptions",
+    "Intervention",
+    "NoOptions",
+    "NoiseOptions",
+    "Reset",
+    "ResetOptions",
+]
 
 NETWORKS = ("critic", "actor")
+SCRUB_TARGETS = ("both", "critic", "actor")
+FISHER_STRUCTURES = ("diag", "kfac")
+LAM_SCHEDULES = ("constant", "adaptive")
+NOISE_MATCHES = ("none", "fgsf")
+
+# The noise law and its constants, chosen by the calibration in README.md ("Choosing the noise
+# law"); the absolute law's damping is Golatkar et al.'s.
+DEFAULT_LAW = "relative"
+DEFAULT_FLOOR = 1e-3
+DEFAULT_SAMPLES = 1e7
+DEFAULT_DAMPING = 1e-8
+
+
+@dataclass(frozen=True)
+class NoOptions(Options):
+    """The settings of a method that has none (``sac``)."""
+
+
+@dataclass(frozen=True)
+class ResetOptions(Options):
+    reset_every: int = setting(
+        200_000, "environment steps between full agent resets", check=at_least(1)
+    )
+
+
+@dataclass(frozen=True)
+class NoiseOptions(Options):
+    """What both noise methods (FGSF and its Gaussian control) share: when, where, how much,
+    and the noise law (the Gaussian's energy-matched control computes FGSF's energy)."""
+
+    scrub_every: int = setting(10, "updates between two noise injections", check=at_least(1))
+    scrub: str = setting(
+        "both", "networks to scrub: " + ", ".join(SCRUB_TARGETS), choices=SCRUB_TARGETS
+    )
+    lam: float = setting(5e-7, "forgetting strength lambda")
+    sigma: float = setting(1.0, "sigma of the scrub, enters as (lam sigma^2)^(1/4)")
+    law: str = setting(
+        DEFAULT_LAW,
+        "noise law: relative, std = c (samples max(F / layer mean of F, floor))^(-1/4), or "
+        "absolute, the thesis's c (F + damping)^(-1/4); c = (lam sigma^2)^(1/4)",
+        choices=LAWS,
+    )
+    floor: float = setting(
+        DEFAULT_FLOOR,
+        "law relative: lower bound on F / (the layer's mean F); the largest std is "
+        "floor^(-1/4) times that at mean F",
+    )
+    samples: float = setting(
+        DEFAULT_SAMPLES,
+        "law relative: the layer-mean Fisher counts as that of this many samples: a weight of "
+        "mean F gets std c samples^(-1/4)",
+    )
+    damping: float = setting(
+        DEFAULT_DAMPING,
+        "law absolute: added to every Fisher entry (kfac: split between the two factors)",
+    )
+    max_std: float | None = setting(
+        None, "cap on the per-weight noise std (none: no cap)", check=positive
+    )
+
+    def law_options(self) -> LawKeywords:
+        """The keywords of :func:`fgsf.scrub_` that this noise law takes."""
+        return {
+            "sigma": self.sigma,
+            "damping": self.damping,
+            "max_std": self.max_std,
+            "law": self.law,
+            "floor": self.floor,
+            "samples": self.samples,
+        }
+
+    def check(self) -> list[str]:
+        try:
+            ScrubOptions(**self.law_options()).check(self.lam)
+        except ValueError as e:
+            return [f"scrub settings: {e}"]
+        return []
+
+
+@dataclass(frozen=True)
+class FGSFOptions(NoiseOptions):
+    fisher_structure: str = setting(
+        "diag",
+        "the Fisher that shapes the noise: diag (per weight) or kfac (Kronecker-factored per "
+        "nn.Linear)",
+        choices=FISHER_STRUCTURES,
+    )
+    kfac_every: int = setting(
+        20,
+        "fisher structure kfac: scrubs between two samples of the factors (and "
+        "recomputations of their inverse fourth roots); noise every scrub",
+        check=at_least(1),
+    )
+    kfac_decay: float | None = setting(
+        0.9,
+        "fisher structure kfac: EMA decay of the factors over their samples (none: running mean)",
+        check=in_range(0.0, 1.0),
+    )
+    lam_schedule: str = setting(
+        "constant",
+        "constant lambda, or adaptive (follows the Fisher-trace phases, see fgsf.rl.schedule)",
+        choices=LAM_SCHEDULES,
+    )
+
+
+@dataclass(frozen=True)
+class GaussianOptions(NoiseOptions):
+    noise_std: float | None = setting(
+        None, "noise std (none: sqrt(0.001 |mean of the network's parameters|))", check=positive
+    )
+    noise_match: str = setting(
+        "none",
+        "none, or fgsf: at each scrub isotropic noise with the energy the fgsf scrub (same "
+        "Fisher, law and lam) would add",
+        choices=NOISE_MATCHES,
+    )
+
+    def check(self) -> list[str]:
+        both = self.noise_match != "none" and self.noise_std is not None
+        mixed = ["--noise-std must be none with --noise-match fgsf (the match sets the std)"]
+        return super().check() + (mixed if both else [])
+
+
+P = TypeVar("P", bound=Options)
 _FIGURES = ("capped", "std_p10", "std_p50", "std_p90")
 Fishers = dict[str, torch.Tensor]  # diagonal Fisher per network name
 
 
-class Intervention:
-    """No intervention (``sac``); the base of the others.
+def _no_replay(size: int) -> Batch:
+    raise RuntimeError("this intervention is not bound to a run's replay buffer")
+
+
+class Intervention(Generic[P]):
+    """No intervention (``sac``); the base of the others, each with its settings record
+    :attr:`opts` (its :class:`~fgsf.rl.options.Options`) beside the run's config :attr:`cfg`.
 
     Around each update the trainer asks :meth:`wants_fisher`, passes the update's layer tapes
     to :meth:`fisher` (timed as Fisher time) and its result to :meth:`after_update` (timed as
-    scrub time).
+    scrub time). :meth:`sample` draws from the run's replay buffer (to read activations, say);
+    the hooks that re-initialise weights are the networks' own
+    (:meth:`fgsf.rl.networks.Network.reinit_layer`, :meth:`~fgsf.rl.networks.Network.reinit_units`).
     """
 
-    def __init__(self, cfg: TrainConfig) -> None:
-        self.cfg = cfg
+    def __init__(self, cfg: TrainConfig, opts: P) -> None:
+        self.cfg, self.opts = cfg, opts
+        self._replay: Callable[[int], Batch] = _no_replay
+
+    def bind(self, replay: Callable[[int], Batch]) -> None:
+        """The run gives its ``replay(size)``: transitions drawn uniformly from its buffer by a
+        generator of the method's own (saved in checkpoints), so drawing them moves none of
+        the run's other streams."""
+        self._replay = replay
+
+    def sample(self, size: int) -> Batch:
+        """``size`` transitions drawn uniformly from the run's replay buffer."""
+        return self._replay(size)
 
     def wants_fisher(self, update_index: int) -> FisherRequest:
         """The networks whose Fisher update ``update_index`` (1-based) must tape."""
@@ -84,21 +242,13 @@ class Intervention:
         """Acts once when priming ends; True when it reset the agent."""
         return False
 
-    @property
-    def lam(self) -> float:
-        """The forgetting strength in force (NaN for methods without one)."""
-        return math.nan
-
-    def scrub_metrics(self, step_sq: dict[str, float]) -> dict[str, float]:
-        """The ``scrub_*`` columns of a metrics row, NaN for methods that add no noise.
+    def metrics(self, step_sq: dict[str, float]) -> dict[str, float]:
+        """The values the method records in a metrics row, by name (its columns in
+        ``metrics.csv`` and TensorBoard); none here.
 
         ``step_sq`` holds each network's Σ‖Δθ‖² over the optimiser steps since the previous
-        row; the energy columns are the noise's Σ std² over the same updates divided by it.
+        row (the noise methods divide their noise energy by it).
         """
-        return dict.fromkeys(SCRUB_COLUMNS, math.nan)
-
-    def counters(self) -> dict[str, float]:
-        """The method's own metrics columns (its record's ``counters``), as of this row."""
         return {}
 
     def state_dict(self) -> dict[str, Any]:
@@ -109,9 +259,9 @@ class Intervention:
         pass
 
 
-class Reset(Intervention):
+class Reset(Intervention[ResetOptions]):
     def after_env_step(self, agent: Agent, step: int) -> bool:
-        if step % self.cfg.reset_every == 0:
+        if step % self.opts.reset_every == 0:
             agent.build()
             return True
         return False
@@ -122,18 +272,21 @@ class Reset(Intervention):
         return True
 
 
-class _Periodic(Intervention):
+N = TypeVar("N", bound=NoiseOptions)
+
+
+class _Periodic(Intervention[N]):
     """Noise on the networks named by ``--scrub`` every ``scrub_every`` updates."""
 
-    def __init__(self, cfg: TrainConfig) -> None:
-        super().__init__(cfg)
+    def __init__(self, cfg: TrainConfig, opts: N) -> None:
+        super().__init__(cfg, opts)
         # Per network: the figures of its last scrub, and the noise energy since the last row.
         self.last: dict[str, dict[str, float]] = {}
         self.energy = dict.fromkeys(NETWORKS, 0.0)
 
     def _networks(self, agent: Agent) -> dict[str, Network]:
         return {
-            name: net for name, net in agent.networks.items() if self.cfg.scrub in ("both", name)
+            name: net for name, net in agent.networks.items() if self.opts.scrub in ("both", name)
         }
 
     def fisher(self, agent: Agent, result: UpdateResult) -> Fishers:
@@ -145,10 +298,11 @@ class _Periodic(Intervention):
         }
 
     def _request(self, due: bool) -> FisherRequest:
-        return FisherRequest(due and self.cfg.scrub != "actor", due and self.cfg.scrub != "critic")
+        scrub = self.opts.scrub
+        return FisherRequest(due and scrub != "actor", due and scrub != "critic")
 
     def _due(self, update_index: int) -> bool:
-        return update_index % self.cfg.scrub_every == 0
+        return update_index % self.opts.scrub_every == 0
 
     def _record(self, network: str, stats: ScrubStats) -> None:
         self.last[network] = {
@@ -159,7 +313,9 @@ class _Periodic(Intervention):
         }
         self.energy[network] += stats.energy
 
-    def scrub_metrics(self, step_sq: dict[str, float]) -> dict[str, float]:
+    def metrics(self, step_sq: dict[str, float]) -> dict[str, float]:
+        """The ``scrub_*`` figures of each network's last scrub, and its noise energy since the
+        previous row over its optimiser steps' (NaN before its first scrub)."""
         row = {}
         for net in NETWORKS:
             last = self.last.get(net, {})
@@ -181,29 +337,33 @@ class _Periodic(Intervention):
             self.energy = dict(state["energy"])
 
 
-class FisherScrub(_Periodic):
-    def __init__(self, cfg: TrainConfig) -> None:
-        super().__init__(cfg)
-        self.schedule = make_schedule(cfg.lam_schedule, cfg.lam)
+class FisherScrub(_Periodic[FGSFOptions]):
+    def __init__(self, cfg: TrainConfig, opts: FGSFOptions) -> None:
+        super().__init__(cfg, opts)
+        self.schedule = make_schedule(opts.lam_schedule, opts.lam)
         self.kfac: dict[str, KroneckerFisher] = {}
         self._kfac_state: dict[str, Any] = {}  # restored before the networks are seen
 
     @property
     def lam(self) -> float:
+        """The forgetting strength in force."""
         return self.schedule.lam
+
+    def metrics(self, step_sq: dict[str, float]) -> dict[str, float]:
+        return {"lam": self.lam, **super().metrics(step_sq)}
 
     def _scrub_index(self, update_index: int) -> int:
         """0-based index of the scrub at a due update (scrub k+1 is update (k+1)·scrub_every)."""
-        return update_index // self.cfg.scrub_every - 1
+        return update_index // self.opts.scrub_every - 1
 
     def _samples_factors(self, update_index: int) -> bool:
         """K-FAC: whether this update's scrub refreshes the factors and their roots; it is
         every ``kfac_every``-th scrub, counting from the first."""
-        return self._scrub_index(update_index) % self.cfg.kfac_every == 0
+        return self._scrub_index(update_index) % self.opts.kfac_every == 0
 
     @property
     def _kfac(self) -> bool:
-        return self.cfg.fisher_structure == "kfac"
+        return self.opts.fisher_structure == "kfac"
 
     def wants_fisher(self, update_index: int) -> FisherRequest:
         due = self._due(update_index)
@@ -217,7 +377,7 @@ class FisherScrub(_Periodic):
     def _kronecker(self, net: Network, name: str) -> KroneckerFisher:
         if name not in self.kfac:
             kf = KroneckerFisher(
-                net.module, decay=self.cfg.kfac_decay, refresh_every=self.cfg.kfac_every
+                net.module, decay=self.opts.kfac_decay, refresh_every=self.opts.kfac_every
             )
             if name in self._kfac_state:
                 kf.load_state_dict(self._kfac_state.pop(name))
@@ -229,7 +389,7 @@ class FisherScrub(_Periodic):
     ) -> list[str]:
         if not self._due(update_index):
             return []
-        cfg, lam = self.cfg, self.schedule.lam
+        opts, lam = self.opts, self.schedule.lam
         traces = {}
         fresh = self._samples_factors(update_index)
         for name, net in self._networks(agent).items():
@@ -240,7 +400,7 @@ class FisherScrub(_Periodic):
                     layers = result.networks[name].layers
                     assert layers is not None, f"update {update_index} did not tape the {name}"
                     kf.update_(layers)  # roots follow in this scrub_ (refresh_every = kfac_every)
-                traces[name] = kf.scrub_(net.flat.params, lam, **cfg.law_options())
+                traces[name] = kf.scrub_(net.flat.params, lam, **opts.law_options())
             else:
                 assert name in fishers, f"update {update_index} has no {name} Fisher"
                 stats = fgsf.scrub_(
@@ -249,7 +409,7 @@ class FisherScrub(_Periodic):
                     lam,
                     segments=net.flat.segments(),
                     stats=True,
-                    **cfg.law_options(),
+                    **opts.law_options(),
                 )
                 self._record(name, stats)
                 traces[name] = stats.trace
@@ -272,10 +432,10 @@ class FisherScrub(_Periodic):
             self.kfac, self._kfac_state = {}, dict(state["kfac"])
 
 
-class GaussianNoise(_Periodic):
+class GaussianNoise(_Periodic[GaussianOptions]):
     @property
     def matched(self) -> bool:
-        return self.cfg.noise_match == "fgsf"
+        return self.opts.noise_match == "fgsf"
 
     def wants_fisher(self, update_index: int) -> FisherRequest:
         return self._request(self.matched and self._due(update_index))
@@ -285,11 +445,11 @@ class GaussianNoise(_Periodic):
         if self.matched:  # the fgsf scrub's expected energy, spread evenly over the weights
             assert name in fishers, f"the update has no {name} Fisher"
             would = fgsf.scrub_stats(
-                fishers[name], self.cfg.lam, segments=flat.segments(), **self.cfg.law_options()
+                fishers[name], self.opts.lam, segments=flat.segments(), **self.opts.law_options()
             )
             return math.sqrt(would.energy / flat.numel)
-        if self.cfg.noise_std is not None:
-            return self.cfg.noise_std
+        if self.opts.noise_std is not None:
+            return self.opts.noise_std
         return math.sqrt(0.001 * abs(float(flat.params.mean(dtype=torch.float64))))
 
     def after_update(
@@ -310,13 +470,17 @@ class GaussianNoise(_Periodic):
         return list(self._networks(agent))
 
 
-class Composite(Intervention):
+class Composite(Intervention[NoOptions]):
     """Several methods in one run (``--method reset+fgsf``), each acting in turn; at most one
     perturbs weights (:func:`fgsf.rl.methods.parts` checks), so its scrub figures are the row's."""
 
-    def __init__(self, cfg: TrainConfig, parts: list[Intervention]) -> None:
-        super().__init__(cfg)
+    def __init__(self, cfg: TrainConfig, parts: list[Intervention[Any]]) -> None:
+        super().__init__(cfg, NoOptions())
         self.parts = parts
+
+    def bind(self, replay: Callable[[int], Batch]) -> None:
+        for p in self.parts:
+            p.bind(replay)
 
     def wants_fisher(self, update_index: int) -> FisherRequest:
         asks = [p.wants_fisher(update_index) for p in self.parts]
@@ -341,16 +505,8 @@ class Composite(Intervention):
     def after_priming(self, agent: Agent) -> bool:
         return any([p.after_priming(agent) for p in self.parts])
 
-    @property
-    def lam(self) -> float:
-        return next((p.lam for p in self.parts if not math.isnan(p.lam)), math.nan)
-
-    def scrub_metrics(self, step_sq: dict[str, float]) -> dict[str, float]:
-        rows = [p.scrub_metrics(step_sq) for p in self.parts]
-        return next((r for r in rows if any(not math.isnan(v) for v in r.values())), rows[0])
-
-    def counters(self) -> dict[str, float]:
-        return {k: v for p in self.parts for k, v in p.counters().items()}
+    def metrics(self, step_sq: dict[str, float]) -> dict[str, float]:
+        return {k: v for p in self.parts for k, v in p.metrics(step_sq).items()}
 
     def state_dict(self) -> dict[str, Any]:
         return {"parts": [p.state_dict() for p in self.parts]}

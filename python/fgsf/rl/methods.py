@@ -1,20 +1,25 @@
 """The method registry: one record per method, and all that the rest of fgsf asks about one.
 
 A method is an :class:`~fgsf.rl.interventions.Intervention` subclass plus its :class:`Method`
-record: its name (``--method NAME``, the run directory's METHOD), the ``TrainConfig`` fields it
-reads, settings of its own (:class:`Option`, flags ``--NAME`` stored in ``config.options``),
-extra checks, the counters it logs as metrics columns, and its colour in ``fgsf plot`` (a colour
-cycle where it names none). Registering the record is all it takes for ``fgsf train``,
-``fgsf study``, ``fgsf report`` and ``fgsf plot`` to run it::
+record: its name (``--method NAME``, the run directory's METHOD), its settings (a typed
+:class:`~fgsf.rl.options.Options` record: flags ``--NAME``, ``config.json``'s ``options``,
+defaults, help and checks), and its colour in ``fgsf plot`` (a colour cycle where it names
+none). The values it records in ``metrics.csv`` are whatever its ``metrics()`` returns.
+Registering the record is all it takes for ``fgsf train``, ``fgsf study``, ``fgsf report`` and
+``fgsf plot`` to run it::
 
+    from dataclasses import dataclass
     from fgsf.rl.interventions import Intervention
-    from fgsf.rl.methods import Method, Option, register
+    from fgsf.rl.methods import Method, register
+    from fgsf.rl.options import Options, setting
 
-    class ShrinkPerturb(Intervention): ...
+    @dataclass(frozen=True)
+    class ShrinkOptions(Options):
+        shrink: float = setting(0.8, "weight factor at each shrink")
 
-    register(Method("shrink-perturb", ShrinkPerturb, "Ash & Adams 2020",
-                    options=(Option("shrink", 0.8, "weight factor at each shrink"),),
-                    counters=("shrinks",)))
+    class Shrink(Intervention[ShrinkOptions]): ...
+
+    register(Method("shrink", Shrink, "multiply every weight", options=ShrinkOptions))
 
 A package makes its methods visible to every ``fgsf`` command, subprocesses included, with an
 entry point in the group ``fgsf.methods`` naming the module that registers them.
@@ -32,24 +37,30 @@ from typing import TYPE_CHECKING, Any
 
 from fgsf.rl.interventions import (
     Composite,
+    FGSFOptions,
     FisherScrub,
     GaussianNoise,
+    GaussianOptions,
     Intervention,
+    NoOptions,
     Reset,
+    ResetOptions,
 )
+from fgsf.rl.options import Options, Setting, settings_of
 
 if TYPE_CHECKING:
     from fgsf.rl.config import TrainConfig
 
 __all__ = [
     "Method",
-    "Option",
     "all_options",
     "colour_of",
     "get",
     "make_intervention",
     "names",
     "option_of",
+    "options_of",
+    "owners",
     "parts",
     "register",
     "width_of",
@@ -61,36 +72,11 @@ CYCLE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#8c564b", "#e377c2", "#7f7f7f", "#bcb
 
 
 @dataclass(frozen=True)
-class Option:
-    """A setting of a method's own: ``--NAME`` on the command line, ``options[NAME]`` in
-    ``config.json``; its type is that of ``default``."""
-
-    name: str
-    default: float | int | str
-    help: str
-
-    def parse(self, value: Any) -> float | int | str:
-        kind = type(self.default)
-        if kind is float and isinstance(value, (int, float)) and not isinstance(value, bool):
-            return float(value)
-        if isinstance(value, str) and kind is not str:
-            return kind(value)
-        if type(value) is not kind:
-            raise ValueError(
-                f"--{self.name.replace('_', '-')} must be a {kind.__name__}, got {value!r}"
-            )
-        return value
-
-
-@dataclass(frozen=True)
 class Method:
     name: str
-    intervention: Callable[[TrainConfig], Intervention]
+    intervention: Callable[[TrainConfig, Any], Intervention[Any]]  # (cfg, its options record)
     description: str
-    settings: tuple[str, ...] = ()  # the TrainConfig fields it reads
-    options: tuple[Option, ...] = ()
-    check: Callable[[TrainConfig], list[str]] | None = None  # problems with a config, if any
-    counters: tuple[str, ...] = ()  # metrics columns: the keys of Intervention.counters()
+    options: type[Options] = NoOptions
     perturbs: bool = False  # adds noise to weights (it fills the scrub_* diagnostics)
     colour: str | None = None
     width: float = 1.2  # its line width in fgsf plot; wider curves are drawn first
@@ -101,20 +87,20 @@ _plugins_loaded = False
 
 
 def register(method: Method) -> Method:
-    """Adds ``method``; ``ValueError`` when its name or an option's name is taken."""
-    from fgsf.rl.config import TrainConfig, field_names
-
+    """Adds ``method``; ``ValueError`` when its name is taken, or one of its settings is another
+    method's under the same name but not the same field (the same type and default)."""
     if not method.name or "+" in method.name or "/" in method.name:
         raise ValueError(f"method name {method.name!r}: non-empty, without '+' or '/'")
     if method.name in _REGISTRY:
         raise ValueError(f"method {method.name!r} is already registered")
-    taken = set(field_names()) | {o.name for m in _REGISTRY.values() for o in m.options}
-    clash = sorted({o.name for o in method.options} & taken)
+    taken = {s.name: s for m in _REGISTRY.values() for s in settings_of(m.options)}
+    clash = sorted(
+        s.name
+        for s in settings_of(method.options)
+        if s.name in taken and (taken[s.name].hint, taken[s.name].default) != (s.hint, s.default)
+    )
     if clash:
         raise ValueError(f"method {method.name!r}: option names {clash} are taken")
-    unknown = sorted(set(method.settings) - set(field_names()))
-    if unknown:
-        raise ValueError(f"method {method.name!r}: {unknown} are not {TrainConfig.__name__} fields")
     _REGISTRY[method.name] = method
     return method
 
@@ -154,19 +140,31 @@ def parts(name: str) -> list[Method]:
     return found
 
 
-def all_options() -> dict[str, Option]:
-    """Every registered method's own options, by name (names are unique across methods)."""
+def all_options() -> dict[str, Setting]:
+    """Every registered method's settings, by name (a name shared by methods is one field)."""
     _load_plugins()
-    return {o.name: o for m in _REGISTRY.values() for o in m.options}
+    return {s.name: s for m in _REGISTRY.values() for s in settings_of(m.options)}
 
 
-def option_of(name: str) -> Option | None:
-    """The registered option called ``name``, if any."""
+def option_of(name: str) -> Setting | None:
+    """The registered setting called ``name``, if any."""
     return all_options().get(name)
 
 
-def make_intervention(cfg: TrainConfig) -> Intervention:
-    made = [m.intervention(cfg) for m in parts(cfg.method)]
+def owners(name: str) -> list[str]:
+    """The methods that have the setting ``name``."""
+    return [
+        m.name for m in _REGISTRY.values() if any(s.name == name for s in settings_of(m.options))
+    ]
+
+
+def options_of(method: str) -> dict[str, Setting]:
+    """The settings of a (composed) method, by name."""
+    return {s.name: s for m in parts(method) for s in settings_of(m.options)}
+
+
+def make_intervention(cfg: TrainConfig) -> Intervention[Any]:
+    made = [m.intervention(cfg, m.options.parse(cfg.options)) for m in parts(cfg.method)]
     return made[0] if len(made) == 1 else Composite(cfg, made)
 
 
@@ -184,8 +182,6 @@ def width_of(name: str) -> float:
     return method.width if method is not None else 1.2
 
 
-_NOISE = ("scrub_every", "scrub", "lam", "sigma", "law", "floor", "samples", "damping", "max_std")
-
 register(Method("sac", Intervention, "no intervention", colour="#c9a227", width=2.6))
 register(
     Method(
@@ -193,7 +189,7 @@ register(
         Reset,
         "Nikishin et al. 2022: a brand-new agent every --reset-every steps "
         "(and once after priming)",
-        settings=("reset_every",),
+        options=ResetOptions,
         colour="#1b9e9e",
         width=2.1,
     )
@@ -203,7 +199,7 @@ register(
         "fgsf",
         FisherScrub,
         "Fisher-shaped noise every --scrub-every updates",
-        settings=(*_NOISE, "fisher_structure", "kfac_every", "kfac_decay", "lam_schedule"),
+        options=FGSFOptions,
         perturbs=True,
         colour="#d62728",
         width=1.6,
@@ -215,7 +211,7 @@ register(
         GaussianNoise,
         "isotropic noise every --scrub-every updates (§5.4), "
         "or of FGSF's energy (--noise-match fgsf)",
-        settings=(*_NOISE, "noise_std", "noise_match"),
+        options=GaussianOptions,
         perturbs=True,
         colour="#6a3d9a",
         width=1.2,

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -43,6 +44,9 @@ __all__ = [
     "weight_kl",
 ]
 
+# What every run records, first in its metrics.csv in this order; a method's own values
+# (Intervention.metrics: FGSF's lam and scrub_* figures, a plugin's counters) follow, in the
+# order they were first recorded.
 COLUMNS = (
     "step",
     "updates",
@@ -69,14 +73,13 @@ COLUMNS = (
     "time_diagnostics",
     "time_total",
     "resets",
-    "lam",
-    *(
-        f"scrub_{k}_{net}"
-        for k in ("capped", "std_p10", "std_p50", "std_p90", "energy")
-        for net in ("critic", "actor")
-    ),
 )
-SCRUB_COLUMNS = tuple(c for c in COLUMNS if c.startswith("scrub_"))
+# The noise methods' figures of their last scrub and noise energy (fgsf.rl.interventions).
+SCRUB_COLUMNS = tuple(
+    f"scrub_{k}_{net}"
+    for k in ("capped", "std_p10", "std_p50", "std_p90", "energy")
+    for net in ("critic", "actor")
+)
 TIME_COLUMNS = tuple(c for c in COLUMNS if c.startswith("time_"))
 
 
@@ -285,36 +288,32 @@ def read_metrics(path: Path) -> dict[str, np.ndarray]:
 
 
 class MetricsLog:
-    """``metrics.csv`` (one row per log step: :data:`COLUMNS`, then the run's method's own
-    ``counters``) and TensorBoard events.
+    """``metrics.csv``, an open schema: each row is whatever values were recorded (by name) for
+    it, its columns :data:`COLUMNS` first, then every other name in the order first recorded;
+    and TensorBoard events under the same names.
 
-    ``rows`` is the metrics position a checkpoint records; reopening at a position drops any
-    rows written after it, so a resumed run writes exactly what an uninterrupted one would.
+    A name first recorded after some rows rewrites the file (atomically: a temporary file
+    renamed into place) with the new column, NaN in the earlier rows; a name not recorded in a
+    row is NaN there. So a run resumed by a version that records other values stays readable
+    by :func:`read_metrics`. ``rows`` is the metrics position a checkpoint records; reopening at
+    a position drops any rows written after it, so a resumed run writes exactly what an
+    uninterrupted one would.
     """
 
-    def __init__(
-        self,
-        run_dir: Path,
-        *,
-        rows: int = 0,
-        tensorboard: bool = True,
-        counters: tuple[str, ...] = (),
-    ) -> None:
+    def __init__(self, run_dir: Path, *, rows: int = 0, tensorboard: bool = True) -> None:
         self.path = run_dir / "metrics.csv"
-        self.columns = (*COLUMNS, *counters)
+        self.columns: tuple[str, ...] = COLUMNS
         kept: list[str] = []
         if rows and self.path.exists():
-            kept = self.path.read_text().splitlines(keepends=True)[1 : rows + 1]
+            lines = self.path.read_text().splitlines(keepends=True)
+            self.columns = tuple(lines[0].rstrip("\n").split(","))
+            kept = lines[1 : rows + 1]
             if len(kept) != rows:
                 raise ValueError(
                     f"{self.path} has {len(kept)} rows but the checkpoint expects {rows}"
                 )
-        with self.path.open("w", newline="") as f:
-            f.write(",".join(self.columns) + "\n")
-            f.writelines(kept)
+        self._rewrite(kept)
         self.rows = rows
-        self._file = self.path.open("a", newline="")
-        self._csv = csv.writer(self._file)
         self._tb = None
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter
@@ -322,18 +321,35 @@ class MetricsLog:
             first_step = int(kept[-1].split(",", 1)[0]) + 1 if kept else 0
             self._tb = SummaryWriter(str(run_dir / "tensorboard"), purge_step=first_step or None)
 
+    def _rewrite(self, lines: list[str], extra: int = 0) -> None:
+        """The file anew: the header, then ``lines`` with ``extra`` NaN cells appended."""
+        tmp = self.path.with_name(f".{self.path.name}.tmp")
+        pad = ",nan" * extra
+        with tmp.open("w", newline="") as f:
+            f.write(",".join(self.columns) + "\n")
+            f.writelines(line.rstrip("\n") + pad + "\n" for line in lines)
+        os.replace(tmp, self.path)
+        self._file = self.path.open("a", newline="")
+        self._csv = csv.writer(self._file)
+
     def write(self, row: dict[str, float]) -> None:
-        missing = set(self.columns) - set(row)
+        missing = [c for c in COLUMNS if c not in row]
         if missing:
-            raise KeyError(f"metrics row lacks {sorted(missing)}")
-        self._csv.writerow([_fmt(row[c]) for c in self.columns])
+            raise KeyError(f"metrics row lacks {missing}")
+        new = [c for c in row if c not in self.columns]
+        if new:
+            self._file.close()
+            lines = self.path.read_text().splitlines(keepends=True)[1:]
+            self.columns = (*self.columns, *new)
+            self._rewrite(lines, extra=len(new))
+        self._csv.writerow([_fmt(row.get(c, math.nan)) for c in self.columns])
         self._file.flush()
         self.rows += 1
         if self._tb is not None:
             step = int(row["step"])
-            for c in self.columns[2:]:
-                if math.isfinite(row[c]):
-                    self._tb.add_scalar(_tb_name(c), row[c], step)
+            for c, value in row.items():
+                if c not in ("step", "updates") and math.isfinite(value):
+                    self._tb.add_scalar(_tb_name(c), value, step)
 
     def close(self) -> None:
         self._file.close()

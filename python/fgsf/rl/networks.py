@@ -97,7 +97,6 @@ class TwinCritic(nn.Module):
         x = torch.cat([obs, action], dim=-1)
         return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
 
-
     # The critic axis: Q1's parameters then Q2's, equal in shape, so a member's row is
     # ``[2, P / 2]`` and both critics run as one batched MLP.
     HEADS = 2
@@ -269,7 +268,9 @@ class Network(Generic[M]):
         following.weight[:, units] = 0.0
         width_in, width_next = layer.in_features, following.in_features
         incoming = (units[:, None] * width_in + torch.arange(width_in, device=units.device)).ravel()
-        outgoing = (torch.arange(following.out_features, device=units.device)[:, None] * width_next + units).ravel()
+        outgoing = (
+            torch.arange(following.out_features, device=units.device)[:, None] * width_next + units
+        ).ravel()
         columns = [
             self._columns(layer.weight, incoming),
             self._columns(layer.bias, units),

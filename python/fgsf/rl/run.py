@@ -26,7 +26,6 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -141,7 +140,11 @@ class Run:
         self.buffer = ReplayBuffer(cfg.buffer_size, self.env.obs_dim, self.env.act_dim)
         self.agent = make_agent(self.env.obs_dim, self.env.act_dim)
         self.intervention = methods.make_intervention(cfg)
-        self.counters = tuple(c for m in methods.parts(cfg.method) for c in m.counters)
+        # The intervention's own replay draws (ReDo's probe, say), apart from training's.
+        self.intervention_rng = np.random.default_rng([cfg.seed, 2])
+        self.intervention.bind(
+            lambda size: self.buffer.sample(size, self.intervention_rng, self.device)
+        )
         self.diagnostics = Diagnostics(cfg.seed, cfg.probe_size, cfg.batch_size, self.device)
         self.target_every = max(1, round(cfg.replay_ratio))
         self.state = LoopState()
@@ -169,13 +172,15 @@ class Run:
                 f"fgsf train --resume {self.run_dir}, or choose another --out"
             )
         (self.run_dir / layout.CONFIG).write_text(self.cfg.to_json())
-        self.metrics = MetricsLog(
-            self.run_dir, tensorboard=self.cfg.tensorboard, counters=self.counters
-        )
+        self.metrics = MetricsLog(self.run_dir, tensorboard=self.cfg.tensorboard)
         self.episode = Episode(self.env)
 
     def _generators(self) -> dict[str, np.random.Generator]:
-        return {"numpy": self.rng, "diag": self.diagnostics.rng}
+        return {
+            "numpy": self.rng,
+            "diag": self.diagnostics.rng,
+            "intervention": self.intervention_rng,
+        }
 
     def _restore(self, saved: dict[str, Any]) -> None:
         self.agent.load_state_dict(saved["agent"])
@@ -193,7 +198,6 @@ class Run:
             self.run_dir,
             rows=int(saved["metrics_rows"]),
             tensorboard=self.cfg.tensorboard,
-            counters=self.counters,
         )
 
     def _payload(self) -> dict[str, Any]:
@@ -332,9 +336,7 @@ class Run:
                 **{f"time_{k}": v for k, v in st.timers.items()},
                 "time_total": sum(st.timers.values()),
                 "resets": st.resets,
-                "lam": self.intervention.lam,
-                **self.intervention.scrub_metrics(step_sq),
-                **self.intervention.counters(),
+                **self.intervention.metrics(step_sq),
             }
         st.loss_sums = _zero_sums()
         self.metrics.write(row)

@@ -158,14 +158,19 @@ class Agent:
             return torch.tanh(mean)[0].cpu().numpy()
         return self.actor.module.sample(o)[0][0].cpu().numpy()
 
+    @torch.no_grad()
+    def td_target(self, batch: Batch) -> torch.Tensor:
+        """The soft TD target of ``batch`` from this agent's modules (next actions drawn from
+        torch's generator)."""
+        next_action, next_logp, *_ = self.actor.module.sample(batch.next_obs)
+        assert self.critic.target is not None
+        tq1, tq2 = self.critic.target(batch.next_obs, next_action)
+        return td_target(batch, tq1, tq2, self.log_alpha.exp(), next_logp, self.cfg.gamma)
+
     def fisher(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
         """The diagonal Fisher of (critic, actor) on ``batch``, without updating anything
         (its noise from torch's generator)."""
-        with torch.no_grad():
-            next_action, next_logp, *_ = self.actor.module.sample(batch.next_obs)
-            assert self.critic.target is not None
-            tq1, tq2 = self.critic.target(batch.next_obs, next_action)
-            y = td_target(batch, tq1, tq2, self.log_alpha.exp(), next_logp, self.cfg.gamma)
+        y = self.td_target(batch)
         with self.critic.tape:
             q1, q2 = self.critic.module(batch.obs, batch.action)
         with self.actor.tape:

@@ -31,7 +31,6 @@ import dataclasses
 import itertools
 import json
 import tomllib
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -212,20 +211,9 @@ def _label(value: object) -> str:
 
 
 def _config(values: dict[str, Any]) -> TrainConfig:
-    hints = typing.get_type_hints(TrainConfig)
-    coerced: dict[str, Any] = {"options": {}}
-    for k, v in values.items():
-        option = registry.option_of(k) if k not in hints else None
-        if option is not None:  # a registered method's own setting
-            coerced["options"][k] = option.parse(v)
-            continue
-        kind = hints[k]
-        if kind == tuple[int, ...]:
-            v = tuple(int(x) for x in (v if isinstance(v, (list, tuple)) else [v]))
-        elif kind is float or (kind == typing.Optional[float] and v is not None):
-            v = float(v)
-        coerced[k] = v
-    return TrainConfig(**coerced)
+    """A run's config from the study's values: shared fields and methods' settings by name,
+    each coerced to its type; settings of methods other than the run's are left out."""
+    return TrainConfig(**values)
 
 
 def identity(cfg: TrainConfig) -> dict[str, Any]:
