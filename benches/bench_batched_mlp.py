@@ -1,6 +1,7 @@
-"""The ensemble's batched layers, two ways, side by side: ``torch.baddbmm`` over [K, …] weight
-views (what :mod:`fgsf.rl.ensemble` uses) against ``torch.func.vmap`` of ``functional_call``
-over stacked module states (``torch.func.stack_module_state``).
+"""The learner's batched layers, two ways, side by side: ``torch.baddbmm`` over [K, …] weight
+views (what :mod:`fgsf.rl.sac` uses, both critics of every member on one batch axis) against
+``torch.func.vmap`` of ``functional_call`` over stacked module states
+(``torch.func.stack_module_state``).
 
 Each contender runs forward and backward of K twin critics (SAC's, 256 × 256, batch 256,
 cheetah-run's 17 + 6 inputs) to the weights; rounds alternate, the figure is the median.
@@ -18,23 +19,21 @@ import time
 import torch
 from torch.func import functional_call, stack_module_state, vmap
 
-from fgsf.rl.ensemble import EnsembleNetwork, _mlp
-from fgsf.rl.networks import TwinCritic
+from fgsf.rl.networks import NetworkRows, TwinCritic
 
 OBS, ACT, BATCH, HIDDEN = 17, 6, 256, (256, 256)
 
 
 def bmm(k: int, reps: int) -> float:
-    net = EnsembleNetwork(TwinCritic(OBS, ACT, HIDDEN), k, 3e-4, False, torch.device("cpu"))
+    net = NetworkRows(
+        TwinCritic(OBS, ACT, HIDDEN), k, 3e-4, target=False, heads=2, device=torch.device("cpu")
+    )
     with torch.no_grad():
         net.params.normal_(0, 0.05)
-    x = torch.randn(k, BATCH, OBS + ACT)
-    depth = net.depth // 2
+    x = torch.randn(k, BATCH, OBS + ACT).repeat_interleave(2, dim=0)  # one row per critic
     t0 = time.perf_counter()
     for _ in range(reps):
-        layers = net.layers(net.params)
-        q = _mlp(x, layers[:depth], None).sum() + _mlp(x, layers[depth:], None).sum()
-        torch.autograd.grad(q, [net.params])
+        torch.autograd.grad(net.mlp(net.params, x, None).sum(), [net.params])
     return (time.perf_counter() - t0) / reps
 
 

@@ -60,7 +60,7 @@ def run_fgsf(
     t0 = time.perf_counter()
     trainer.run()
     wall = time.perf_counter() - t0
-    timers = trainer.state.timers
+    timers = trainer.runs[0].state.timers
     return wall, timers["update"] + timers["fisher"] + timers["scrub"]
 
 

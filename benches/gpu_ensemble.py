@@ -1,7 +1,7 @@
 """Update throughput of one ensemble against one single run, on one device (the GPU script).
 
 Aggregate SAC updates per second (K members × updates / wall time) of an
-:class:`~fgsf.rl.ensemble.EnsembleSAC` of K = 1, 10, 50 members against fgsf's single-run
+:class:`~fgsf.rl.sac.Learner` of K = 1, 10, 50 members against fgsf's single-run
 :class:`~fgsf.rl.sac.SAC`, side by side in this process (contenders alternate round by round),
 on batches already on the device (the replay buffer's sampling is the trainer's, left out
 here), with the thesis's networks (256 × 256, batch 256) on a cheetah-sized task (17 → 6).
@@ -19,9 +19,8 @@ import time
 
 import torch
 
-from fgsf.rl.ensemble import EnsembleSAC
 from fgsf.rl.replay import Batch
-from fgsf.rl.sac import NO_FISHER, SAC, SACConfig
+from fgsf.rl.sac import NO_FISHER, SAC, Learner, SACConfig
 
 OBS, ACT, BATCH = 17, 6, 256
 BASELINE_RUNS, STEPS = 11 * 3 * 5, 1_000_000
@@ -52,16 +51,16 @@ def single(device: torch.device, updates: int) -> float:
 
 
 def ensemble(device: torch.device, k: int, updates: int) -> float:
-    ens = EnsembleSAC(k, OBS, ACT, SACConfig(), device)
+    learner = Learner(k, OBS, ACT, SACConfig(), device)
     for i in range(k):
-        ens.member(i)
-    batch = _batch((k, BATCH), device)
+        learner.member(i)
+    batches = [_batch((BATCH,), device) for _ in range(k)]
     none = [NO_FISHER] * k
-    ens.update(batch, update_target=True, fisher=none)
+    learner.update(batches, none, update_target=True)
     _sync(device)
     t0 = time.perf_counter()
     for _ in range(updates):
-        ens.update(batch, update_target=True, fisher=none)
+        learner.update(batches, none, update_target=True)
     _sync(device)
     return k * updates / (time.perf_counter() - t0)
 

@@ -56,21 +56,16 @@ def snapshots(task: str, out: Path) -> Path:
         checkpoint_every=10**9,
     )
     trainer, rng, saved = Trainer(cfg, progress=False), np.random.default_rng(5), {}
-    st = trainer.state
+    run = trainer.runs[0]
+    st = run.state
     while st.step < steps:
-        trainer._env_step()
-        if st.step > starts:
-            trainer._update(logged=False)
-            if st.step % 2000 == 0:
-                critic, actor = trainer.agent.fisher(
-                    trainer.buffer.sample(256, rng, trainer.device)
-                )
-                saved[f"critic_{st.step}"], saved[f"actor_{st.step}"] = (
-                    critic.numpy(),
-                    actor.numpy(),
-                )
-    saved["critic_segments"] = np.array(trainer.agent.critic.flat.segments())
-    saved["actor_segments"] = np.array(trainer.agent.actor.flat.segments())
+        trainer.step()
+        if st.step > starts and st.step % 2000 == 0:
+            critic, actor = run.agent.fisher(run.buffer.sample(256, rng, trainer.device))
+            saved[f"critic_{st.step}"], saved[f"actor_{st.step}"] = critic.numpy(), actor.numpy()
+    trainer.close()
+    saved["critic_segments"] = np.array(run.agent.critic.flat.segments())
+    saved["actor_segments"] = np.array(run.agent.actor.flat.segments())
     out.mkdir(parents=True, exist_ok=True)
     np.savez(path, **saved)
     return path

@@ -115,7 +115,7 @@ def test_the_update_is_sac_written_directly_with_torch_adam():
     assert agent.critic.target is not None
     for p, q in zip(agent.critic.target.parameters(), target.parameters(), strict=True):
         torch.testing.assert_close(p, q, rtol=0, atol=2e-6)
-    assert agent.alpha == pytest.approx(float(log_alpha.exp()), rel=1e-6)
+    assert agent.alpha == pytest.approx(float(log_alpha.detach().exp()), rel=1e-6)
 
 
 def test_a_members_update_is_bit_identical_in_any_learner():
@@ -305,11 +305,18 @@ def test_runs_trained_apart_resume_together_as_if_never_apart(tmp_path):
     for cfg in straight:
         assert run_cli("train", *to_flags(cfg)).returncode == 0
     cfgs = _members(tmp_path / "apart", ["sac", "fgsf"], steps=300, checkpoint_every=300)
+    listing = tmp_path / "members.json"
+
+    def members(steps: int) -> str:
+        configs = [json.loads(dataclasses.replace(c, steps=steps).to_json()) for c in cfgs]
+        listing.write_text(json.dumps(configs))
+        return str(listing)
+
     assert run_cli("train", *to_flags(cfgs[0])).returncode == 0
-    mixed = run_cli("ensemble", *_ensemble_flags(cfgs))
+    mixed = run_cli("ensemble", "--members", members(300))
     assert mixed.returncode == 2 and "some members have no checkpoint" in mixed.stderr
     assert run_cli("train", *to_flags(cfgs[1])).returncode == 0
-    together = run_cli("ensemble", *_ensemble_flags(cfgs), "--steps", "600")
+    together = run_cli("ensemble", "--members", members(600))
     assert together.returncode == 0, together.stderr
     for a, b in zip(straight, cfgs, strict=True):
         assert_same_metrics(a.run_dir(), b.run_dir())

@@ -1,7 +1,9 @@
-"""The package's layers import in one direction only: kernel ← rl ← study ← cli.
+"""The package's layers import in one direction only: kernel ← rl ← study ← cli, and no
+modules import each other in a cycle, inside a layer either.
 
 Every ``import`` in every module counts, those inside functions too (a lazy import is still a
-dependency), read from the source with ``ast`` rather than from what happens to be loaded.
+dependency), read from the source with ``ast`` rather than from what happens to be loaded; only
+``if TYPE_CHECKING:`` blocks, which never run, are left out of the cycle check.
 """
 
 from __future__ import annotations
@@ -49,6 +51,76 @@ def imports(path: Path) -> list[tuple[int, str]]:
 
 
 MODULES = sorted(PACKAGE.rglob("*.py"))
+NAMES = {module_name(p) for p in MODULES}
+
+
+def _type_checking_only(tree: ast.AST) -> set[ast.AST]:
+    """The import nodes inside ``if TYPE_CHECKING:`` blocks."""
+    skipped: set[ast.AST] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.If) and ast.unparse(node.test).endswith("TYPE_CHECKING"):
+            for child in node.body:
+                skipped |= set(ast.walk(child))
+    return skipped
+
+
+def runtime_edges(path: Path) -> set[str]:
+    """The package's modules that ``path`` imports when it runs (``from fgsf.rl import x``
+    names the module ``fgsf.rl.x`` where there is one), TYPE_CHECKING blocks aside."""
+    tree = ast.parse(path.read_text(), str(path))
+    skipped = _type_checking_only(tree)
+    found: set[str] = set()
+    for node in ast.walk(tree):
+        if node in skipped:
+            continue
+        if isinstance(node, ast.Import):
+            found |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            for a in node.names:
+                sub = f"{node.module}.{a.name}"
+                found.add(sub if sub in NAMES else node.module)
+    me = module_name(path)
+    return {m for m in found if m in NAMES and m != me and not me.startswith(m + ".")}
+
+
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One import cycle of ``graph`` (module → modules it imports), or None."""
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
+    path: list[str] = []
+
+    def visit(node: str) -> list[str] | None:
+        state[node] = 1
+        path.append(node)
+        for nxt in sorted(graph.get(node, ())):
+            if state.get(nxt) == 1:
+                return [*path[path.index(nxt) :], nxt]
+            if nxt not in state and (cycle := visit(nxt)) is not None:
+                return cycle
+        path.pop()
+        state[node] = 2
+        return None
+
+    for node in sorted(graph):
+        if node not in state and (cycle := visit(node)) is not None:
+            return cycle
+    return None
+
+
+def test_no_module_imports_another_in_a_cycle() -> None:
+    graph = {module_name(p): runtime_edges(p) for p in MODULES}
+    assert find_cycle(graph) is None, " → ".join(find_cycle(graph) or [])
+
+
+def test_the_cycle_check_sees_a_cycle() -> None:
+    """Not vacuous: a → b → c → a is found; an import under TYPE_CHECKING (the interventions'
+    of the config, for annotations) is no edge, a lazy one (the config's of dm-control's
+    task list through fgsf.rl.envs) is."""
+    assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert find_cycle({"a": {"b"}, "b": set()}) is None
+    interventions = PACKAGE / "rl" / "interventions.py"
+    assert "fgsf.rl.config" in {m for _, m in imports(interventions)}
+    assert "fgsf.rl.config" not in runtime_edges(interventions)
+    assert "fgsf.rl.envs" in runtime_edges(PACKAGE / "rl" / "config.py")
 
 
 def test_every_module_is_in_a_layer() -> None:

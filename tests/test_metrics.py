@@ -16,6 +16,7 @@ from fgsf.rl.metrics import (
     layer_gaussians,
     phase_analysis,
     policy_kl,
+    read_metrics,
     relu_outputs,
     segment_phases,
     training_segments,
@@ -147,3 +148,30 @@ def test_metrics_log_truncates_to_the_checkpointed_position(tmp_path):
     with pytest.raises(KeyError, match="lacks"):
         log.write({"step": 1})
     log.close()
+
+
+def test_the_metrics_schema_is_what_was_recorded_and_survives_a_change(tmp_path):
+    """A name first recorded after two rows rewrites the file with that column, NaN before;
+    a row without it is NaN there; a resume whose writer records other names keeps the file
+    readable; TensorBoard gets the same names."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    log = MetricsLog(tmp_path, tensorboard=True)
+    log.write(row(1))
+    log.write(row(2))
+    log.write({**row(3), "shrinks": 1.0})
+    log.write(row(4))
+    log.close()
+    m = read_metrics(tmp_path / "metrics.csv")
+    assert list(m) == [*COLUMNS, "shrinks"]
+    assert np.isnan(m["shrinks"][[0, 1, 3]]).all() and m["shrinks"][2] == 1.0
+    resumed = MetricsLog(tmp_path, rows=3, tensorboard=False)  # a writer of another schema
+    resumed.write({**row(40), "recycled": 7.0})
+    resumed.close()
+    m = read_metrics(tmp_path / "metrics.csv")
+    assert list(m) == [*COLUMNS, "shrinks", "recycled"] and m["step"].tolist() == [1, 2, 3, 40]
+    assert np.isnan(m["shrinks"][3]) and m["recycled"].tolist()[3] == 7.0
+    assert not list(tmp_path.glob(".metrics.csv.tmp"))  # the rewrite left no temporary file
+    events = EventAccumulator(str(tmp_path / "tensorboard"))
+    events.Reload()
+    assert {"train/shrinks", "fisher/trace_critic", "time/env"} <= set(events.Tags()["scalars"])

@@ -35,21 +35,22 @@ def test_the_buffer_samples_the_oldest_transitions_it_holds():
 def test_priming_updates_on_the_first_transitions_only(tiny_config):
     cfg = tiny_config(method="reset", **PRIMING)
     trainer = Trainer(cfg, progress=False)
-    sample, calls = trainer.buffer.sample, []
+    run = trainer.runs[0]
+    sample, calls = run.buffer.sample, []
 
     def recording(size, rng, device, first=None):  # type: ignore[no-untyped-def]
         batch = sample(size, rng, device, first)
-        if rng is trainer.rng:
-            calls.append((trainer.state.step, first, batch.obs))
+        if rng is run.rng:
+            calls.append((run.state.step, first, batch.obs))
         return batch
 
-    trainer.buffer.sample = recording  # type: ignore[method-assign]
+    run.buffer.sample = recording  # type: ignore[method-assign]
     trainer.run()
     primed = [c for c in calls if c[1] is not None]
     assert len(primed) == 400 and all(
         step == cfg.learning_starts and first == 50 for step, first, _ in primed
     )
-    first_obs = torch.from_numpy(trainer.buffer._data["obs"][:50])
+    first_obs = torch.from_numpy(run.buffer._data["obs"][:50])
     for _, _, obs in primed:  # every sampled state is one of the first 50
         assert bool((obs[:, None, :] == first_obs[None]).all(-1).any(-1).all())
     assert all(
@@ -70,14 +71,15 @@ def test_a_run_stopped_in_the_middle_of_priming_resumes_exactly(tiny_config, tmp
     Trainer(straight, progress=False).run()
     stopped = tiny_config(method="fgsf", out=str(tmp_path / "stopped"), **PRIMING)
     trainer = Trainer(stopped, progress=False)
-    update = trainer._update
+    run = trainer.runs[0]
+    after_update = run.after_update
 
-    def signal_at_250(**kw):  # type: ignore[no-untyped-def]
-        update(**kw)
-        if trainer.state.primed == 250:
-            trainer._on_signal(signal.SIGTERM, None)
+    def signal_at_250(*args, **kw):  # type: ignore[no-untyped-def]
+        after_update(*args, **kw)
+        if run.state.primed == 250:
+            trainer.stop(signal.SIGTERM)
 
-    trainer._update = signal_at_250  # type: ignore[method-assign]
+    run.after_update = signal_at_250  # type: ignore[method-assign]
     with pytest.raises(RunInterrupted):
         trainer.run()
     files = sorted(p.name for p in (stopped.run_dir() / "checkpoints").glob("*.pt"))
@@ -97,7 +99,7 @@ def test_study_records_leave_the_priming_rows_out_of_the_curves(tiny_config, tmp
     cfg = tiny_config(
         method="fgsf", scrub_every=5, out=str(tmp_path / "study" / "runs" / "primed"), **PRIMING
     )
-    summary = Trainer(cfg, progress=False).run()
+    summary = Trainer(cfg, progress=False).run()[cfg.run_dir()]
     (record,) = load_study_dir(tmp_path / "study")
     assert record.finished and np.all(np.diff(record.metrics["step"]) > 0)
     assert np.all(record.metrics["priming"] == 0)

@@ -360,9 +360,9 @@ def test_a_failing_run_is_retried_reported_and_does_not_stop_the_others(tmp_path
     toml = _toml(tmp_path / "t.toml", tasks=("cartpole-balance",), methods=("sac",), steps=600)
     out = tmp_path / "out"
     assert _study(str(toml), "--out", str(out), "--workers", "2").returncode == 0
-    # Extending the study resumes both runs; seed1's checkpoint is damaged, so it cannot.
-    ckpts = sorted((out / "runs/default/cartpole-balance/sac/seed1/checkpoints").glob("*.pt"))
-    ckpts[-1].write_bytes(ckpts[-1].read_bytes()[:1000])
+    # Extending the study resumes both runs; seed1's checkpoints are all damaged, so it cannot.
+    for ckpt in (out / "runs/default/cartpole-balance/sac/seed1/checkpoints").glob("*.pt"):
+        ckpt.write_bytes(ckpt.read_bytes()[:1000])
     result = _study(
         str(toml), "--out", str(out), "--workers", "2", "--steps", "900", "--retries", "1"
     )
@@ -379,10 +379,10 @@ def test_a_failing_run_is_retried_reported_and_does_not_stop_the_others(tmp_path
 
     # A rerun with a different setting is refused before anything starts.
     attempts = _attempts(out)
-    clash = _study(str(toml), "--out", str(out), "--lam", "1e-6")
+    clash = _study(str(toml), "--out", str(out), "--gamma", "0.9")
     assert (
         clash.returncode == 2
-        and "holds a different run (lam: on disk 5e-07, study 1e-06)" in clash.stderr
+        and "holds a different run (gamma: on disk 0.99, study 0.9)" in clash.stderr
     )
     assert _attempts(out) == attempts
 

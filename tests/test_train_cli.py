@@ -17,7 +17,7 @@ import torch
 
 from conftest import run_cli, start_training, wait_for_checkpoint
 from fgsf.rl.config import to_flags
-from fgsf.rl.metrics import COLUMNS, TIME_COLUMNS, read_metrics
+from fgsf.rl.metrics import COLUMNS, SCRUB_COLUMNS, TIME_COLUMNS, read_metrics
 from fgsf.rl.train import Trainer
 
 
@@ -28,8 +28,8 @@ def metrics_of(run_dir: Path) -> dict[str, np.ndarray]:
 def assert_same_metrics(a: Path, b: Path) -> None:
     """Equal row for row in every column but the wall-clock ones."""
     ma, mb = metrics_of(a), metrics_of(b)
-    assert len(ma["step"]) == len(mb["step"]) > 0
-    for c in COLUMNS:
+    assert len(ma["step"]) == len(mb["step"]) > 0 and list(ma) == list(mb)
+    for c in ma:
         if c not in TIME_COLUMNS:
             assert np.array_equal(ma[c], mb[c], equal_nan=True), c
 
@@ -45,7 +45,8 @@ def test_each_method_runs_end_to_end(tiny_config, method):
     assert run_dir == Path(cfg.out) / "cartpole-balance" / method / "seed0"
     assert json.loads((run_dir / "config.json").read_text())["method"] == method
     m = metrics_of(run_dir)
-    assert list(m) == list(COLUMNS)
+    own = {"fgsf": {"lam", *SCRUB_COLUMNS}, "gaussian": set(SCRUB_COLUMNS)}.get(method, set())
+    assert list(m)[: len(COLUMNS)] == list(COLUMNS) and set(list(m)[len(COLUMNS) :]) == own
     assert m["step"].tolist() == [150, 300, 450, 600, 750, 900]
     assert np.all(np.isfinite(m["trace_critic"])) and np.all(m["trace_critic"] > 0)
     assert np.all(np.isfinite(m["eval_return"][1:]))
@@ -62,8 +63,8 @@ def test_each_method_runs_end_to_end(tiny_config, method):
                 assert np.all(capped == 1) and np.all(p10 == p90)
             else:  # the Fisher spreads the std: the relative law's default
                 assert np.all(capped < 0.5) and np.all(p90 / p10 >= 2)
-    else:
-        assert all(np.isnan(m[c]).all() for c in m if c.startswith("scrub_"))
+    else:  # a method without noise records no scrub figures at all
+        assert not any(c.startswith("scrub_") for c in m)
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["final_eval_return"] == pytest.approx(m["eval_return"][-1])
     assert set(summary["phases"]) == {"critic", "actor"}
@@ -102,8 +103,8 @@ def test_help_lists_every_flag():
         (["--task", "cheetah-fly"], "--task must be a dm-control suite task"),
         (["--steps", "0"], "--steps must be >= 1"),
         (["--replay-ratio", "-1"], "--replay-ratio must be > 0"),
-        (["--lam", "-1"], "lam must be finite and >= 0"),
-        (["--max-std", "0"], "max_std must be > 0"),
+        (["--method", "fgsf", "--lam", "-1"], "lam must be finite and >= 0"),
+        (["--method", "fgsf", "--max-std", "0"], "max_std must be > 0"),
         (["--gamma", "1.5"], "--gamma must be in [0, 1)"),
         (["--hidden", "0"], "--hidden must be one or more widths"),
     ],
@@ -189,15 +190,25 @@ def test_resume_extends_a_finished_run_and_refuses_other_flags(tiny_config):
     assert metrics_of(cfg.run_dir())["step"].tolist() == [150, 300, 450]
 
 
-def test_corrupted_checkpoint_is_a_clear_error_on_resume(tiny_config):
+def test_a_corrupted_newest_checkpoint_falls_back_to_the_previous_one(tiny_config, tmp_path):
+    """The resume says which file is damaged and goes on from the intact previous checkpoint,
+    to the metrics of an uninterrupted run; with none intact it is a clear error."""
+    straight = tiny_config(steps=900, checkpoint_every=300, out=str(tmp_path / "straight"))
+    assert run_cli("train", *to_flags(straight)).returncode == 0
     cfg = tiny_config(steps=600, checkpoint_every=300)
     assert run_cli("train", *to_flags(cfg)).returncode == 0
     newest = cfg.run_dir() / "checkpoints" / "step_000000600.pt"
     newest.write_bytes(newest.read_bytes()[:1000])
     result = run_cli("train", "--resume", str(cfg.run_dir()), "--steps", "900")
-    assert result.returncode == 2
+    assert result.returncode == 0, result.stderr
     assert f"checkpoint {newest} is corrupted" in result.stderr
     assert "step_000000300.pt (step 300) is intact" in result.stderr
+    assert "resuming from step 300 instead" in result.stderr
+    assert_same_metrics(straight.run_dir(), cfg.run_dir())
+    for path in (cfg.run_dir() / "checkpoints").glob("*.pt"):
+        path.write_bytes(path.read_bytes()[:1000])
+    broken = run_cli("train", "--resume", str(cfg.run_dir()), "--steps", "1200")
+    assert broken.returncode == 2 and "is corrupted or truncated" in broken.stderr
 
 
 def test_divergence_stops_with_the_step_and_network(tiny_config):
@@ -223,7 +234,7 @@ def test_trainer_in_process_matches_the_cli(tiny_config, tmp_path):
 
 def test_a_run_shorter_than_one_log_interval_still_summarises(tiny_config):
     cfg = tiny_config(steps=100)
-    summary = Trainer(cfg, progress=False).run()
+    summary = Trainer(cfg, progress=False).run()[cfg.run_dir()]
     assert summary["steps"] == 100 and summary["phases"]["critic"] == []
     assert read_metrics(cfg.run_dir() / "metrics.csv")["step"].size == 0
 
@@ -231,16 +242,17 @@ def test_a_run_shorter_than_one_log_interval_still_summarises(tiny_config):
 def test_the_probe_is_drawn_afresh_from_the_buffer_at_every_row(tiny_config):
     cfg = tiny_config(steps=600)
     trainer = Trainer(cfg, progress=False)
+    run = trainer.runs[0]
     drawn = []
-    sample = trainer.buffer.sample
+    sample = run.buffer.sample
 
     def recording(size, rng, device, first=None):  # type: ignore[no-untyped-def]
         batch = sample(size, rng, device, first)
-        if rng is trainer.diag_rng and size == cfg.probe_size:
+        if rng is run.diag_rng and size == cfg.probe_size:
             drawn.append(batch.obs.clone())
         return batch
 
-    trainer.buffer.sample = recording  # type: ignore[method-assign]
+    run.buffer.sample = recording  # type: ignore[method-assign]
     trainer.run()
     rows = read_metrics(cfg.run_dir() / "metrics.csv")
     assert len(drawn) == rows["step"].size == 4  # one probe per row, none reused

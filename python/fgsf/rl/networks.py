@@ -215,7 +215,7 @@ class Network(Generic[M]):
     def hidden_layers(self) -> list[int]:
         """The indices (into :attr:`layers`) of the layers followed by a ReLU and another
         layer: those whose units :meth:`reinit_units` can recycle (never an output layer)."""
-        index, hidden = 0, []
+        index, hidden = 0, list[int]()
         for seq in (m for m in self.module.modules() if isinstance(m, nn.Sequential)):
             width = len(_linears(seq))
             hidden += range(index, index + width - 1)
@@ -226,7 +226,7 @@ class Network(Generic[M]):
         """The diagonal Fisher (mean over the batch) from a taped forward's layers."""
         return self.tape.squares(layers).div_(layers[0].inputs.shape[0])
 
-    def _columns(self, param: nn.Parameter, index: torch.Tensor | slice) -> torch.Tensor | slice:
+    def _columns(self, param: torch.Tensor, index: torch.Tensor | slice) -> torch.Tensor | slice:
         start = self._offsets[param]
         if isinstance(index, slice):
             return slice(start, start + param.numel())

@@ -286,24 +286,18 @@ class Trainer:
                 self._checkpoint(primed=primed)
         bar.set_description_str(self.label, refresh=False)
 
-    def _step(self, bar: Any) -> None:
-        """One environment step of every live run, the updates it owes, rows and checkpoints."""
+    def step(self) -> dict[str, float] | None:
+        """One environment step of every live run, the updates it owes, its evaluation, metrics
+        row and checkpoint when due; returns the first live run's row, if one was written.
+        Raises :class:`RunInterrupted` once a stop was asked for, after checkpointing."""
         for r in self.live:
             r.step_env()
         for flags in zip(*(r.updates_due() for r in self.live), strict=True):
             self._update(logged=flags[0])
         rows = [r.end_step() for r in self.live]
-        bar.update(1)
-        if rows and rows[0] is not None:
-            row = rows[0]
-            bar.set_postfix(
-                ret=f"{row['episode_return']:.1f}",
-                eval=f"{row['eval_return']:.1f}",
-                trF=f"{row['trace_critic']:.3g}",
-                refresh=False,
-            )
         if self.live and (self.live[0].checkpoint_due() or self._stop_signal is not None):
             self._checkpoint()
+        return rows[0] if rows else None
 
     def run(self) -> dict[Path, dict[str, Any]]:
         """Trains every run to its steps; returns (and writes) each finished run's summary by
@@ -326,7 +320,15 @@ class Trainer:
             self._prime(bar)  # a run resumed in the middle of priming finishes it first
             # The live runs' step counts are the same at every moment.
             while self.live and self.live[0].state.step < self.cfg.steps:
-                self._step(bar)
+                row = self.step()
+                bar.update(1)
+                if row is not None:
+                    bar.set_postfix(
+                        ret=f"{row['episode_return']:.1f}",
+                        eval=f"{row['eval_return']:.1f}",
+                        trF=f"{row['trace_critic']:.3g}",
+                        refresh=False,
+                    )
                 self._prime(bar)
             return {r.run_dir: r.finish() for r in self.live}
         finally:
