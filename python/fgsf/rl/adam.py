@@ -1,13 +1,13 @@
 """Adam on a member-major ``[K, P]`` buffer: one optimiser per row, the only Adam the harness has.
 
-It is ``torch.optim.Adam``'s update (defaults β = (0.9, 0.999), ε = 1e-8), elementwise, with
-a step count per row, so that a reset member restarts its bias correction. Forgetting part of a
-row (a re-initialised layer or unit) gives those elements a fresh optimiser's semantics too:
-their moments start at zero and their bias correction counts from their own first step, as
-``torch.optim.Adam`` does for a parameter whose state was dropped. Such a row keeps the step at
-which each element was last forgotten and is stepped alone; every other row takes the shared
-vectorised path, whose arithmetic is the same element for element, so a row's numbers never
-depend on which rows share the buffer.
+It is ``torch.optim.Adam``'s update (defaults β = (0.9, 0.999), ε = 1e-8), run by torch's own
+fused kernel (``torch._fused_adam_``, one pass over each row) with a step count per row, so
+that a reset member restarts its bias correction. Forgetting part of a row (a re-initialised
+layer or unit) gives those elements a fresh optimiser's semantics too: their moments start at
+zero and their bias correction counts from their own first step, as ``torch.optim.Adam`` does
+for a parameter whose state was dropped. Such a row keeps the step at which each element was
+last forgotten and is stepped by the elementwise formula here instead. Either way a row's
+arithmetic reads that row alone, so its numbers never depend on which rows share the buffer.
 """
 
 from __future__ import annotations
@@ -24,31 +24,44 @@ class RowAdam:
         self.lr = lr
         self.m = torch.zeros(shape, device=device)
         self.v = torch.zeros(shape, device=device)
-        self.steps = torch.zeros(shape[0], 1, dtype=torch.float64, device=device)
+        # Each row's step count, float32 as the fused kernel keeps it (exact to 2^24 steps).
+        self.steps = torch.zeros(shape[0], device=device)
         # Rows with part of their moments forgotten: the row step each element was born at.
         self.born: dict[int, torch.Tensor] = {}
 
-    def _bias_corrections(self, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Step size lr / (1 − β₁ᵗ) and √(1 − β₂ᵗ), computed in float64, used in float32."""
-        b1, b2 = BETAS
-        return (self.lr / (1 - b1**t)).float(), (1 - b2**t).sqrt().float()
-
     @torch.no_grad()
     def step(self, params: torch.Tensor, grad: torch.Tensor) -> None:
-        b1, b2 = BETAS
-        m, v = self.m, self.v
-        self.steps += 1
+        self.steps += 1  # the fused kernel reads the count; torch.optim.Adam adds it first too
+        fused = [k for k in range(params.shape[0]) if k not in self.born]
+        if fused:
+            b1, b2 = BETAS
+            torch._fused_adam_(
+                [params[k] for k in fused],
+                [grad[k] for k in fused],
+                [self.m[k] for k in fused],
+                [self.v[k] for k in fused],
+                [],
+                [self.steps[k] for k in fused],
+                lr=self.lr,
+                beta1=b1,
+                beta2=b2,
+                weight_decay=0.0,
+                eps=EPS,
+                amsgrad=False,
+                maximize=False,
+            )
+        for k in self.born:
+            self._step_aged(k, params[k], grad[k])
+
+    def _step_aged(self, k: int, params: torch.Tensor, grad: torch.Tensor) -> None:
+        """Row ``k``'s step, each element's bias correction from its own age."""
+        (b1, b2), m, v = BETAS, self.m[k], self.v[k]
         m.lerp_(grad, 1 - b1)
         v.mul_(b2).addcmul_(grad, grad, value=1 - b2)
-        step_size, root_bc2 = self._bias_corrections(self.steps)
-        if not self.born:
-            params.sub_(m / (v.sqrt() / root_bc2 + EPS) * step_size)
-            return
-        delta = m / (v.sqrt() / root_bc2 + EPS) * step_size
-        for k, born in self.born.items():
-            size, root = self._bias_corrections(self.steps[k] - born)
-            delta[k] = m[k] / (v[k].sqrt() / root + EPS) * size
-        params.sub_(delta)
+        age = (self.steps[k] - self.born[k]).double()  # exact: both are counts below 2^24
+        step_size = (self.lr / (1 - b1**age)).float()
+        root_bc2 = (1 - b2**age).sqrt().float()
+        params.sub_(m / (v.sqrt() / root_bc2 + EPS) * step_size)
 
     @torch.no_grad()
     def forget(self, row: int, columns: torch.Tensor | slice | None = None) -> None:
@@ -62,7 +75,7 @@ class RowAdam:
             return
         self.m[row, columns] = 0.0
         self.v[row, columns] = 0.0
-        born = self.born.setdefault(row, torch.zeros_like(self.m[row], dtype=torch.float64))
+        born = self.born.setdefault(row, torch.zeros_like(self.m[row]))
         born[columns] = self.steps[row]
 
     def state_dict(self, row: int) -> dict[str, torch.Tensor]:
