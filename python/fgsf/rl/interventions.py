@@ -206,6 +206,9 @@ class Intervention(Generic[P]):
     (:meth:`fgsf.rl.networks.Network.reinit_layer`, :meth:`~fgsf.rl.networks.Network.reinit_units`).
     """
 
+    # Whether metrics() reads the optimiser steps' Σ‖Δθ‖² (its step_sq), which costs a pass.
+    wants_step_norms = False
+
     def __init__(self, cfg: TrainConfig, opts: P) -> None:
         self.cfg, self.opts = cfg, opts
         self._replay: Callable[[int], Batch] = _no_replay
@@ -277,6 +280,8 @@ N = TypeVar("N", bound=NoiseOptions)
 
 class _Periodic(Intervention[N]):
     """Noise on the networks named by ``--scrub`` every ``scrub_every`` updates."""
+
+    wants_step_norms = True  # the energy columns divide by them
 
     def __init__(self, cfg: TrainConfig, opts: N) -> None:
         super().__init__(cfg, opts)
@@ -477,6 +482,7 @@ class Composite(Intervention[NoOptions]):
     def __init__(self, cfg: TrainConfig, parts: list[Intervention[Any]]) -> None:
         super().__init__(cfg, NoOptions())
         self.parts = parts
+        self.wants_step_norms = any(p.wants_step_norms for p in parts)
 
     def bind(self, replay: Callable[[int], Batch]) -> None:
         for p in self.parts:

@@ -164,20 +164,27 @@ class NetworkRows:
     def mlp(self, flat: torch.Tensor, x: torch.Tensor, tape: BatchTape | None) -> torch.Tensor:
         """:func:`mlp`'s forward of every member (and head) at once; ``x``: ``[K·heads, N, in]``."""
         layers = self.layers(flat)
+        last = len(layers) - 1
         for i, (w, b) in enumerate(layers):
             z = torch.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2))
             if tape is not None:
                 tape.inputs.append(x)
                 tape.outputs.append(z)
-            x = torch.relu(z) if i < len(layers) - 1 else z
+                x = torch.relu(z) if i < last else z
+            else:  # nothing reads z but the ReLU: in place, one buffer fewer per layer
+                x = z.relu_() if i < last else z
         return x
 
     @torch.no_grad()
-    def step(self, grad: torch.Tensor) -> torch.Tensor:
-        """One Adam step of every member; returns each member's Σ‖Δθ‖² (float64, ``[K]``)."""
+    def step(self, grad: torch.Tensor, *, measure: bool) -> list[float]:
+        """One Adam step of every member; with ``measure``, each member's Σ‖Δθ‖² (float64),
+        else NaN (it costs a copy and three passes over the weights)."""
+        if not measure:
+            self.adam.step(self.params, grad)
+            return [math.nan] * self.members
         before = self.params.detach().clone()
         self.adam.step(self.params, grad)
-        return before.sub_(self.params).square_().sum(1, dtype=torch.float64)
+        return before.sub_(self.params).square_().sum(1, dtype=torch.float64).tolist()
 
     @torch.no_grad()
     def polyak(self, tau: float) -> None:

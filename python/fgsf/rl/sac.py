@@ -86,7 +86,7 @@ class NetworkUpdate:
     """What one update did to one network."""
 
     loss: float
-    step_sq: float  # Σ‖Δθ‖² of the optimiser step (float64)
+    step_sq: float  # Σ‖Δθ‖² of the optimiser step (float64; NaN unless step norms were asked)
     update_kl: float = math.nan  # with measure_kl: KL of its layers' weight fits across the step
     # With a FisherRequest for it: its layers' inputs and per-sample output gradients in this
     # update's forward, at the weights just before the step.
@@ -329,17 +329,21 @@ class Learner:
         *,
         update_target: bool,
         measure_kl: bool = False,
+        step_norms: bool = True,
     ) -> list[UpdateResult]:
         """One SAC gradient step on critics, actor and temperature of every member, member k on
         ``batches[k]``; ``fisher[k]`` names the networks whose layer tapes member k's result
         returns (see :class:`NetworkUpdate`); with ``measure_kl``, the weight-distribution KL
-        of each network's optimiser step."""
+        of each network's optimiser step; with ``step_norms``, its Σ‖Δθ‖²."""
         if len(batches) != self.size or len(fisher) != self.size:
             raise ValueError(
                 f"an update of {self.size} members needs {self.size} batches and Fisher "
                 f"requests, got {len(batches)} and {len(fisher)}"
             )
-        batch = Batch(*(torch.stack(f) for f in zip(*batches)))
+        if self.size == 1:  # one member: views, no copy
+            batch = Batch(*(f.unsqueeze(0) for f in batches[0]))
+        else:
+            batch = Batch(*(torch.stack(f) for f in zip(*batches)))
         critic, actor, cfg = self.critic, self.actor, self.cfg
         n, act_dim = batch.action.shape[1], self.act_dim
         want_critic = [r.critic for r in fisher]
@@ -369,7 +373,7 @@ class Learner:
             fisher_seconds += time.perf_counter() - t0
         (grad,) = torch.autograd.grad(critic_loss.sum(), [critic.params])
         fits = self._fits("critic", measure_kl)
-        critic_sq = critic.step(grad)
+        critic_sq = critic.step(grad, measure=step_norms)
         critic_kl = self._kls("critic", fits)
 
         tape = BatchTape() if any(want_actor) else None
@@ -387,7 +391,7 @@ class Learner:
             fisher_seconds += time.perf_counter() - t0
         (grad,) = torch.autograd.grad(actor_loss.sum(), [actor.params])
         fits = self._fits("actor", measure_kl)
-        actor_sq = actor.step(grad)
+        actor_sq = actor.step(grad, measure=step_norms)
         actor_kl = self._kls("actor", fits)
 
         alpha_loss = -(self.log_alpha * (logp.detach() + self.members[0].target_entropy)).mean(1)
@@ -397,7 +401,7 @@ class Learner:
         if update_target:
             critic.polyak(cfg.tau)
         closs, aloss, a = critic_loss.tolist(), actor_loss.tolist(), alpha.view(-1).tolist()
-        csq, asq = critic_sq.tolist(), actor_sq.tolist()
+        csq, asq = critic_sq, actor_sq
         return [
             UpdateResult(
                 NetworkUpdate(closs[k], csq[k], critic_kl[k], critic_layers[k]),
@@ -422,9 +426,14 @@ class SAC(Agent):
         update_target: bool,
         fisher: FisherRequest = NO_FISHER,
         measure_kl: bool = False,
+        step_norms: bool = True,
     ) -> UpdateResult:
         """One SAC gradient step on critics, actor and temperature (see :meth:`Learner.update`)."""
         (result,) = self.learner.update(
-            [batch], [fisher], update_target=update_target, measure_kl=measure_kl
+            [batch],
+            [fisher],
+            update_target=update_target,
+            measure_kl=measure_kl,
+            step_norms=step_norms,
         )
         return result

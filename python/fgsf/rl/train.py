@@ -241,7 +241,11 @@ class Trainer:
         batches = [self._batches[k] for k in range(self.size)]
         t0 = time.perf_counter()
         results = self.learner.update(
-            batches, requests, update_target=target_due, measure_kl=logged
+            batches,
+            requests,
+            update_target=target_due,
+            measure_kl=logged,
+            step_norms=any(r.intervention.wants_step_norms for r in self.live),
         )
         share = (time.perf_counter() - t0) / self.size
         for r, result in zip(self.runs, results, strict=True):
