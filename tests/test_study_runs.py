@@ -168,23 +168,25 @@ def test_report_numbers_match_the_csvs(finished_study: Path) -> None:
             for seed in (0, 1)
         ]
         assert g["time_update"]["mean"] == pytest.approx(np.mean(update), rel=1e-12)
-        capped = [
-            np.mean(
-                [
-                    float(r["scrub_capped_critic"])
-                    for r in _rows(
-                        out
-                        / "runs"
-                        / g["variant"]
-                        / g["task"]
-                        / g["method"]
-                        / f"seed{seed}"
-                        / "metrics.csv"
-                    )
-                    if r["critic_loss"] != "nan"
-                ]
+        rows = [
+            _rows(
+                out
+                / "runs"
+                / g["variant"]
+                / g["task"]
+                / g["method"]
+                / f"seed{seed}"
+                / "metrics.csv"
             )
             for seed in (0, 1)
+        ]
+        if g["method"] != "fgsf":  # methods without noise record no scrub columns
+            assert not any(c.startswith("scrub_") for r in rows for c in r[0])
+        capped = [
+            np.mean([float(r["scrub_capped_critic"]) for r in seed if r["critic_loss"] != "nan"])
+            if g["method"] == "fgsf"
+            else float("nan")
+            for seed in rows
         ]
         if g["method"] == "fgsf":
             assert g["scrub"]["critic"]["capped"]["mean"] == pytest.approx(

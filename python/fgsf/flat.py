@@ -135,6 +135,6 @@ def flatten_parameters(module: nn.Module, out: torch.Tensor | None = None) -> Fl
     ``.grads`` are the buffers themselves, in ``module.parameters()`` order, ready for
     :func:`fgsf.scrub_`. All parameters must share one dtype and device. ``out``, a contiguous
     vector of the right length, dtype and device, becomes the parameter buffer instead of a new
-    one: e.g. row k of an ensemble's ``[K, P]`` buffer (:mod:`fgsf.rl.ensemble`).
+    one: e.g. row k of a learner's member-major ``[K, P]`` buffer (:mod:`fgsf.rl.networks`).
     """
     return FlatParameters(module, out)
