@@ -144,3 +144,25 @@ def test_a_redo_like_plugin_in_one_file_recycles_units_and_resumes(tiny_config):
     m = read_metrics(cfg.run_dir() / "metrics.csv")
     assert "recycled" in summary["columns"] and m["recycled"][-1] > 0
     assert np.all(np.diff(m["recycled"]) >= 0) and math.isfinite(m["critic_loss"][-1])
+
+
+def test_an_aged_row_returns_to_the_fused_kernel_once_its_corrections_are_one():
+    """RETIRE steps after the last forget, every bias correction of the row is 1 in float32:
+    the row leaves the elementwise path, and its next step is the fused kernel's, equal to
+    the elementwise formula's to float32 rounding."""
+    from fgsf.rl.adam import RETIRE
+
+    adam = RowAdam((1, 6), 1e-3, CPU)
+    p, g = torch.zeros(1, 6), torch.full((1, 6), 0.5)
+    adam.step(p, g)
+    adam.forget(0, slice(0, 3))
+    for _ in range(RETIRE - 1):
+        adam.step(p, g)
+    assert 0 in adam.born  # the youngest elements are RETIRE - 1 steps old
+    adam.step(p, g)
+    assert 0 not in adam.born
+    before = p.clone()
+    adam.step(p, g)
+    # With m and v converged to g and g², the step is lr · g / (|g| + eps) = lr · (1 − 2e-8),
+    # read off weights near −20, whose float32 spacing (1.9e-6) is 2e-3 of the step.
+    torch.testing.assert_close(before - p, torch.full((1, 6), 1e-3), rtol=4e-3, atol=0)

@@ -6,7 +6,9 @@ that a reset member restarts its bias correction. Forgetting part of a row (a re
 layer or unit) gives those elements a fresh optimiser's semantics too: their moments start at
 zero and their bias correction counts from their own first step, as ``torch.optim.Adam`` does
 for a parameter whose state was dropped. Such a row keeps the step at which each element was
-last forgotten and is stepped by the elementwise formula here instead. Either way a row's
+last forgotten and is stepped by the elementwise formula here instead, the bias corrections
+computed once per distinct age; once its youngest elements are :data:`RETIRE` steps old, where
+every correction is 1 in float32, it goes back to the fused kernel. Either way a row's
 arithmetic reads that row alone, so its numbers never depend on which rows share the buffer.
 """
 
@@ -17,6 +19,8 @@ import torch
 __all__ = ["BETAS", "EPS", "RowAdam"]
 
 BETAS, EPS = (0.9, 0.999), 1e-8
+# Steps after which 1 − β₂ᵗ (and so every bias correction) rounds to 1 in float32: β₂ᵗ < 2^-25.
+RETIRE = 20_000
 
 
 class RowAdam:
@@ -26,8 +30,10 @@ class RowAdam:
         self.v = torch.zeros(shape, device=device)
         # Each row's step count, float32 as the fused kernel keeps it (exact to 2^24 steps).
         self.steps = torch.zeros(shape[0], device=device)
-        # Rows with part of their moments forgotten: the row step each element was born at.
+        # Rows with part of their moments forgotten: the row step each element was born at,
+        # and its distinct values with each element's index among them (made when needed).
         self.born: dict[int, torch.Tensor] = {}
+        self._cohorts: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
 
     @torch.no_grad()
     def step(self, params: torch.Tensor, grad: torch.Tensor) -> None:
@@ -50,7 +56,7 @@ class RowAdam:
                 amsgrad=False,
                 maximize=False,
             )
-        for k in self.born:
+        for k in list(self.born):
             self._step_aged(k, params[k], grad[k])
 
     def _step_aged(self, k: int, params: torch.Tensor, grad: torch.Tensor) -> None:
@@ -58,10 +64,15 @@ class RowAdam:
         (b1, b2), m, v = BETAS, self.m[k], self.v[k]
         m.lerp_(grad, 1 - b1)
         v.mul_(b2).addcmul_(grad, grad, value=1 - b2)
-        age = (self.steps[k] - self.born[k]).double()  # exact: both are counts below 2^24
-        step_size = (self.lr / (1 - b1**age)).float()
-        root_bc2 = (1 - b2**age).sqrt().float()
+        if k not in self._cohorts:
+            self._cohorts[k] = torch.unique(self.born[k], return_inverse=True)
+        births, index = self._cohorts[k]
+        age = (self.steps[k] - births).double()  # exact: both are counts below 2^24
+        step_size = (self.lr / (1 - b1**age)).float()[index]
+        root_bc2 = (1 - b2**age).sqrt().float()[index]
         params.sub_(m / (v.sqrt() / root_bc2 + EPS) * step_size)
+        if float(age.min()) >= RETIRE:  # every correction is 1 now: the fused kernel's again
+            del self.born[k], self._cohorts[k]
 
     @torch.no_grad()
     def forget(self, row: int, columns: torch.Tensor | slice | None = None) -> None:
@@ -72,11 +83,13 @@ class RowAdam:
             self.v[row] = 0.0
             self.steps[row] = 0.0
             self.born.pop(row, None)
+            self._cohorts.pop(row, None)
             return
         self.m[row, columns] = 0.0
         self.v[row, columns] = 0.0
         born = self.born.setdefault(row, torch.zeros_like(self.m[row]))
         born[columns] = self.steps[row]
+        self._cohorts.pop(row, None)
 
     def state_dict(self, row: int) -> dict[str, torch.Tensor]:
         state = {
@@ -97,3 +110,4 @@ class RowAdam:
             self.born[row] = state["born"].to(self.m.device).clone()
         else:
             self.born.pop(row, None)
+        self._cohorts.pop(row, None)
