@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from fgsf.rl.config import TrainConfig
+from fgsf.rl.replay import Batch
 
 # Every test process trains on one core, like each worker of a study.
 torch.set_num_threads(1)
@@ -76,3 +77,14 @@ def wait_for_checkpoint(
     deadline = time.monotonic() + timeout
     while not index.exists() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
+
+
+def random_batch(g: torch.Generator, n: int, obs_dim: int, act_dim: int) -> Batch:
+    """A replay batch of standard normal states and rewards, actions in [-1, 1], no ends."""
+    return Batch(
+        torch.randn(n, obs_dim, generator=g),
+        torch.rand(n, act_dim, generator=g) * 2 - 1,
+        torch.randn(n, generator=g),
+        torch.randn(n, obs_dim, generator=g),
+        torch.zeros(n),
+    )

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from fgsf.rl.adam import BETAS, EPS, RowAdam
+from conftest import random_batch
+from fgsf.rl.adam import BETAS, EPS, RETIRE, RowAdam
 from fgsf.rl.metrics import read_metrics
 from fgsf.rl.replay import Batch
 from fgsf.rl.sac import FisherRequest, Learner, SACConfig
@@ -21,13 +22,7 @@ CPU = torch.device("cpu")
 
 
 def _batch(g: torch.Generator, n: int = 16) -> Batch:
-    return Batch(
-        torch.randn(n, 4, generator=g),
-        torch.rand(n, 2, generator=g) * 2 - 1,
-        torch.randn(n, generator=g),
-        torch.randn(n, 4, generator=g),
-        torch.zeros(n),
-    )
+    return random_batch(g, n, 4, 2)
 
 
 def _trained(members: int) -> Learner:
@@ -148,10 +143,8 @@ def test_a_redo_like_plugin_in_one_file_recycles_units_and_resumes(tiny_config):
 
 def test_an_aged_row_returns_to_the_fused_kernel_once_its_corrections_are_one():
     """RETIRE steps after the last forget, every bias correction of the row is 1 in float32:
-    the row leaves the elementwise path, and its next step is the fused kernel's, equal to
-    the elementwise formula's to float32 rounding."""
-    from fgsf.rl.adam import RETIRE
-
+    the row leaves the elementwise path, and its next step is the fused kernel's: the step
+    of converged moments, lr · g / (|g| + eps)."""
     adam = RowAdam((1, 6), 1e-3, CPU)
     p, g = torch.zeros(1, 6), torch.full((1, 6), 0.5)
     adam.step(p, g)

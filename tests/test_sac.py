@@ -6,6 +6,7 @@ import io
 
 import torch
 
+from conftest import random_batch
 from fgsf.rl.config import TrainConfig
 from fgsf.rl.replay import Batch
 from fgsf.rl.sac import SAC, FisherRequest
@@ -19,14 +20,7 @@ def make(seed: int = 0) -> SAC:
 
 
 def batch(seed: int = 0, b: int = 64) -> Batch:
-    g = torch.Generator().manual_seed(seed)
-    return Batch(
-        torch.randn(b, 6, generator=g),
-        torch.rand(b, 2, generator=g) * 2 - 1,
-        torch.randn(b, generator=g),
-        torch.randn(b, 6, generator=g),
-        torch.zeros(b),
-    )
+    return random_batch(torch.Generator().manual_seed(seed), b, 6, 2)
 
 
 def test_update_moves_every_network_and_polyak_follows_exactly():

@@ -109,16 +109,9 @@ def test_report_numbers_match_the_csvs(finished_study: Path) -> None:
     assert len(report["groups"]) == len(TASKS) * len(METHODS)
     for g in report["groups"]:
         finals, areas, totals = [], [], []
-        for seed in (0, 1):
-            rows = _rows(
-                out
-                / "runs"
-                / g["variant"]
-                / g["task"]
-                / g["method"]
-                / f"seed{seed}"
-                / "metrics.csv"
-            )
+        run_dir = out / "runs" / g["variant"] / g["task"] / g["method"]
+        per_seed = [_rows(run_dir / f"seed{seed}" / "metrics.csv") for seed in (0, 1)]
+        for rows in per_seed:
             at = [
                 (int(r["step"]), float(r["eval_return"]))
                 for r in rows
@@ -151,42 +144,17 @@ def test_report_numbers_match_the_csvs(finished_study: Path) -> None:
         # One training segment per seed; two with the reset at step 500.
         assert g["primacy"]["critic"]["of"] == (4 if g["method"] == "reset" else 2)
         update = [
-            sum(
-                float(
-                    _rows(
-                        out
-                        / "runs"
-                        / g["variant"]
-                        / g["task"]
-                        / g["method"]
-                        / f"seed{seed}"
-                        / "metrics.csv"
-                    )[-1][c]
-                )
-                for c in ("time_update", "time_fisher", "time_scrub")
-            )
-            for seed in (0, 1)
+            sum(float(seed[-1][c]) for c in ("time_update", "time_fisher", "time_scrub"))
+            for seed in per_seed
         ]
         assert g["time_update"]["mean"] == pytest.approx(np.mean(update), rel=1e-12)
-        rows = [
-            _rows(
-                out
-                / "runs"
-                / g["variant"]
-                / g["task"]
-                / g["method"]
-                / f"seed{seed}"
-                / "metrics.csv"
-            )
-            for seed in (0, 1)
-        ]
         if g["method"] != "fgsf":  # methods without noise record no scrub columns
-            assert not any(c.startswith("scrub_") for r in rows for c in r[0])
+            assert not any(c.startswith("scrub_") for r in per_seed for c in r[0])
         capped = [
             np.mean([float(r["scrub_capped_critic"]) for r in seed if r["critic_loss"] != "nan"])
             if g["method"] == "fgsf"
             else float("nan")
-            for seed in rows
+            for seed in per_seed
         ]
         if g["method"] == "fgsf":
             assert g["scrub"]["critic"]["capped"]["mean"] == pytest.approx(
