@@ -34,18 +34,31 @@ def assert_same_metrics(a: Path, b: Path) -> None:
             assert np.array_equal(ma[c], mb[c], equal_nan=True), c
 
 
-@pytest.mark.parametrize("method", ["sac", "reset", "fgsf", "gaussian", "gaussian-matched"])
+@pytest.mark.parametrize(
+    "method", ["sac", "reset", "fgsf", "gaussian", "gaussian-matched", "shrink-perturb", "redo"]
+)
 def test_each_method_runs_end_to_end(tiny_config, method):
     matched = method == "gaussian-matched"
     method = "gaussian" if matched else method
-    cfg = tiny_config(method=method, tensorboard=True, noise_match="fgsf" if matched else "none")
+    cfg = tiny_config(
+        method=method,
+        tensorboard=True,
+        noise_match="fgsf" if matched else "none",
+        sp_every=100,
+        redo_every=100,
+    )
     result = run_cli("train", *to_flags(cfg))
     assert result.returncode == 0, result.stderr
     run_dir = cfg.run_dir()
     assert run_dir == Path(cfg.out) / "cartpole-balance" / method / "seed0"
     assert json.loads((run_dir / "config.json").read_text())["method"] == method
     m = metrics_of(run_dir)
-    own = {"fgsf": {"lam", *SCRUB_COLUMNS}, "gaussian": set(SCRUB_COLUMNS)}.get(method, set())
+    own = {
+        "fgsf": {"lam", *SCRUB_COLUMNS},
+        "gaussian": set(SCRUB_COLUMNS),
+        "shrink-perturb": {"sp_applied"},
+        "redo": {"redo_recycled", "redo_fraction"},
+    }.get(method, set())
     assert list(m)[: len(COLUMNS)] == list(COLUMNS) and set(list(m)[len(COLUMNS) :]) == own
     assert m["step"].tolist() == [150, 300, 450, 600, 750, 900]
     assert np.all(np.isfinite(m["trace_critic"])) and np.all(m["trace_critic"] > 0)
@@ -65,6 +78,10 @@ def test_each_method_runs_end_to_end(tiny_config, method):
                 assert np.all(capped < 0.5) and np.all(p90 / p10 >= 2)
     else:  # a method without noise records no scrub figures at all
         assert not any(c.startswith("scrub_") for c in m)
+    if method == "shrink-perturb":  # 600 updates after learning starts, one every 100
+        assert m["sp_applied"][-1] == 6
+    if method == "redo":
+        assert m["redo_fraction"][-1] >= 0 and m["redo_recycled"][-1] >= 0
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["final_eval_return"] == pytest.approx(m["eval_return"][-1])
     assert set(summary["phases"]) == {"critic", "actor"}

@@ -47,6 +47,7 @@ from fgsf.rl.interventions import (
     ResetOptions,
 )
 from fgsf.rl.options import Options, Setting, settings_of
+from fgsf.rl.plasticity import ReDo, ReDoOptions, ShrinkPerturb, ShrinkPerturbOptions
 
 if TYPE_CHECKING:
     from fgsf.rl.config import TrainConfig
@@ -215,5 +216,25 @@ register(
         perturbs=True,
         colour="#6a3d9a",
         width=1.2,
+    )
+)
+register(
+    Method(
+        "shrink-perturb",
+        ShrinkPerturb,
+        "Ash & Adams 2020: weights to alpha·θ + p·θ_fresh every --sp-every updates",
+        options=ShrinkPerturbOptions,
+        colour="#e7298a",
+        width=1.4,
+    )
+)
+register(
+    Method(
+        "redo",
+        ReDo,
+        "Sokar et al. 2023: dormant hidden units recycled every --redo-every updates",
+        options=ReDoOptions,
+        colour="#66a61e",
+        width=1.4,
     )
 )

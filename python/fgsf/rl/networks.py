@@ -258,11 +258,12 @@ class Network(Generic[M]):
         self._sync_target(columns)
 
     @torch.no_grad()
-    def reinit_units(self, index: int, units: torch.Tensor) -> None:
+    def reinit_units(self, index: int, units: torch.Tensor, *, zero_bias: bool = False) -> None:
         """Recycles hidden units ``units`` of ``layers[index]`` (ReDo, Sokar et al. 2023): their
         incoming weights and biases re-drawn from the layer's initialiser (torch's generator,
-        a whole fresh layer drawn and these rows taken), their outgoing weights in the next
-        layer zeroed; a fresh optimiser for every weight changed, and the target copied."""
+        a whole fresh layer drawn and these rows taken; with ``zero_bias`` the biases set to 0
+        instead), their outgoing weights in the next layer zeroed; a fresh optimiser for every
+        weight changed, and the target copied."""
         if index not in self.hidden_layers():
             raise ValueError(
                 f"layer {index} has no next layer to zero (hidden layers: {self.hidden_layers()})"
@@ -271,7 +272,7 @@ class Network(Generic[M]):
         layer, following = self.layers[index], self.layers[index + 1]
         fresh = nn.Linear(layer.in_features, layer.out_features, device=layer.weight.device)
         layer.weight[units] = fresh.weight[units]
-        layer.bias[units] = fresh.bias[units]
+        layer.bias[units] = 0.0 if zero_bias else fresh.bias[units]
         following.weight[:, units] = 0.0
         width_in, width_next = layer.in_features, following.in_features
         incoming = (units[:, None] * width_in + torch.arange(width_in, device=units.device)).ravel()
