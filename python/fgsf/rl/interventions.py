@@ -60,6 +60,7 @@ __all__ = [
     "NoiseOptions",
     "Reset",
     "ResetOptions",
+    "targeted",
 ]
 
 NETWORKS = ("critic", "actor")
@@ -278,6 +279,11 @@ class Reset(Intervention[ResetOptions]):
 N = TypeVar("N", bound=NoiseOptions)
 
 
+def targeted(agent: Agent, which: str) -> dict[str, Network[Any]]:
+    """The agent's networks that a target of :data:`SCRUB_TARGETS` names, by name."""
+    return {name: net for name, net in agent.networks.items() if which in ("both", name)}
+
+
 class _Periodic(Intervention[N]):
     """Noise on the networks named by ``--scrub`` every ``scrub_every`` updates."""
 
@@ -290,9 +296,7 @@ class _Periodic(Intervention[N]):
         self.energy = dict.fromkeys(NETWORKS, 0.0)
 
     def _networks(self, agent: Agent) -> dict[str, Network]:
-        return {
-            name: net for name, net in agent.networks.items() if self.opts.scrub in ("both", name)
-        }
+        return targeted(agent, self.opts.scrub)
 
     def fisher(self, agent: Agent, result: UpdateResult) -> Fishers:
         """The diagonal Fisher (batch mean) of every network the update taped."""

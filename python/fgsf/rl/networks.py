@@ -240,9 +240,12 @@ class Network(Generic[M]):
         return index + start
 
     @torch.no_grad()
-    def _sync_target(self, columns: list[torch.Tensor | slice]) -> None:
-        if self.target_flat is not None:
-            for c in columns:
+    def _renewed(self, columns: list[torch.Tensor | slice]) -> None:
+        """After new values were written at ``columns``: a fresh optimiser for them, and the
+        target's copy of them."""
+        for c in columns:
+            self.rows.adam.forget(self.k, c)
+            if self.target_flat is not None:
                 self.target_flat.params[c] = self.flat.params[c]
 
     @torch.no_grad()
@@ -252,10 +255,7 @@ class Network(Generic[M]):
         step), and copies it into the target; the other layers stay as they are."""
         layer = self.layers[index]
         layer.reset_parameters()  # in place: the parameters stay views of the flat buffer
-        columns = [self._columns(p, slice(None)) for p in layer.parameters()]
-        for c in columns:
-            self.rows.adam.forget(self.k, c)
-        self._sync_target(columns)
+        self._renewed([self._columns(p, slice(None)) for p in layer.parameters()])
 
     @torch.no_grad()
     def reinit_units(self, index: int, units: torch.Tensor, *, zero_bias: bool = False) -> None:
@@ -279,11 +279,10 @@ class Network(Generic[M]):
         outgoing = (
             torch.arange(following.out_features, device=units.device)[:, None] * width_next + units
         ).ravel()
-        columns = [
-            self._columns(layer.weight, incoming),
-            self._columns(layer.bias, units),
-            self._columns(following.weight, outgoing),
-        ]
-        for c in columns:
-            self.rows.adam.forget(self.k, c)
-        self._sync_target(columns)
+        self._renewed(
+            [
+                self._columns(layer.weight, incoming),
+                self._columns(layer.bias, units),
+                self._columns(following.weight, outgoing),
+            ]
+        )

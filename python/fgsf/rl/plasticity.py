@@ -26,7 +26,7 @@ import torch
 from torch import nn
 
 from fgsf.flat import flatten_parameters
-from fgsf.rl.interventions import NETWORKS, SCRUB_TARGETS, Fishers, Intervention
+from fgsf.rl.interventions import SCRUB_TARGETS, Fishers, Intervention, targeted
 from fgsf.rl.metrics import relu_outputs
 from fgsf.rl.networks import Network
 from fgsf.rl.options import Options, at_least, in_range, setting
@@ -36,10 +36,6 @@ if TYPE_CHECKING:
     from fgsf.rl.config import TrainConfig
 
 __all__ = ["ReDo", "ReDoOptions", "ShrinkPerturb", "ShrinkPerturbOptions", "unit_scores"]
-
-
-def _networks(agent: Agent, which: str) -> dict[str, Network[Any]]:
-    return {name: agent.networks[name] for name in NETWORKS if which in ("both", name)}
 
 
 @dataclass(frozen=True)
@@ -67,7 +63,7 @@ class ShrinkPerturb(Intervention[ShrinkPerturbOptions]):
     ) -> list[str]:
         if update_index % self.opts.sp_every:
             return []
-        changed = _networks(agent, self.opts.sp_networks)
+        changed = targeted(agent, self.opts.sp_networks)
         for net in changed.values():
             fresh = copy.deepcopy(net.module)
             for layer in (m for m in fresh.modules() if isinstance(m, nn.Linear)):
@@ -127,7 +123,7 @@ class ReDo(Intervention[ReDoOptions]):
             return []
         probe = self.sample(self.opts.redo_probe)
         inputs = {"critic": (probe.obs, probe.action), "actor": (probe.obs,)}
-        changed = _networks(agent, self.opts.redo_networks)
+        changed = targeted(agent, self.opts.redo_networks)
         dormant = total = 0
         for name, net in changed.items():
             for index, score in unit_scores(net, *inputs[name]).items():

@@ -122,7 +122,6 @@ class Agent:
         self.learner, self.k = learner, k
         self.cfg, self.device = learner.cfg, learner.device
         self.obs_dim, self.act_dim = learner.obs_dim, learner.act_dim
-        self.target_entropy = -float(self.act_dim)
         self.build()
         self.noise = torch.Generator(device=self.device)
         self.noise.manual_seed(int(torch.randint(0, 2**62, (1,))))
@@ -243,6 +242,7 @@ class Learner:
             )
         self.size, self.obs_dim, self.act_dim = size, obs_dim, act_dim
         self.cfg, self.device = cfg, device
+        self.target_entropy = -float(act_dim)
         dims = (obs_dim, act_dim, cfg.hidden)
         with torch.random.fork_rng(devices=[]):  # the templates only give the layout
             self.actor = NetworkRows(
@@ -394,18 +394,17 @@ class Learner:
         actor_sq = actor.step(grad, measure=step_norms)
         actor_kl = self._kls("actor", fits)
 
-        alpha_loss = -(self.log_alpha * (logp.detach() + self.members[0].target_entropy)).mean(1)
+        alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean(1)
         (grad,) = torch.autograd.grad(alpha_loss.sum(), [self.log_alpha])
         self.alpha_adam.step(self.log_alpha, grad)
 
         if update_target:
             critic.polyak(cfg.tau)
         closs, aloss, a = critic_loss.tolist(), actor_loss.tolist(), alpha.view(-1).tolist()
-        csq, asq = critic_sq, actor_sq
         return [
             UpdateResult(
-                NetworkUpdate(closs[k], csq[k], critic_kl[k], critic_layers[k]),
-                NetworkUpdate(aloss[k], asq[k], actor_kl[k], actor_layers[k]),
+                NetworkUpdate(closs[k], critic_sq[k], critic_kl[k], critic_layers[k]),
+                NetworkUpdate(aloss[k], actor_sq[k], actor_kl[k], actor_layers[k]),
                 a[k],
                 fisher_seconds / self.size,  # each member's share
             )
