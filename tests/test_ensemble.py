@@ -133,9 +133,7 @@ def test_a_members_update_is_bit_identical_in_any_learner():
             ask = FisherRequest(i % 3 == 0, i % 4 == 0)
             batches = [_batch(np.random.default_rng([s, i]), 32, 5, 2) for s in seeds]
             results.append(
-                learner.update(
-                    batches, [ask] * len(seeds), update_target=True, measure_kl=i % 5 == 0
-                )
+                learner.update(batches, [ask] * len(seeds), update_target=True, measure=i % 5 == 0)
             )
         return learner, results
 

@@ -119,7 +119,7 @@ def test_update_reports_its_own_step_norm_and_weight_kl():
 
     agent = make()
     before = copy.deepcopy(agent)
-    result = agent.update(batch(), update_target=True, measure_kl=True)
+    result = agent.update(batch(), update_target=True, measure=True)
     for net in ("critic", "actor"):
         old, new = before.networks[net].module, agent.networks[net].module
         want_kl = weight_kl(layer_gaussians(old), layer_gaussians(new))

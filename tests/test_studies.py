@@ -15,6 +15,28 @@ from fgsf.study.spec import BUILTIN, ELEVEN_TASKS, RUN_AXES, Study, identity, lo
 SETTINGS = {k: v for k, v in TINY.items() if k not in RUN_AXES}
 
 
+def test_the_dose_study_primes_every_arm_but_one_and_sets_each_methods_knob(
+    tmp_path: Path,
+) -> None:
+    runs = BUILTIN["dose"].runs(tmp_path)
+    unprimed = {r.name for r in runs if r.config.prime_updates == 0}
+    assert unprimed == {f"prime_updates=0/cartpole-balance/sac/seed{s}" for s in range(3)}
+    knobs = {
+        (r.config.method, r.variant): {
+            "shrink-perturb": lambda c: (c.sp_alpha, c.sp_perturb, c.sp_every),
+            "redo": lambda c: c.redo_tau,
+            "fgsf": lambda c: c.lam,
+            "gaussian": lambda c: (c.lam, c.noise_match),
+        }.get(r.config.method, lambda c: None)(r.config)
+        for r in runs
+    }
+    assert knobs[("shrink-perturb", "sp=0.4,0.1")] == (0.4, 0.1, 10_000)
+    assert knobs[("shrink-perturb", "sp=0.5,0.5")] == (0.5, 0.5, 10_000)
+    assert knobs[("redo", "redo_tau=0.025")] == 0.025
+    assert knobs[("gaussian", "lam=5e-07")] == (5e-7, "fgsf")
+    assert sorted(v for (m, _), v in knobs.items() if m == "fgsf") == [5e-9, 5e-7, 5e-5, 5e-3, 1.0]
+
+
 def test_builtin_studies_expand_to_the_thesis_grids(tmp_path: Path) -> None:
     sizes = {name: len(study.runs(tmp_path)) for name, study in BUILTIN.items()}
     # 11 tasks × 3 methods × 5 seeds; 2 tasks × 2 targets × 5; 2 × 4 λ × 5; 2 × 2 RR × 3 × 5;
@@ -26,8 +48,9 @@ def test_builtin_studies_expand_to_the_thesis_grids(tmp_path: Path) -> None:
         "replay-ratio": 60,
         "noise": 220,
         "structure": 40,  # 2 tasks × 2 structures × 2 schedules × 5
-        "priming": 15,
-    }  # (3 primed methods + unprimed SAC + matched Gaussian) × 3 seeds
+        "priming": 15,  # (3 primed methods + unprimed SAC + matched Gaussian) × 3 seeds
+        "dose": 54,  # (5 λ × fgsf and its matched Gaussian + 3 S&P + 2 ReDo + 3 anchors) × 3
+    }
     assert len(set(ELEVEN_TASKS)) == 11 and len({t.split("-")[0] for t in ELEVEN_TASKS}) == 11
     lam = BUILTIN["lambda"].runs(tmp_path)
     assert sorted({r.config.lam for r in lam}) == [5e-9, 5e-8, 5e-7, 5e-6]

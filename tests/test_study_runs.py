@@ -164,6 +164,19 @@ def test_report_numbers_match_the_csvs(finished_study: Path) -> None:
             assert f"| {g['task']} | fgsf | 2 | critic | {np.mean(capped):.3f}" in text
         else:
             assert g["scrub"]["critic"]["capped"]["n"] == 0
+        # The dose per application and the count, from the cumulative columns' last row.
+        applied = [float(seed[-1]["applied_critic"]) for seed in per_seed]
+        dose = [float(seed[-1]["dose_total_critic"]) / n for seed, n in zip(per_seed, applied) if n]
+        expected = {"sac": 0, "reset": 1, "fgsf": int(per_seed[0][-1]["updates"]) // 10}
+        assert applied == [expected[g["method"]]] * 2
+        assert g["dose"]["critic"]["per_application"]["n"] == len(dose)
+        if dose:
+            assert g["dose"]["critic"]["per_application"]["mean"] == pytest.approx(np.mean(dose))
+            assert g["dose"]["critic"]["applications"]["mean"] == applied[0]
+        erank = [float(seed[-1]["erank_critic"]) for seed in per_seed]
+        assert g["plasticity"]["critic"]["erank"]["mean"] == pytest.approx(np.mean(erank))
+        assert 1 <= min(erank) and max(erank) <= TINY["hidden"][-1]
+    assert "## Dose" in text and "## Plasticity" in text
     sac = {g["task"]: g["time_total"]["mean"] for g in report["groups"] if g["method"] == "sac"}
     sac_update = {
         g["task"]: g["time_update"]["mean"] for g in report["groups"] if g["method"] == "sac"
@@ -186,7 +199,8 @@ def test_every_figure_is_a_valid_image(finished_study: Path) -> None:
     out = finished_study / "out"
     result = _cli("plot", str(out))
     assert result.returncode == 0, result.stderr
-    for name in [f.name for f in FIGURES] + ["phase_analysis"]:
+    plasticity = [f"plasticity_{task}" for task in TASKS]
+    for name in [f.name for f in FIGURES] + ["phase_analysis", "dose_response", *plasticity]:
         png, pdf = out / "figures" / f"{name}.png", out / "figures" / f"{name}.pdf"
         image = matplotlib.image.imread(png)
         assert image.shape[0] > 200 and image.shape[1] > 400

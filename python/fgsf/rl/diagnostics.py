@@ -1,10 +1,11 @@
 """The diagnostics of a metrics row, with the state they keep from one row to the next.
 
 Per row (definitions in :mod:`fgsf.rl.metrics`): Tr(F) of critic and actor on a fresh replay
-batch, dormant fractions on a fresh probe batch, the KLs of the row's logged update, and the
-policy KL between the previous row's actor and the current one. The draws come from the
-diagnostics' own generator and run under ``torch.random.fork_rng``, so measuring never changes
-what training draws.
+batch; on a fresh probe batch the dormant fractions and the feature ranks; the KLs and
+gradient norms of the row's logged update; the policy KL between the previous row's actor and
+the current one; each network's weight norm and distance from the weights it was built with.
+The draws come from the diagnostics' own generator and run under ``torch.random.fork_rng``, so
+measuring never changes what training draws.
 """
 
 from __future__ import annotations
@@ -17,7 +18,14 @@ import numpy as np
 import torch
 
 from fgsf.flat import FlatParameters, flatten_parameters
-from fgsf.rl.metrics import dormant_fraction, policy_kl, relu_outputs
+from fgsf.rl.metrics import (
+    NETWORKS,
+    dormant_fraction,
+    feature_ranks,
+    last_hidden,
+    policy_kl,
+    relu_outputs,
+)
 from fgsf.rl.replay import ReplayBuffer
 from fgsf.rl.sac import Agent, UpdateResult
 
@@ -30,12 +38,27 @@ class Diagnostics:
         self.probe_size, self.batch_size, self.device = probe_size, batch_size, device
         # The actor's weights at the previous row, for the policy KL between rows.
         self.previous_actor: torch.Tensor | None = None
-        self.update_kl = {"critic": math.nan, "actor": math.nan}  # of the row's logged update
+        self._logged = self._unlogged()  # the KLs and gradient norms of the row's logged update
+        # Each network's weights when the agent was last built, for the distance from them.
+        self.initial: dict[str, torch.Tensor] = {}
         self._scratch: tuple[torch.nn.Module, FlatParameters] | None = None
 
+    @staticmethod
+    def _unlogged() -> dict[str, float]:
+        return {f"{k}_{net}": math.nan for k in ("kl", "grad_norm") for net in NETWORKS}
+
     def logged_update(self, result: UpdateResult) -> None:
-        """Keeps the KLs of the update the next row reports."""
-        self.update_kl = {name: u.update_kl for name, u in result.networks.items()}
+        """Keeps the KLs and gradient norms of the update the next row reports."""
+        for name, u in result.networks.items():
+            self._logged[f"kl_{name}"] = u.update_kl
+            self._logged[f"grad_norm_{name}"] = u.grad_norm
+
+    @torch.no_grad()
+    def built(self, agent: Agent) -> None:
+        """The agent was (re)built: its weights now are those distances are measured from."""
+        self.initial = {
+            name: net.flat.params.detach().clone() for name, net in agent.networks.items()
+        }
 
     def row(self, agent: Agent, buffer: ReplayBuffer) -> dict[str, float]:
         cuda = [self.device.index or 0] if self.device.type == "cuda" else []
@@ -53,8 +76,10 @@ class Diagnostics:
 
     @torch.no_grad()
     def _plasticity(self, agent: Agent, obs: torch.Tensor, act: torch.Tensor) -> dict[str, float]:
-        critic_h = relu_outputs(agent.critic.module, obs, act)
-        actor_h = relu_outputs(agent.actor.module, obs)
+        hidden = {
+            "critic": relu_outputs(agent.critic.module, obs, act),
+            "actor": relu_outputs(agent.actor.module, obs),
+        }
         now = agent.actor.module(obs)
         kl = math.nan
         if self.previous_actor is not None:
@@ -65,20 +90,27 @@ class Diagnostics:
             flat.params.copy_(self.previous_actor)
             kl = policy_kl(previous(obs), now)
         self.previous_actor = agent.actor.flat.params.detach().clone()
-        row = {
-            "dormant_critic": dormant_fraction(critic_h, 0.1),
-            "dormant_actor": dormant_fraction(actor_h, 0.1),
-            "dormant_critic_0025": dormant_fraction(critic_h, 0.025),
-            "dormant_actor_0025": dormant_fraction(actor_h, 0.025),
-            "kl_critic": self.update_kl["critic"],
-            "kl_actor": self.update_kl["actor"],
-            "policy_kl": kl,
-        }
-        self.update_kl = {"critic": math.nan, "actor": math.nan}
+        row = {"policy_kl": kl, **self._logged}
+        self._logged = self._unlogged()
+        for name, h in hidden.items():
+            net = agent.networks[name]
+            row[f"dormant_{name}"] = dormant_fraction(h, 0.1)
+            row[f"dormant_{name}_0025"] = dormant_fraction(h, 0.025)
+            ranks = [feature_ranks(f) for f in last_hidden(net.module, h)]
+            row[f"erank_{name}"] = float(np.mean([e for e, _ in ranks]))
+            row[f"srank_{name}"] = float(np.mean([s for _, s in ranks]))
+            params = net.flat.params
+            row[f"weight_norm_{name}"] = float(params.norm(dtype=torch.float64))
+            start = self.initial.get(name)
+            row[f"init_distance_{name}"] = (
+                float((params - start).norm(dtype=torch.float64)) if start is not None else math.nan
+            )
         return row
 
     def state_dict(self) -> dict[str, Any]:
-        return {"previous_actor": self.previous_actor}
+        return {"previous_actor": self.previous_actor, "initial_weights": self.initial}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.previous_actor = state["previous_actor"]
+        # A checkpoint of before the distance diagnostic has no initial weights: NaN distances.
+        self.initial = dict(state.get("initial_weights", {}))

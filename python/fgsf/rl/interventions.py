@@ -40,6 +40,7 @@ import torch
 import fgsf
 from fgsf.kernels import LAWS, LawKeywords, ScrubOptions, ScrubStats
 from fgsf.kronecker import KroneckerFisher
+from fgsf.rl.metrics import NETWORKS
 from fgsf.rl.networks import Network
 from fgsf.rl.options import Options, at_least, in_range, positive, setting
 from fgsf.rl.replay import Batch
@@ -63,7 +64,6 @@ __all__ = [
     "targeted",
 ]
 
-NETWORKS = ("critic", "actor")
 SCRUB_TARGETS = ("both", "critic", "actor")
 FISHER_STRUCTURES = ("diag", "kfac")
 LAM_SCHEDULES = ("constant", "adaptive")

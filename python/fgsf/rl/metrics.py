@@ -10,6 +10,12 @@
   fits of the layer's weights and biases before and after one optimiser step (the row's last
   update); and the policy KL, the mean over the probe states of KL(π_prev(·|s) ‖ π_now(·|s))
   between the pre-tanh Gaussians of the previous row's actor and the current one.
+- Plasticity (Plasticine's set, Lewandowski et al.): on the same probe, the effective rank
+  exp(H(σ / Σσ)) (Roy & Vetterli 2007) and the stable rank Σσ² / σ₁² of the last hidden layer's
+  features (the twin critics' mean over their two heads); each network's weight norm ‖θ‖, its
+  L2 distance ‖θ − θ₀‖ from the weights it was last built with (at the start or by a reset),
+  and the norm of its loss gradient at the row's logged update.
+- Dose (:mod:`fgsf.rl.dose`): how far the method's applications moved each network's weights.
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ from torch import nn
 __all__ = [
     "COLUMNS",
     "SCRUB_COLUMNS",
+    "NETWORKS",
     "MetricsLog",
     "dormant_fraction",
     "gaussian_kl",
@@ -47,6 +54,8 @@ __all__ = [
 # What every run records, first in its metrics.csv in this order; a method's own values
 # (Intervention.metrics: FGSF's lam and scrub_* figures, a plugin's counters) follow, in the
 # order they were first recorded.
+NETWORKS = ("critic", "actor")  # the agent's networks, in the order their columns take
+
 COLUMNS = (
     "step",
     "updates",
@@ -62,6 +71,12 @@ COLUMNS = (
     "kl_critic",
     "kl_actor",
     "policy_kl",
+    *(
+        f"{k}_{net}"
+        for k in ("erank", "srank", "weight_norm", "init_distance", "grad_norm")
+        for net in NETWORKS
+    ),
+    *(f"{k}_{net}" for k in ("dose", "dose_total", "applied") for net in NETWORKS),
     "alpha",
     "critic_loss",
     "actor_loss",
@@ -98,6 +113,33 @@ def relu_outputs(module: nn.Module, *inputs: torch.Tensor) -> list[torch.Tensor]
         for h in handles:
             h.remove()
     return outputs
+
+
+def last_hidden(module: nn.Module, outputs: list[torch.Tensor]) -> list[torch.Tensor]:
+    """The last hidden layer's features of each ``nn.Sequential`` in ``module`` (a twin critic
+    has two), picked from its :func:`relu_outputs` ``outputs``."""
+    counts = [
+        sum(isinstance(m, nn.ReLU) for m in seq)
+        for seq in module.modules()
+        if isinstance(seq, nn.Sequential)
+    ]
+    ends = np.cumsum(counts)
+    assert ends[-1] == len(outputs), "outputs are not this module's ReLU outputs"
+    return [outputs[end - 1] for end in ends]
+
+
+@torch.no_grad()
+def feature_ranks(features: torch.Tensor) -> tuple[float, float]:
+    """``(effective rank, stable rank)`` of a ``[batch, units]`` feature matrix: exp of the
+    entropy of its normalised singular values (Roy & Vetterli 2007), and Σσ² / σ₁²; both are
+    0 for all-zero features."""
+    sigma = torch.linalg.svdvals(features.double())
+    total = sigma.sum()
+    if total <= 0:
+        return 0.0, 0.0
+    p = sigma / total
+    entropy = -(p * torch.log(p.clamp_min(1e-300))).sum()
+    return float(entropy.exp()), float(sigma.square().sum() / sigma[0].square())
 
 
 def dormant_fraction(activations: list[torch.Tensor], tau: float) -> float:

@@ -35,6 +35,7 @@ import fgsf
 from fgsf.rl import checkpoint, layout, methods
 from fgsf.rl.config import TrainConfig
 from fgsf.rl.diagnostics import Diagnostics
+from fgsf.rl.dose import DoseMeter
 from fgsf.rl.envs import DMCEnv, Episode, evaluate
 from fgsf.rl.metrics import MetricsLog, read_metrics, scrub_summary, segment_phases, training_rows
 from fgsf.rl.process import DirectoryLock
@@ -146,6 +147,7 @@ class Run:
             lambda size: self.buffer.sample(size, self.intervention_rng, self.device)
         )
         self.diagnostics = Diagnostics(cfg.seed, cfg.probe_size, cfg.batch_size, self.device)
+        self.dose = DoseMeter()
         self.target_every = max(1, round(cfg.replay_ratio))
         self.state = LoopState()
         if saved is None:
@@ -174,6 +176,7 @@ class Run:
         (self.run_dir / layout.CONFIG).write_text(self.cfg.to_json())
         self.metrics = MetricsLog(self.run_dir, tensorboard=self.cfg.tensorboard)
         self.episode = Episode(self.env)
+        self.diagnostics.built(self.agent)
 
     def _generators(self) -> dict[str, np.random.Generator]:
         return {
@@ -185,6 +188,7 @@ class Run:
     def _restore(self, saved: dict[str, Any]) -> None:
         self.agent.load_state_dict(saved["agent"])
         self.intervention.load_state_dict(saved.get("intervention", {}))
+        self.dose.load_state_dict(saved.get("dose", {}))
         self.buffer.load_state_dict(saved["replay"])
         self.state = LoopState(**{f.name: saved[f.name] for f in dataclasses.fields(LoopState)})
         self.diagnostics.load_state_dict(saved)
@@ -206,6 +210,7 @@ class Run:
             "config": dataclasses.asdict(self.cfg),
             "agent": self.agent.state_dict(),
             "intervention": self.intervention.state_dict(),
+            "dose": self.dose.state_dict(),
             "replay": self.buffer.state_dict(),
             **dataclasses.asdict(self.state),  # copies: later steps do not reach the payload
             **self.diagnostics.state_dict(),
@@ -296,7 +301,9 @@ class Run:
             with self._timed("fisher"):
                 fishers = self.intervention.fisher(self.agent, result)
             with self._timed("scrub"):
+                self.dose.snapshot(self.agent)
                 changed = self.intervention.after_update(self.agent, result, fishers, st.updates)
+                self.dose.measure(self.agent, changed)
             for name in changed:
                 self._check_finite("a parameter", self.agent.networks[name].flat.params, name)
             for name, update in result.networks.items():
@@ -336,6 +343,7 @@ class Run:
                 **{f"time_{k}": v for k, v in st.timers.items()},
                 "time_total": sum(st.timers.values()),
                 "resets": st.resets,
+                **self.dose.columns(),
                 **self.intervention.metrics(step_sq),
             }
         st.loss_sums = _zero_sums()
@@ -353,9 +361,17 @@ class Run:
         # After evaluating and logging step s: a reset at s acts on the steps that follow,
         # so an evaluation never measures the brand-new agent of a reset at its own step.
         with self.generators, self._timed("scrub"):
-            if self.intervention.after_env_step(self.agent, st.step):
-                st.resets += 1
+            self._reset_by(self.intervention.after_env_step, st.step)
         return row
+
+    def _reset_by(self, hook: Callable[..., bool], *args: object) -> None:
+        """Calls an intervention's hook that may rebuild the agent, and books a rebuild: its
+        dose, the count of resets, the weights the diagnostics measure distances from."""
+        self.dose.snapshot(self.agent)
+        if hook(self.agent, *args):
+            self.dose.measure(self.agent, self.agent.networks)
+            self.diagnostics.built(self.agent)
+            self.state.resets += 1
 
     def priming_due(self) -> bool:
         """Whether priming updates are owed now: at step ``learning_starts``, until
@@ -366,8 +382,7 @@ class Run:
     def after_priming(self) -> None:
         """The intervention's reply to the end of priming (a reset's reset)."""
         with self.generators, self._timed("scrub"):
-            if self.intervention.after_priming(self.agent):
-                self.state.resets += 1
+            self._reset_by(self.intervention.after_priming)
 
     def close(self) -> None:
         """Closes the metrics log and lets go of the run directory's lock."""

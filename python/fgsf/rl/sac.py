@@ -87,7 +87,8 @@ class NetworkUpdate:
 
     loss: float
     step_sq: float  # Σ‖Δθ‖² of the optimiser step (float64; NaN unless step norms were asked)
-    update_kl: float = math.nan  # with measure_kl: KL of its layers' weight fits across the step
+    update_kl: float = math.nan  # with measure: KL of its layers' weight fits across the step
+    grad_norm: float = math.nan  # with measure: ‖∇θ loss‖ of the step (float64)
     # With a FisherRequest for it: its layers' inputs and per-sample output gradients in this
     # update's forward, at the weights just before the step.
     layers: list[LayerGrad] | None = None
@@ -312,6 +313,11 @@ class Learner:
             return None
         return [layer_gaussians(m.networks[network].module) for m in self.members]
 
+    def _grad_norms(self, grad: torch.Tensor, measure: bool) -> list[float]:
+        if not measure:
+            return [math.nan] * self.size
+        return grad.reshape(self.size, -1).square().sum(1, dtype=torch.float64).sqrt().tolist()
+
     def _kls(self, network: str, before: list[torch.Tensor] | None) -> list[float]:
         if before is None:
             return [math.nan] * self.size
@@ -328,13 +334,14 @@ class Learner:
         fisher: Sequence[FisherRequest],
         *,
         update_target: bool,
-        measure_kl: bool = False,
+        measure: bool = False,
         step_norms: bool = True,
     ) -> list[UpdateResult]:
         """One SAC gradient step on critics, actor and temperature of every member, member k on
         ``batches[k]``; ``fisher[k]`` names the networks whose layer tapes member k's result
-        returns (see :class:`NetworkUpdate`); with ``measure_kl``, the weight-distribution KL
-        of each network's optimiser step; with ``step_norms``, its Σ‖Δθ‖²."""
+        returns (see :class:`NetworkUpdate`); with ``measure`` (a logged update), the
+        weight-distribution KL of each network's optimiser step and its gradient's norm; with
+        ``step_norms``, its Σ‖Δθ‖²."""
         if len(batches) != self.size or len(fisher) != self.size:
             raise ValueError(
                 f"an update of {self.size} members needs {self.size} batches and Fisher "
@@ -372,7 +379,8 @@ class Learner:
             critic_layers = self._member_layers("critic", tape.grads([q], [grads]), want_critic)
             fisher_seconds += time.perf_counter() - t0
         (grad,) = torch.autograd.grad(critic_loss.sum(), [critic.params])
-        fits = self._fits("critic", measure_kl)
+        fits = self._fits("critic", measure)
+        critic_norm = self._grad_norms(grad, measure)
         critic_sq = critic.step(grad, measure=step_norms)
         critic_kl = self._kls("critic", fits)
 
@@ -390,7 +398,8 @@ class Learner:
             actor_layers = self._member_layers("actor", taped, want_actor)
             fisher_seconds += time.perf_counter() - t0
         (grad,) = torch.autograd.grad(actor_loss.sum(), [actor.params])
-        fits = self._fits("actor", measure_kl)
+        fits = self._fits("actor", measure)
+        actor_norm = self._grad_norms(grad, measure)
         actor_sq = actor.step(grad, measure=step_norms)
         actor_kl = self._kls("actor", fits)
 
@@ -403,8 +412,10 @@ class Learner:
         closs, aloss, a = critic_loss.tolist(), actor_loss.tolist(), alpha.view(-1).tolist()
         return [
             UpdateResult(
-                NetworkUpdate(closs[k], critic_sq[k], critic_kl[k], critic_layers[k]),
-                NetworkUpdate(aloss[k], actor_sq[k], actor_kl[k], actor_layers[k]),
+                NetworkUpdate(
+                    closs[k], critic_sq[k], critic_kl[k], critic_norm[k], critic_layers[k]
+                ),
+                NetworkUpdate(aloss[k], actor_sq[k], actor_kl[k], actor_norm[k], actor_layers[k]),
                 a[k],
                 fisher_seconds / self.size,  # each member's share
             )
@@ -424,7 +435,7 @@ class SAC(Agent):
         *,
         update_target: bool,
         fisher: FisherRequest = NO_FISHER,
-        measure_kl: bool = False,
+        measure: bool = False,
         step_norms: bool = True,
     ) -> UpdateResult:
         """One SAC gradient step on critics, actor and temperature (see :meth:`Learner.update`)."""
@@ -432,7 +443,7 @@ class SAC(Agent):
             [batch],
             [fisher],
             update_target=update_target,
-            measure_kl=measure_kl,
+            measure=measure,
             step_norms=step_norms,
         )
         return result

@@ -244,7 +244,7 @@ class Trainer:
             batches,
             requests,
             update_target=target_due,
-            measure_kl=logged,
+            measure=logged,
             step_norms=any(r.intervention.wants_step_norms for r in self.live),
         )
         share = (time.perf_counter() - t0) / self.size

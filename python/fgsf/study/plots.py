@@ -29,6 +29,8 @@ from fgsf.study.results import (
     Group,
     RunRecord,
     as_float,
+    curve_area,
+    dose_per_application,
     eval_curve,
     group_runs,
     load_study_dir,
@@ -208,21 +210,33 @@ def _markers(ax: Axes, runs: list[RunRecord]) -> None:
 
 
 def _legend_and_title(figure: MplFigure, axes: np.ndarray, n_tasks: int, title: str) -> None:
+    """A one-line title, and one legend for all panels beside them on the right: the figure
+    grows by the legend's width, so the panels keep theirs."""
     handles, labels = axes.flat[0].get_legend_handles_labels()
     for ax in axes.flat[1:n_tasks]:
         for h, lab in zip(*ax.get_legend_handles_labels()):
             if lab not in labels:
                 handles.append(h)
                 labels.append(lab)
-    figure.suptitle(title, fontsize=10, wrap=True)
-    # As many legend columns as the figure's width holds: at 8 pt about 16 characters an
-    # inch, plus the line sample before each label.
-    longest = max((len(lab) for lab in labels), default=1)
-    ncol = max(1, min(len(labels), 4, int(figure.get_figwidth() * 16 / (longest + 6))))
+    figure.suptitle(title, fontsize=10)
+    panels = figure.get_figwidth()
+    # At 8 pt about 16 characters an inch, plus the line sample before each label; a second
+    # column once one would run past the panels' height.
+    longest = max((len(lab) for lab in labels), default=0)
+    ncol = 1 if len(labels) * 0.17 < figure.get_figheight() else 2
+    legend = ncol * (longest + 6) / 16 if labels else 0.0
+    figure.set_figwidth(panels + legend)
     if labels:
-        figure.legend(handles, labels, loc="lower center", ncol=ncol, frameon=False, fontsize=8)
-    rows = math.ceil(len(labels) / ncol)
-    figure.tight_layout(rect=(0, 0.03 + 0.045 * rows, 1, 0.93))
+        figure.legend(
+            handles,
+            labels,
+            loc="center left",
+            bbox_to_anchor=(panels / (panels + legend), 0.5),
+            ncol=ncol,
+            frameon=False,
+            fontsize=8,
+        )
+    figure.tight_layout(rect=(0, 0, panels / (panels + legend), 0.95))
 
 
 def _save(figure: MplFigure, out: Path, name: str) -> list[Path]:
@@ -295,9 +309,122 @@ def _phase_figure(
         figure,
         axes,
         len(tasks),
-        f"The critic's Fisher trace and its phases: study {study} (cf. thesis Fig. 4.1)",
+        f"The critic's Fisher trace and its phases: study {study} (thesis Fig. 4.1)",
     )
     return _save(figure, out, "phase_analysis")
+
+
+# The plasticity diagnostics (fgsf.rl.metrics), one panel each per network.
+PLASTICITY = (
+    ("erank", "effective rank of the features", False),
+    ("srank", "stable rank of the features", False),
+    ("weight_norm", "weight norm ‖θ‖", False),
+    ("init_distance", "distance from the weights built ‖θ − θ₀‖", False),
+    ("grad_norm", "gradient norm ‖∇θ‖ (log)", True),
+)
+
+
+def _plasticity_figure(
+    groups: dict[Group, list[RunRecord]], variants: list[str], task: str, study: str, out: Path
+) -> list[Path]:
+    """One task's plasticity diagnostics over steps: a row per network, a panel per measure;
+    nothing for runs from before these columns."""
+    import matplotlib.pyplot as plt
+
+    groups = {g: runs for g, runs in groups.items() if "erank_critic" in runs[0].metrics}
+    if not groups:
+        return []
+    figure, axes = plt.subplots(2, len(PLASTICITY), figsize=(3.3 * len(PLASTICITY), 5.4))
+    for row, net in enumerate(("critic", "actor")):
+        for col, (name, label, log) in enumerate(PLASTICITY):
+            ax = axes[row, col]
+            fig = Figure(name, label, label, _column(f"{name}_{net}", learning=True), log=log)
+            for g, runs in sorted(groups.items(), key=lambda kv: -width_of(kv[0].method)):
+                steps, mean, low, high = _aggregate(runs, fig)
+                style = _style(g, variants)
+                ax.plot(steps, mean, label=g.label(len(variants)), lw=width_of(g.method), **style)
+                ax.fill_between(steps, low, high, color=style["color"], alpha=0.15, lw=0)
+            ax.set_title(f"{net}: {label}", fontsize=9)
+            _thousands(ax)
+            if log:
+                ax.set_yscale("log")
+            ax.grid(alpha=0.3)
+    _legend_and_title(figure, axes, 1, f"Plasticity diagnostics: study {study}, {task}")
+    return _save(figure, out, f"plasticity_{task}")
+
+
+def _dose_figure(
+    groups: dict[Group, list[RunRecord]], tasks: list[str], study: str, out: Path
+) -> list[Path]:
+    """Curve-area IQM with its 95% interval against the critic's mean dose per application, a
+    line per method through its variants; methods that act at most once a run (none, a reset
+    when priming ends) are bands across. Nothing unless some method acts more often."""
+    import matplotlib.pyplot as plt
+
+    from fgsf.study.intervals import bootstrap_interval
+
+    def dose(runs: list[RunRecord]) -> tuple[float, float]:
+        per_run = [dose_per_application(r, "critic") for r in runs]
+        return float(np.mean([d for d, _ in per_run])), float(np.mean([n for _, n in per_run]))
+
+    if not any(dose(runs)[1] > 1 for runs in groups.values()):
+        return []
+    figure, axes = plt.subplots(1, len(tasks), figsize=(6.0 * len(tasks), 4.2), squeeze=False)
+    for ax, task in zip(axes.flat, tasks):
+        lines: dict[str, list[tuple[float, dict[str, float], str]]] = {}
+        for g, runs in groups.items():
+            if g.task != task:
+                continue
+            x, applications = dose(runs)
+            area = bootstrap_interval([curve_area(r) for r in runs])
+            if applications <= 1:
+                colour = colour_of(g.method)
+                shade = 0.12 if "prime_updates=0" in g.variant else 0.25
+                ax.axhspan(area["low"], area["high"], color=colour, alpha=shade, lw=0)
+                ax.axhline(
+                    area["iqm"],
+                    color=colour,
+                    lw=1.2,
+                    ls="--" if shade < 0.2 else "-",
+                    label=f"{g.method}, {g.variant} (band: 95% CI)",
+                )
+            elif x > 0:
+                lines.setdefault(g.method, []).append((x, area, g.variant))
+        for method, points in lines.items():
+            points.sort(key=lambda p: p[0])
+            xs = [p[0] for p in points]
+            ys = [p[1]["iqm"] for p in points]
+            err = [
+                [p[1]["iqm"] - p[1]["low"] for p in points],
+                [p[1]["high"] - p[1]["iqm"] for p in points],
+            ]
+            ax.errorbar(
+                xs,
+                ys,
+                yerr=err,
+                color=colour_of(method),
+                marker="o",
+                ms=4,
+                lw=1.4,
+                capsize=3,
+                label=method,
+            )
+            for x, area, variant in points:
+                ax.annotate(
+                    variant.split(",", 1)[0] if method in ("fgsf", "gaussian") else variant,
+                    (x, area["iqm"]),
+                    fontsize=6,
+                    xytext=(3, 3),
+                    textcoords="offset points",
+                    color=colour_of(method),
+                )
+        ax.set_xscale("log")
+        ax.set_xlabel("critic's dose per application, Σ‖Δθ‖² / ‖θ‖² (mean over seeds)")
+        ax.set_ylabel("curve area (IQM over seeds, 95% CI)")
+        ax.set_title(task, fontsize=10)
+        ax.grid(alpha=0.3)
+    _legend_and_title(figure, axes, len(tasks), f"Return against dose: study {study}")
+    return _save(figure, out, "dose_response")
 
 
 def write_figures(root: Path, out: Path) -> list[Path]:
@@ -325,7 +452,7 @@ def write_figures(root: Path, out: Path) -> list[Path]:
     written = []
     for fig in FIGURES:
         figure, axes = plt.subplots(
-            rows, cols, figsize=(4.2 * cols, 3.2 * rows + 1.2), squeeze=False
+            rows, cols, figsize=(4.2 * cols, 3.2 * rows + 0.4), squeeze=False
         )
         for ax, task in zip(axes.flat, tasks):
             here = {g: runs for g, runs in groups.items() if g.task == task}
@@ -356,12 +483,11 @@ def write_figures(root: Path, out: Path) -> list[Path]:
             ax.set_visible(False)
         thesis = THESIS.get(study, {}).get(fig.name)
         title = f"{fig.title}: study {study}" + (f" (cf. thesis Fig. {thesis})" if thesis else "")
-        _legend_and_title(
-            figure,
-            axes,
-            len(tasks),
-            title + "\nmean over seeds, shaded min–max; dotted: learning start, resets",
-        )
+        _legend_and_title(figure, axes, len(tasks), title)
         written += _save(figure, out, fig.name)
     written += _phase_figure(groups, tasks, study, out)
+    for task in tasks:
+        here = {g: runs for g, runs in groups.items() if g.task == task}
+        written += _plasticity_figure(here, variants, task, study, out)
+    written += _dose_figure(groups, tasks, study, out)
     return written

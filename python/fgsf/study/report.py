@@ -17,6 +17,11 @@ Written as ``report.md`` (for reading) and ``report.json`` (the same numbers, fo
   (§5.1.2);
 - the dormant fractions (τ = 0.1 and 0.025) at a quarter, half, three quarters and the end of
   the run;
+- the plasticity diagnostics at the end of the run, per network (:mod:`fgsf.rl.metrics`):
+  effective and stable rank of the last hidden features, weight norm, distance from the
+  weights last built, gradient norm;
+- the dose (:mod:`fgsf.rl.dose`): per network, each run's mean dose per application and its
+  number of applications, mean ± std over seeds, beside the curve area's IQM;
 - each task's observation and action dimensions (thesis Table 4.1), from dm-control;
 - the scrub diagnostics of the methods that add noise: per network, the mean fraction of
   weights at the law's bound, the median p90/p10 spread of the noise std, and the noise energy
@@ -39,14 +44,16 @@ from typing import Any
 
 import numpy as np
 
-from fgsf.rl.metrics import scrub_summary, segment_phases
+from fgsf.rl.metrics import NETWORKS, scrub_summary, segment_phases
 from fgsf.study.intervals import CONFIDENCE, REPS, bootstrap_interval
 from fgsf.study.results import (
     RunRecord,
     as_float,
     curve_area,
+    dose_per_application,
     final_return,
     group_runs,
+    last_value,
     load_study_dir,
     steps_to_fraction,
 )
@@ -55,6 +62,14 @@ __all__ = ["build_report", "write_report"]
 
 FRACTIONS = (0.25, 0.5, 0.75, 1.0)  # of the run, for the dormant-fraction table
 TAUS = {"0.1": "", "0.025": "_0025"}  # τ and its metrics.csv column suffix
+# The plasticity columns (without their _critic / _actor suffix) and their names in the table.
+PLASTICITY = {
+    "erank": "effective rank",
+    "srank": "stable rank",
+    "weight_norm": "‖θ‖",
+    "init_distance": "‖θ − θ₀‖",
+    "grad_norm": "‖∇θ‖",
+}
 MAX_RETURN = 1000.0  # every DMC task's episode return is at most 1000 (1000 steps, reward ≤ 1)
 
 
@@ -156,6 +171,21 @@ def build_report(root: Path) -> dict[str, Any]:
                         for k in ("capped", "spread", "energy")
                     }
                     for net in ("critic", "actor")
+                },
+                "plasticity": {
+                    net: {
+                        k: _stats([last_value(r, f"{k}_{net}") for r in runs]) for k in PLASTICITY
+                    }
+                    for net in NETWORKS
+                },
+                "dose": {
+                    net: {
+                        "per_application": _stats([dose_per_application(r, net)[0] for r in runs]),
+                        "applications": _stats(
+                            [float(dose_per_application(r, net)[1]) for r in runs]
+                        ),
+                    }
+                    for net in NETWORKS
                 },
                 "time_total": _stats([float(r.metrics["time_total"][-1]) for r in runs]),
                 "time_update": _stats(update_time),
@@ -365,6 +395,48 @@ def render(report: dict[str, Any]) -> str:
             for tau in TAUS
         ],
     )
+    measured = [r for r in rows if r["plasticity"]["critic"]["erank"]["n"]]
+    if measured:
+        out += [
+            "## Plasticity",
+            "",
+            "At the run's last metrics row, per network: the effective rank (Roy & Vetterli) "
+            "and stable rank of the last hidden layer's features on the probe, the weight norm, "
+            "the distance from the weights last built (at the start or by a reset), and the "
+            "norm of the loss gradient at the row's update; mean ± std over seeds.",
+            "",
+        ]
+        out += _table(
+            [*lead, "network", *PLASTICITY.values()],
+            [
+                key(r) + [net, *(_sci(r["plasticity"][net][k]) for k in PLASTICITY)]
+                for r in measured
+                for net in NETWORKS
+            ],
+        )
+    dosed = [r for r in rows if any(r["dose"][net]["per_application"]["n"] for net in NETWORKS)]
+    if dosed:
+        out += [
+            "## Dose",
+            "",
+            "How far the method moved the weights (fgsf.rl.dose): per network, each run's mean "
+            "of Σ‖Δθ‖² / ‖θ‖² over its applications (scrubs, shrinks, recyclings, resets), and "
+            "their number; mean ± std over seeds, beside the curve area's IQM [95% CI].",
+            "",
+        ]
+        out += _table(
+            [*lead, "critic dose", "actor dose", "applications", "curve area IQM [95% CI]"],
+            [
+                key(r)
+                + [
+                    _sci(r["dose"]["critic"]["per_application"]),
+                    _sci(r["dose"]["actor"]["per_application"]),
+                    f"{r['dose']['critic']['applications']['mean']:.0f}",
+                    _interval(r["curve_area_iqm"]),
+                ]
+                for r in dosed
+            ],
+        )
     out += [
         "## Tasks",
         "",

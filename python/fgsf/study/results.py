@@ -22,9 +22,11 @@ __all__ = [
     "RunRecord",
     "as_float",
     "curve_area",
+    "dose_per_application",
     "eval_curve",
     "final_return",
     "group_runs",
+    "last_value",
     "load_study_dir",
     "steps_to_fraction",
     "variant_key",
@@ -143,3 +145,19 @@ def steps_to_fraction(r: RunRecord, fraction: float = 0.9) -> float:
     if not final > 0:
         return math.nan
     return float(steps[np.argmax(returns >= fraction * final)])
+
+
+def dose_per_application(r: RunRecord, net: str) -> tuple[float, int]:
+    """The run's mean dose per application on network ``net`` (:mod:`fgsf.rl.dose`) and how
+    many applications it had; NaN and 0 without any (or in a run from before the dose axis)."""
+    total, applied = r.metrics.get(f"dose_total_{net}"), r.metrics.get(f"applied_{net}")
+    if total is None or applied is None or not len(applied) or not applied[-1] > 0:
+        return math.nan, 0
+    return float(total[-1] / applied[-1]), int(applied[-1])
+
+
+def last_value(r: RunRecord, column: str) -> float:
+    """The column's last finite value in the run (NaN if none, or no such column)."""
+    values = r.metrics.get(column, np.zeros(0))
+    values = values[np.isfinite(values)]
+    return float(values[-1]) if values.size else math.nan

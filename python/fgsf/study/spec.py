@@ -1,7 +1,7 @@
 """A study is a grid of training runs: tasks × methods × seeds × settings.
 
-The five built-in studies follow the thesis §4.3.1–4.3.5; a custom one is a TOML file with the
-same axes::
+The thesis's five studies (§4.3.1–4.3.5) are built in, beside priming, dose and structure; a
+custom one is a TOML file with the same axes::
 
     name = "my-study"
     methods = ["sac", "fgsf"]
@@ -59,6 +59,46 @@ ELEVEN_TASKS = (
 STRONG_PB_TASKS = ("humanoid-run", "quadruped-run")  # §4.3.2–4.3.4: "the strongest PB"
 
 PRIME_UPDATES = 10_000  # the priming study's: in a pilot, enough to put SAC below random play
+# The priming protocol both priming studies share (beside each one's steps and arms).
+PRIMING = {
+    "learning_starts": 1000,
+    "prime_transitions": 100,
+    "eval_every": 1000,
+    "eval_episodes": 5,
+    "log_every": 250,
+    "checkpoint_every": 5000,
+}
+# The dose study's FGSF λ: a noise std ∝ λ^(1/4) makes the dose per scrub ∝ λ^(1/2), about
+# 7e-5 at 5e-9 and 1 at 1 in a pilot on cartpole-balance (the default λ is 5e-7).
+DOSE_LAMS = (1.0, 5e-3, 5e-5, 5e-7, 5e-9)
+# Shrink & Perturb (α, p): Ash & Adams's, BBF's and SR-SPR's.
+DOSE_SHRINKS = ((0.4, 0.1), (0.5, 0.5), (0.8, 0.2))
+DOSE_REDO_TAUS = (0.025, 0.1)
+
+
+def _dose_arms() -> tuple[Arm, ...]:
+    """The dose study's arms, the anchors first (a partial run of the study has them)."""
+    primed = {"prime_updates": PRIME_UPDATES}
+    return (
+        Arm("prime_updates=0", ("sac",), {"prime_updates": 0}),
+        Arm("reset", ("reset",), primed),
+        *(
+            # Every 10,000 updates: at the last priming update (as a reset when priming ends),
+            # and once more 10,000 updates later.
+            Arm(
+                f"sp={a},{p}",
+                ("shrink-perturb",),
+                {**primed, "sp_alpha": a, "sp_perturb": p, "sp_every": PRIME_UPDATES},
+            )
+            for a, p in DOSE_SHRINKS
+        ),
+        *(Arm(f"redo_tau={t}", ("redo",), {**primed, "redo_tau": t}) for t in DOSE_REDO_TAUS),
+        *(
+            Arm(f"lam={lam}", ("fgsf", "gaussian"), {**primed, "lam": lam, "noise_match": "fgsf"})
+            for lam in DOSE_LAMS
+        ),
+    )
+
 
 # A variant's runs live under STUDY/runs/VARIANT, in the fgsf train layout (fgsf.rl.layout).
 RUNS = "runs"
@@ -269,14 +309,7 @@ BUILTIN: dict[str, Study] = {
         seeds=(0, 1, 2),
         steps=20_000,
         grid={"prime_updates": (PRIME_UPDATES,)},
-        overrides={
-            "learning_starts": 1000,
-            "prime_transitions": 100,
-            "eval_every": 1000,
-            "eval_episodes": 5,
-            "log_every": 250,
-            "checkpoint_every": 5000,
-        },
+        overrides=PRIMING,
         arms=(
             Arm("prime_updates=0", ("sac",), {"prime_updates": 0}),
             Arm(
@@ -289,6 +322,20 @@ BUILTIN: dict[str, Study] = {
         f"priming, scaled down): {PRIME_UPDATES} updates on the first 100 transitions "
         "right after learning starts, then SAC, a reset, FGSF and FGSF-matched "
         "Gaussian noise, against unprimed SAC; sized for two cores",
+    ),
+    "dose": Study(
+        "dose",
+        ("sac",),
+        ("cartpole-balance",),
+        seeds=(0, 1, 2),
+        steps=15_000,
+        grid={"prime_updates": (PRIME_UPDATES,)},
+        overrides=PRIMING,
+        arms=_dose_arms(),
+        description="FGSF against the field's forgetting methods on primed agents, dose by "
+        "dose (the priming study's protocol, 15,000 steps): FGSF at five λ, each with "
+        "isotropic noise of its energy; Shrink & Perturb at three (α, p); ReDo at τ 0.025 "
+        "and 0.1; a reset; primed and unprimed SAC",
     ),
     "structure": Study(
         "structure",
