@@ -45,7 +45,9 @@ def tiny_config(tmp_path: Path):
     return make
 
 
-def run_cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+def run_cli(
+    *args: str, timeout: float = 300, cwd: Path | None = None
+) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "RAYON_NUM_THREADS": "1"}
     return subprocess.run(
         [sys.executable, "-m", "fgsf.cli", *args],
@@ -53,6 +55,7 @@ def run_cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str
         text=True,
         timeout=timeout,
         env=env,
+        cwd=cwd,
     )
 
 

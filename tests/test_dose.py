@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 import torch
 
+from fgsf.rl import methods
 from fgsf.rl.diagnostics import Diagnostics
 from fgsf.rl.dose import DoseMeter
-from fgsf.rl.metrics import feature_ranks, last_hidden, read_metrics, relu_outputs
+from fgsf.rl.metrics import COLUMNS, feature_ranks, last_hidden, read_metrics, relu_outputs
 from fgsf.rl.networks import TwinCritic
 from fgsf.rl.replay import ReplayBuffer
 from fgsf.rl.sac import SAC, SACConfig
@@ -103,13 +104,19 @@ def test_distances_from_the_weights_built_and_the_logged_gradient_norm() -> None
         ("fgsf", {}, lambda row: row["updates"] // 10),
         ("shrink-perturb", {"sp_every": 100}, lambda row: row["sp_applied"]),
         ("redo", {"redo_every": 50}, lambda row: row["updates"] // 50),
+        ("gaussian", {"noise_match": "fgsf"}, lambda row: row["updates"] // 10),
     ],
 )
+@pytest.mark.slow
 def test_every_method_books_each_application(tiny_config, method, settings, applications) -> None:
     cfg = tiny_config(method=method, steps=500, prime_updates=100, prime_transitions=50, **settings)
     Trainer(cfg, progress=False).run()
     metrics = read_metrics(cfg.run_dir() / "metrics.csv")
     last = {k: v[-1] for k, v in metrics.items()}
+    # Its columns: every run's, then exactly those its record documents.
+    names = list(metrics)
+    assert names[: len(COLUMNS)] == list(COLUMNS)
+    assert sorted(names[len(COLUMNS) :]) == sorted(methods.get(method).columns)
     assert last["applied_critic"] == last["applied_actor"] == applications(last)
     doses = metrics["dose_critic"][np.isfinite(metrics["dose_critic"])]
     if method == "sac":

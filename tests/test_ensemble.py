@@ -196,6 +196,7 @@ def _rows(trainer: Trainer, k: int) -> list[torch.Tensor]:
     ]
 
 
+@pytest.mark.slow
 def test_a_reset_or_a_divergence_in_one_member_leaves_the_others_bit_identical(tmp_path):
     plain = Trainer(_members(tmp_path / "plain", ["sac", "sac", "sac"]))
     plain.run()
@@ -238,6 +239,7 @@ def _ensemble_flags(cfgs: list[TrainConfig]) -> list[str]:
     return [*flags, "--methods", *methods, "--seeds", *sorted({str(c.seed) for c in cfgs})]
 
 
+@pytest.mark.slow
 def test_sigkill_then_resume_equals_an_uninterrupted_ensemble(tmp_path):
     def members(out):
         return [
@@ -295,6 +297,7 @@ def test_what_cannot_share_an_ensemble_is_refused(tmp_path):
     assert result.returncode == 2 and "give no other settings" in result.stderr
 
 
+@pytest.mark.slow
 def test_runs_trained_apart_resume_together_as_if_never_apart(tmp_path):
     """Since a run's numbers do not depend on its pack, a run trained alone resumes in a pack
     (and back) to the metrics of an uninterrupted single run; members of which only some hold
@@ -320,6 +323,7 @@ def test_runs_trained_apart_resume_together_as_if_never_apart(tmp_path):
         assert_same_metrics(a.run_dir(), b.run_dir())
 
 
+@pytest.mark.slow
 def test_a_runs_metrics_are_the_same_alone_and_in_any_pack(tmp_path):
     """fgsf/seed0 and reset/seed1, alone, in packs of two beside other methods, and in a pack of
     eight (sac, fgsf, reset, gaussian × two seeds) in shuffled positions: every metrics.csv
@@ -341,6 +345,7 @@ def test_a_runs_metrics_are_the_same_alone_and_in_any_pack(tmp_path):
             assert_same_metrics(alone, cfg(pack, method, seed).run_dir())
 
 
+@pytest.mark.slow
 def test_members_share_no_generator_with_the_global_one(tmp_path):
     """A member draws only from its own generators: drawing from torch's and the kernel's
     global ones in between changes nothing."""

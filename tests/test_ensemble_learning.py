@@ -7,11 +7,14 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 
 from fgsf.rl.config import TrainConfig
 from fgsf.rl.metrics import read_metrics
 from fgsf.rl.train import Trainer
 from test_learning import THRESHOLD, learning_config
+
+pytestmark = pytest.mark.slow  # every test here trains
 
 
 def test_ensemble_members_learn_cartpole_balance(tmp_path):

@@ -132,6 +132,7 @@ def test_forgotten_moments_step_as_a_fresh_torch_adam_and_other_rows_keep_their_
     assert (before - p)[0, :2].tolist() == pytest.approx([1e-2, 1e-2], rel=1e-5)
 
 
+@pytest.mark.slow
 def test_a_redo_like_plugin_in_one_file_recycles_units_and_resumes(tiny_config):
     importlib.import_module("plugins.redo_method")  # registers "recycle"
     cfg = tiny_config(method="recycle", options={"recycle_every": 50, "recycle_tau": 0.5})

@@ -10,10 +10,13 @@ reached. The budget, 19k updates of 64-unit networks, takes about two minutes on
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from fgsf.rl.config import TrainConfig
 from fgsf.rl.metrics import read_metrics
 from fgsf.rl.train import Trainer
+
+pytestmark = pytest.mark.slow  # every test here trains
 
 THRESHOLD = 700.0
 

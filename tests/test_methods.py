@@ -48,6 +48,7 @@ def fgsf_cli(env: dict[str, str], *args: str) -> subprocess.CompletedProcess[str
     )
 
 
+@pytest.mark.slow
 def test_a_plugin_method_runs_through_train_report_and_plot(tiny_config, tmp_path) -> None:
     importlib.import_module("plugins.toy_method")  # its configs are built here too
     env = plugin_env(tmp_path)

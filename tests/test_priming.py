@@ -32,6 +32,7 @@ def test_the_buffer_samples_the_oldest_transitions_it_holds():
         buffer.sample(1, np.random.default_rng(0), torch.device("cpu"), first=9)
 
 
+@pytest.mark.slow
 def test_priming_updates_on_the_first_transitions_only(tiny_config):
     cfg = tiny_config(method="reset", **PRIMING)
     trainer = Trainer(cfg, progress=False)
@@ -66,6 +67,7 @@ def test_priming_updates_on_the_first_transitions_only(tiny_config):
     assert m["updates"][-1] == 400 + cfg.steps - cfg.learning_starts
 
 
+@pytest.mark.slow
 def test_a_run_stopped_in_the_middle_of_priming_resumes_exactly(tiny_config, tmp_path):
     straight = tiny_config(method="fgsf", **PRIMING)
     Trainer(straight, progress=False).run()
@@ -95,6 +97,7 @@ def test_a_run_stopped_in_the_middle_of_priming_resumes_exactly(tiny_config, tmp
             assert np.array_equal(a[c], b[c], equal_nan=True), c
 
 
+@pytest.mark.slow
 def test_study_records_leave_the_priming_rows_out_of_the_curves(tiny_config, tmp_path):
     cfg = tiny_config(
         method="fgsf", scrub_every=5, out=str(tmp_path / "study" / "runs" / "primed"), **PRIMING

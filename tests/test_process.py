@@ -40,6 +40,7 @@ def test_a_killed_holder_leaves_no_stale_lock(tmp_path: Path) -> None:
     DirectoryLock(tmp_path, "run directory").release()
 
 
+@pytest.mark.slow
 def test_resume_while_the_run_is_training_is_refused(tiny_config) -> None:
     cfg = tiny_config(steps=100_000, checkpoint_every=150)
     proc = start_training(cfg)

@@ -187,8 +187,8 @@ def test_estimate_counts_the_priming_updates_until_priming_is_done(tmp_path: Pat
     assert later[primed.name].seconds == later[plain.name].seconds
 
 
-def test_the_readme_study_file_is_valid(tmp_path: Path) -> None:
-    readme = (Path(__file__).parents[1] / "README.md").read_text()
+def test_the_docs_study_file_is_valid(tmp_path: Path) -> None:
+    readme = (Path(__file__).parents[1] / "docs" / "harness.md").read_text()
     block = readme.split("```toml\n", 1)[1].split("```", 1)[0]
     (tmp_path / "readme.toml").write_text(block)
     runs = load_study(str(tmp_path / "readme.toml")).runs(tmp_path)

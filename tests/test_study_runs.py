@@ -17,6 +17,8 @@ import pytest
 from conftest import TINY
 from fgsf.study.plots import FIGURES
 
+pytestmark = pytest.mark.slow  # every test here trains
+
 SETTINGS = {k: v for k, v in TINY.items() if k not in ("task", "steps")}
 TASKS = ("cartpole-balance", "pendulum-swingup")
 METHODS = ("sac", "reset", "fgsf")

@@ -34,6 +34,7 @@ def assert_same_metrics(a: Path, b: Path) -> None:
             assert np.array_equal(ma[c], mb[c], equal_nan=True), c
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "method", ["sac", "reset", "fgsf", "gaussian", "gaussian-matched", "shrink-perturb", "redo"]
 )
@@ -133,6 +134,7 @@ def test_invalid_values_are_refused_before_any_work(tmp_path, flags, message):
     assert not (tmp_path / "runs").exists()
 
 
+@pytest.mark.slow
 def test_existing_run_is_not_overwritten(tiny_config):
     cfg = tiny_config(steps=150)
     assert run_cli("train", *to_flags(cfg)).returncode == 0
@@ -140,6 +142,7 @@ def test_existing_run_is_not_overwritten(tiny_config):
     assert again.returncode == 2 and "already holds a run" in again.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "extra",
     [
@@ -172,6 +175,7 @@ def test_sigkill_at_any_moment_then_resume_equals_an_uninterrupted_run(
     assert_same_metrics(straight.run_dir(), killed.run_dir())
 
 
+@pytest.mark.slow
 def test_sigterm_checkpoints_the_current_step(tiny_config):
     cfg = tiny_config(steps=100_000, checkpoint_every=100_000)
     env = {**os.environ, "RAYON_NUM_THREADS": "1"}
@@ -197,6 +201,7 @@ def test_sigterm_checkpoints_the_current_step(tiny_config):
     assert index[0]["step"] == step  # the step it stopped at, not the last periodic one
 
 
+@pytest.mark.slow
 def test_resume_extends_a_finished_run_and_refuses_other_flags(tiny_config):
     cfg = tiny_config(steps=300)
     assert run_cli("train", *to_flags(cfg)).returncode == 0
@@ -207,6 +212,7 @@ def test_resume_extends_a_finished_run_and_refuses_other_flags(tiny_config):
     assert metrics_of(cfg.run_dir())["step"].tolist() == [150, 300, 450]
 
 
+@pytest.mark.slow
 def test_a_corrupted_newest_checkpoint_falls_back_to_the_previous_one(tiny_config, tmp_path):
     """The resume says which file is damaged and goes on from the intact previous checkpoint,
     to the metrics of an uninterrupted run; with none intact it is a clear error."""
@@ -228,6 +234,7 @@ def test_a_corrupted_newest_checkpoint_falls_back_to_the_previous_one(tiny_confi
     assert broken.returncode == 2 and "is corrupted or truncated" in broken.stderr
 
 
+@pytest.mark.slow
 def test_divergence_stops_with_the_step_and_network(tiny_config):
     # Noise of std 1e30 from the first injection (update 10, step 310) makes the next critic
     # loss infinite; the run stops there, keeping the step-300 checkpoint.
@@ -240,6 +247,7 @@ def test_divergence_stops_with_the_step_and_network(tiny_config):
     assert index[0]["step"] == 300
 
 
+@pytest.mark.slow
 def test_trainer_in_process_matches_the_cli(tiny_config, tmp_path):
     """The library entry point and the CLI produce the same run."""
     cfg = tiny_config(steps=450)
@@ -249,6 +257,7 @@ def test_trainer_in_process_matches_the_cli(tiny_config, tmp_path):
     assert_same_metrics(cfg.run_dir(), other.run_dir())
 
 
+@pytest.mark.slow
 def test_a_run_shorter_than_one_log_interval_still_summarises(tiny_config):
     cfg = tiny_config(steps=100)
     summary = Trainer(cfg, progress=False).run()[cfg.run_dir()]
@@ -256,6 +265,7 @@ def test_a_run_shorter_than_one_log_interval_still_summarises(tiny_config):
     assert read_metrics(cfg.run_dir() / "metrics.csv")["step"].size == 0
 
 
+@pytest.mark.slow
 def test_the_probe_is_drawn_afresh_from_the_buffer_at_every_row(tiny_config):
     cfg = tiny_config(steps=600)
     trainer = Trainer(cfg, progress=False)

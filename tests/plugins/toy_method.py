@@ -66,5 +66,6 @@ register(
         Shrink,
         "multiply every weight by --shrink every --shrink-every updates",
         options=ShrinkOptions,
+        columns={"shrinks": "shrinks so far"},
     )
 )

@@ -4,7 +4,8 @@ A method is an :class:`~fgsf.rl.interventions.Intervention` subclass plus its :c
 record: its name (``--method NAME``, the run directory's METHOD), its settings (a typed
 :class:`~fgsf.rl.options.Options` record: flags ``--NAME``, ``config.json``'s ``options``,
 defaults, help and checks), and its colour in ``fgsf plot`` (a colour cycle where it names
-none). The values it records in ``metrics.csv`` are whatever its ``metrics()`` returns.
+none). The values it records in ``metrics.csv`` are whatever its ``metrics()`` returns; its
+record's ``columns`` says what each one means (the docs' metrics page reads them).
 Registering the record is all it takes for ``fgsf train``, ``fgsf study``, ``fgsf report`` and
 ``fgsf plot`` to run it::
 
@@ -31,7 +32,7 @@ Methods compose: ``--method reset+fgsf`` runs both interventions, in that order,
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib.metadata import entry_points
 from typing import TYPE_CHECKING, Any
 
@@ -46,6 +47,7 @@ from fgsf.rl.interventions import (
     Reset,
     ResetOptions,
 )
+from fgsf.rl.metrics import SCRUB_HELP
 from fgsf.rl.options import Options, Setting, settings_of
 from fgsf.rl.plasticity import ReDo, ReDoOptions, ShrinkPerturb, ShrinkPerturbOptions
 
@@ -81,6 +83,8 @@ class Method:
     perturbs: bool = False  # adds noise to weights (it fills the scrub_* diagnostics)
     colour: str | None = None
     width: float = 1.2  # its line width in fgsf plot; wider curves are drawn first
+    # The values its metrics() records, by name, with their meaning.
+    columns: dict[str, str] = field(default_factory=dict)
 
 
 _REGISTRY: dict[str, Method] = {}
@@ -204,6 +208,10 @@ register(
         perturbs=True,
         colour="#d62728",
         width=1.6,
+        columns={
+            "lam": "the forgetting strength λ in force (it follows --lam-schedule)",
+            **SCRUB_HELP,
+        },
     )
 )
 register(
@@ -216,6 +224,7 @@ register(
         perturbs=True,
         colour="#6a3d9a",
         width=1.2,
+        columns=SCRUB_HELP,
     )
 )
 register(
@@ -226,6 +235,7 @@ register(
         options=ShrinkPerturbOptions,
         colour="#e7298a",
         width=1.4,
+        columns={"sp_applied": "shrink-and-perturbs so far"},
     )
 )
 register(
@@ -236,5 +246,9 @@ register(
         options=ReDoOptions,
         colour="#66a61e",
         width=1.4,
+        columns={
+            "redo_recycled": "hidden units recycled so far",
+            "redo_fraction": "the fraction of the hidden units recycled at the last recycling",
+        },
     )
 )

@@ -33,6 +33,8 @@ from torch import nn
 
 __all__ = [
     "COLUMNS",
+    "COLUMN_HELP",
+    "SCRUB_HELP",
     "SCRUB_COLUMNS",
     "NETWORKS",
     "MetricsLog",
@@ -51,50 +53,99 @@ __all__ = [
     "weight_kl",
 ]
 
-# What every run records, first in its metrics.csv in this order; a method's own values
-# (Intervention.metrics: FGSF's lam and scrub_* figures, a plugin's counters) follow, in the
-# order they were first recorded.
 NETWORKS = ("critic", "actor")  # the agent's networks, in the order their columns take
 
-COLUMNS = (
-    "step",
-    "updates",
-    "priming",
-    "episode_return",
-    "eval_return",
-    "trace_critic",
-    "trace_actor",
-    "dormant_critic",
-    "dormant_actor",
-    "dormant_critic_0025",
-    "dormant_actor_0025",
-    "kl_critic",
-    "kl_actor",
-    "policy_kl",
-    *(
-        f"{k}_{net}"
-        for k in ("erank", "srank", "weight_norm", "init_distance", "grad_norm")
-        for net in NETWORKS
+
+def _per_network(name: str, meaning: str) -> dict[str, str]:
+    return {name.format(net=net): meaning.format(net=net) for net in NETWORKS}
+
+
+# What every run records, first in its metrics.csv in this order, with its meaning (the docs'
+# metrics page is made from it); a method's own values (Intervention.metrics, documented in its
+# Method record's ``columns``) follow, in the order they were first recorded.
+COLUMN_HELP: dict[str, str] = {
+    "step": "environment steps so far",
+    "updates": "SAC updates so far (priming updates included)",
+    "priming": "1 on the rows written during priming, else 0",
+    "episode_return": "return of the last finished training episode (NaN before the first)",
+    "eval_return": "mean return of the last evaluation: --eval-episodes episodes with the mean "
+    "action, every --eval-every steps",
+    **_per_network(
+        "trace_{net}", "Tr(F) of the {net} (the critic's of kind --fisher) on a fresh batch"
     ),
-    *(f"{k}_{net}" for k in ("dose", "dose_total", "applied") for net in NETWORKS),
-    "alpha",
-    "critic_loss",
-    "actor_loss",
-    "time_env",
-    "time_update",
-    "time_fisher",
-    "time_scrub",
-    "time_eval",
-    "time_diagnostics",
-    "time_total",
-    "resets",
-)
+    **_per_network(
+        "dormant_{net}",
+        "τ-dormant fraction of the {net}'s hidden units at τ = 0.1 (Sokar et al. 2023) on the "
+        "row's probe: unit i scores E|h_i| / mean_k E|h_k| and is dormant when the score ≤ τ",
+    ),
+    **_per_network("dormant_{net}_0025", "the same at τ = 0.025"),
+    **_per_network(
+        "kl_{net}",
+        "update magnitude: Σ over linear layers of KL(N(μ₀, σ₀²) ‖ N(μ₁, σ₁²)) between "
+        "Gaussian fits of the {net}'s weights and biases just before and just after the "
+        "optimiser step of the row's last update (not the method's change); NaN before learning",
+    ),
+    "policy_kl": "mean over the probe of KL(π_prev ‖ π_now) between the pre-tanh Gaussians of "
+    "the previous row's actor and the current one",
+    **_per_network(
+        "erank_{net}",
+        "effective rank exp(H(σ / Σσ)) (Roy & Vetterli 2007) of the {net}'s last hidden "
+        "features on the probe (the twin critics' mean)",
+    ),
+    **_per_network("srank_{net}", "stable rank Σσ² / σ₁² of the same features"),
+    **_per_network("weight_norm_{net}", "‖θ‖ of the {net}'s weights"),
+    **_per_network(
+        "init_distance_{net}",
+        "‖θ − θ₀‖: the {net}'s distance from the weights it was last built with (at the start "
+        "or by a reset)",
+    ),
+    **_per_network(
+        "grad_norm_{net}", "‖∇θ loss‖ of the {net} at the row's last update; NaN before learning"
+    ),
+    **_per_network(
+        "dose_{net}",
+        "mean dose Σ‖Δθ‖² / ‖θ‖² of the method's applications to the {net} since the previous "
+        "row (fgsf.rl.dose; NaN when none)",
+    ),
+    **_per_network("dose_total_{net}", "the sum of those doses over the run so far"),
+    **_per_network(
+        "applied_{net}", "the number of applications to the {net} so far (scrubs, resets, …)"
+    ),
+    "alpha": "SAC temperature",
+    "critic_loss": "mean critic loss of the updates since the previous row",
+    "actor_loss": "mean actor loss of the updates since the previous row",
+    "time_env": "cumulative wall seconds: environment steps and action selection",
+    "time_update": "cumulative wall seconds: SAC updates",
+    "time_fisher": "cumulative wall seconds: the Fisher's extra backward",
+    "time_scrub": "cumulative wall seconds: the method (scrub, noise, reset, recycling)",
+    "time_eval": "cumulative wall seconds: evaluation",
+    "time_diagnostics": "cumulative wall seconds: these diagnostics",
+    "time_total": "cumulative wall seconds: the sum of the time_ columns",
+    "resets": "agent rebuilds so far (a reset)",
+}
+COLUMNS = tuple(COLUMN_HELP)
 # The noise methods' figures of their last scrub and noise energy (fgsf.rl.interventions).
-SCRUB_COLUMNS = tuple(
-    f"scrub_{k}_{net}"
-    for k in ("capped", "std_p10", "std_p50", "std_p90", "energy")
-    for net in ("critic", "actor")
-)
+SCRUB_HELP: dict[str, str] = {
+    **_per_network(
+        "scrub_capped_{net}",
+        "fraction of the {net}'s weights whose noise std, at the last scrub, was the largest "
+        "the law allows (the cap, or the relative law's floor); NaN before the first scrub",
+    ),
+    **{
+        col: meaning
+        for q in ("p10", "p50", "p90")
+        for col, meaning in _per_network(
+            f"scrub_std_{q}_{{net}}",
+            f"the {q} quantile of the {{net}}'s per-weight noise std at the last scrub (to 4.4%)",
+        ).items()
+    },
+    **_per_network(
+        "scrub_energy_{net}",
+        "the noise energy Σ std² added to the {net} since the previous row over the "
+        "optimiser steps' Σ‖Δθ‖² over the same updates",
+    ),
+}
+SCRUB_COLUMNS = tuple(SCRUB_HELP)
 TIME_COLUMNS = tuple(c for c in COLUMNS if c.startswith("time_"))
 
 

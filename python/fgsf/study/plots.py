@@ -211,32 +211,26 @@ def _markers(ax: Axes, runs: list[RunRecord]) -> None:
 
 def _legend_and_title(figure: MplFigure, axes: np.ndarray, n_tasks: int, title: str) -> None:
     """A one-line title, and one legend for all panels beside them on the right: the figure
-    grows by the legend's width, so the panels keep theirs."""
+    grows by about the legend's width, so the panels keep theirs (constrained layout places
+    the legend exactly)."""
     handles, labels = axes.flat[0].get_legend_handles_labels()
     for ax in axes.flat[1:n_tasks]:
         for h, lab in zip(*ax.get_legend_handles_labels()):
             if lab not in labels:
                 handles.append(h)
                 labels.append(lab)
-    figure.suptitle(title, fontsize=10)
-    panels = figure.get_figwidth()
-    # At 8 pt about 16 characters an inch, plus the line sample before each label; a second
+    # At 8 pt about 19 characters an inch, plus the line sample before each label; a second
     # column once one would run past the panels' height.
     longest = max((len(lab) for lab in labels), default=0)
     ncol = 1 if len(labels) * 0.17 < figure.get_figheight() else 2
-    legend = ncol * (longest + 6) / 16 if labels else 0.0
-    figure.set_figwidth(panels + legend)
+    if labels:
+        figure.set_figwidth(figure.get_figwidth() + ncol * (longest + 6) / 19)
+    figure.set_layout_engine("constrained")
+    figure.suptitle(title, fontsize=10)
     if labels:
         figure.legend(
-            handles,
-            labels,
-            loc="center left",
-            bbox_to_anchor=(panels / (panels + legend), 0.5),
-            ncol=ncol,
-            frameon=False,
-            fontsize=8,
+            handles, labels, loc="outside right center", ncol=ncol, frameon=False, fontsize=8
         )
-    figure.tight_layout(rect=(0, 0, panels / (panels + legend), 0.95))
 
 
 def _save(figure: MplFigure, out: Path, name: str) -> list[Path]:
@@ -452,7 +446,7 @@ def write_figures(root: Path, out: Path) -> list[Path]:
     written = []
     for fig in FIGURES:
         figure, axes = plt.subplots(
-            rows, cols, figsize=(4.2 * cols, 3.2 * rows + 0.4), squeeze=False
+            rows, cols, figsize=(max(5.5, 4.2 * cols), 3.2 * rows + 0.4), squeeze=False
         )
         for ax, task in zip(axes.flat, tasks):
             here = {g: runs for g, runs in groups.items() if g.task == task}
