@@ -18,12 +18,11 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
-from collections.abc import Callable
 
 import numpy as np
 import torch
 
+from bench_update_parts import seconds  # run from benches/ or as benches/NAME.py
 from fgsf.rl.diagnostics import Diagnostics
 from fgsf.rl.dose import DoseMeter
 from fgsf.rl.metrics import feature_ranks, last_hidden, relu_outputs
@@ -32,14 +31,6 @@ from fgsf.rl.sac import SAC, SACConfig
 
 OBS, ACT, BATCH, PROBE = 24, 6, 256, 256
 CPU = torch.device("cpu")
-
-
-def seconds(fn: Callable[[], object], reps: int) -> float:
-    fn()
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        fn()
-    return (time.perf_counter() - t0) / reps
 
 
 def main() -> None:
