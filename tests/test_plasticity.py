@@ -67,7 +67,9 @@ def test_shrink_perturb_is_alpha_theta_plus_p_fresh_on_its_networks_only(network
         else:
             assert torch.equal(now, before[name][0])
         assert torch.equal(getattr(agent.learner, name).adam.m, before[f"{name}_m"])  # kept
-    assert torch.equal(agent.learner.critic.target, before["target"])  # the target follows
+    # The target critic takes the same shrink and the same fresh draw.
+    want = before["target"][0] * 0.4 + fresh["critic"] * 0.1
+    torch.testing.assert_close(agent.learner.critic.target[0], want, rtol=0, atol=1e-7)
     assert sp.metrics({})["sp_applied"] == 1
 
 

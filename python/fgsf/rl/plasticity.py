@@ -4,8 +4,11 @@
   weights become θ ← α·θ + p·θ_fresh, θ_fresh a freshly initialised network of the same
   architecture drawn from the run's torch generator (each ``nn.Linear`` as its constructor
   draws it). Chosen here: the Adam moments are kept (the paper shrinks under SGD; the moments
-  describe gradients, which the shrink does not change), and the target critic is left to
-  follow by Polyak averaging, as FGSF's scrub is.
+  describe gradients, which the shrink does not change), and the target critic is shrunk and
+  perturbed with the same θ_fresh, so α = 0, p = 1 is a reset of the weights. (Left to follow
+  by Polyak averaging, the primed target pulled the shrunk critic back to its old values
+  through the TD targets: in the ``dose`` study's first S&P runs the curve area fell from
+  primed SAC's 253 to 190–195.)
 - ``redo`` (Sokar et al. 2023): every ``redo_every`` updates, on a probe of ``redo_probe``
   transitions drawn from the replay buffer by the method's own generator, hidden unit i of a
   layer scores s_i = E|h_i| / mean_k E|h_k| and is dormant when s_i ≤ τ; a dormant unit's
@@ -68,9 +71,10 @@ class ShrinkPerturb(Intervention[ShrinkPerturbOptions]):
             fresh = copy.deepcopy(net.module)
             for layer in (m for m in fresh.modules() if isinstance(m, nn.Linear)):
                 layer.reset_parameters()  # in order, from torch's generator
-            net.flat.params.mul_(self.opts.sp_alpha).add_(
-                flatten_parameters(fresh).params, alpha=self.opts.sp_perturb
-            )
+            drawn = flatten_parameters(fresh).params
+            for flat in (net.flat, net.target_flat):
+                if flat is not None:
+                    flat.params.mul_(self.opts.sp_alpha).add_(drawn, alpha=self.opts.sp_perturb)
         self.applied += 1
         return list(changed)
 
