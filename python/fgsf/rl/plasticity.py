@@ -6,9 +6,10 @@
   draws it). Chosen here: the Adam moments are kept (the paper shrinks under SGD; the moments
   describe gradients, which the shrink does not change), and the target critic is shrunk and
   perturbed with the same θ_fresh, so α = 0, p = 1 is a reset of the weights. (Left to follow
-  by Polyak averaging, the primed target pulled the shrunk critic back to its old values
-  through the TD targets: in the ``dose`` study's first S&P runs the curve area fell from
-  primed SAC's 253 to 190–195.)
+  by Polyak averaging, as in the ``dose`` study's first S&P runs, the primed target's TD
+  targets disagreed with the shrunk critic: its loss over the next 250 updates was 68 against
+  primed SAC's 0.83, its features' effective rank fell to 1.7 against 3.6, and the curve area
+  to 190–195 against 253.)
 - ``redo`` (Sokar et al. 2023): every ``redo_every`` updates, on a probe of ``redo_probe``
   transitions drawn from the replay buffer by the method's own generator, hidden unit i of a
   layer scores s_i = E|h_i| / mean_k E|h_k| and is dormant when s_i ≤ τ; a dormant unit's
