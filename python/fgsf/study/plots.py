@@ -351,8 +351,10 @@ def _dose_figure(
     groups: dict[Group, list[RunRecord]], tasks: list[str], study: str, out: Path
 ) -> list[Path]:
     """Curve-area IQM with its 95% interval against the critic's mean dose per application, a
-    line per method through its variants; methods that act at most once a run (none, a reset
-    when priming ends) are bands across. Nothing unless some method acts more often."""
+    line per method through its variants in the order of their knob (a method that inflates
+    the weights can move less per application at a larger knob); methods that act at most once
+    a run (none, a reset when priming ends) are bands across. Nothing unless some method acts
+    more often."""
     import matplotlib.pyplot as plt
 
     from fgsf.study.intervals import bootstrap_interval
@@ -374,18 +376,22 @@ def _dose_figure(
             if applications <= 1:
                 colour = colour_of(g.method)
                 shade = 0.12 if "prime_updates=0" in g.variant else 0.25
+                name = (
+                    g.method if g.variant in (g.method, "default") else f"{g.method}, {g.variant}"
+                )
+                acted = f", dose {x:.2g}" if math.isfinite(x) else ""
                 ax.axhspan(area["low"], area["high"], color=colour, alpha=shade, lw=0)
                 ax.axhline(
                     area["iqm"],
                     color=colour,
                     lw=1.2,
                     ls="--" if shade < 0.2 else "-",
-                    label=f"{g.method}, {g.variant} (band: 95% CI)",
+                    label=f"{name} (band: 95% CI{acted})",
                 )
             elif x > 0:
                 lines.setdefault(g.method, []).append((x, area, g.variant))
         for method, points in lines.items():
-            points.sort(key=lambda p: p[0])
+            points.sort(key=lambda p: variant_key(p[2]))  # by the knob: dose need not follow it
             xs = [p[0] for p in points]
             ys = [p[1]["iqm"] for p in points]
             err = [
