@@ -49,6 +49,7 @@ nav:
   - Results:
       - Priming: results/priming/README.md
       - Priming, stronger FGSF: results/priming-lam/README.md
+      - Dose by dose: results/dose/README.md
   - Research notes: research/notes.md
   - Benchmarks: benches/README.md
   - Development: development.md
