@@ -37,6 +37,25 @@ def test_the_dose_study_primes_every_arm_but_one_and_sets_each_methods_knob(
     assert sorted(v for (m, _), v in knobs.items() if m == "fgsf") == [5e-9, 5e-7, 5e-5, 5e-3, 1.0]
 
 
+def test_the_high_rr_study_runs_every_method_at_the_high_replay_ratio_but_its_reference(
+    tmp_path: Path,
+) -> None:
+    runs = {(r.variant, r.config.method): r.config for r in BUILTIN["high-rr"].runs(tmp_path)}
+    assert {(v, c.replay_ratio) for (v, _), c in runs.items() if c.replay_ratio != 10.0} == {
+        ("replay_ratio=1", 1.0)
+    }
+    assert {c.prime_updates for c in runs.values()} == {0}
+    # The reset and the first shrink act at the same update: 14,000 after learning starts.
+    reset, sp = runs[("replay_ratio=10.0", "reset")], runs[("sp=0.4,0.1", "shrink-perturb")]
+    assert (reset.reset_every - reset.learning_starts) * reset.replay_ratio == sp.sp_every == 14_000
+    # Each method at a dose of the dose study, under the dose study's label for it.
+    dose = {(r.variant, r.config.method) for r in BUILTIN["dose"].runs(tmp_path)}
+    knobs = {k for k in runs if k[0] not in ("replay_ratio=1", "replay_ratio=10.0")}
+    assert knobs <= dose and {m for _, m in knobs} == {"shrink-perturb", "redo", "fgsf", "gaussian"}
+    fgsf, gaussian = runs[("lam=0.005", "fgsf")], runs[("lam=0.005", "gaussian")]
+    assert fgsf.lam == gaussian.lam and gaussian.noise_match == "fgsf"
+
+
 def test_builtin_studies_expand_to_the_thesis_grids(tmp_path: Path) -> None:
     sizes = {name: len(study.runs(tmp_path)) for name, study in BUILTIN.items()}
     # 11 tasks × 3 methods × 5 seeds; 2 tasks × 2 targets × 5; 2 × 4 λ × 5; 2 × 2 RR × 3 × 5;
@@ -50,6 +69,7 @@ def test_builtin_studies_expand_to_the_thesis_grids(tmp_path: Path) -> None:
         "structure": 40,  # 2 tasks × 2 structures × 2 schedules × 5
         "priming": 15,  # (3 primed methods + unprimed SAC + matched Gaussian) × 3 seeds
         "dose": 54,  # (5 λ × fgsf and its matched Gaussian + 3 S&P + 2 ReDo + 3 anchors) × 3
+        "high-rr": 24,  # (SAC at RR 10 and 1, reset, S&P, ReDo, FGSF, 2 matched Gaussians) × 3
     }
     assert len(set(ELEVEN_TASKS)) == 11 and len({t.split("-")[0] for t in ELEVEN_TASKS}) == 11
     lam = BUILTIN["lambda"].runs(tmp_path)

@@ -76,27 +76,60 @@ DOSE_SHRINKS = ((0.4, 0.1), (0.5, 0.5), (0.8, 0.2))
 DOSE_REDO_TAUS = (0.025, 0.1)
 
 
+def _sp_arm(alpha: float, perturb: float, every: int, base: dict[str, Any]) -> Arm:
+    return Arm(
+        f"sp={alpha},{perturb}",
+        ("shrink-perturb",),
+        {**base, "sp_alpha": alpha, "sp_perturb": perturb, "sp_every": every},
+    )
+
+
+def _redo_arm(tau: float, base: dict[str, Any]) -> Arm:
+    return Arm(f"redo_tau={tau}", ("redo",), {**base, "redo_tau": tau})
+
+
+def _noise_arm(lam: float, methods: tuple[str, ...], base: dict[str, Any]) -> Arm:
+    """FGSF and/or the Gaussian of its energy at ``lam``."""
+    return Arm(f"lam={lam}", methods, {**base, "lam": lam, "noise_match": "fgsf"})
+
+
 def _dose_arms() -> tuple[Arm, ...]:
     """The dose study's arms, the anchors first (a partial run of the study has them)."""
     primed = {"prime_updates": PRIME_UPDATES}
     return (
         Arm("prime_updates=0", ("sac",), {"prime_updates": 0}),
         Arm("reset", ("reset",), primed),
-        *(
-            # Every 10,000 updates: at the last priming update (as a reset when priming ends),
-            # and once more 10,000 updates later.
-            Arm(
-                f"sp={a},{p}",
-                ("shrink-perturb",),
-                {**primed, "sp_alpha": a, "sp_perturb": p, "sp_every": PRIME_UPDATES},
-            )
-            for a, p in DOSE_SHRINKS
-        ),
-        *(Arm(f"redo_tau={t}", ("redo",), {**primed, "redo_tau": t}) for t in DOSE_REDO_TAUS),
-        *(
-            Arm(f"lam={lam}", ("fgsf", "gaussian"), {**primed, "lam": lam, "noise_match": "fgsf"})
-            for lam in DOSE_LAMS
-        ),
+        # Every 10,000 updates: at the last priming update (as a reset when priming ends),
+        # and once more 10,000 updates later.
+        *(_sp_arm(a, p, PRIME_UPDATES, primed) for a, p in DOSE_SHRINKS),
+        *(_redo_arm(t, primed) for t in DOSE_REDO_TAUS),
+        *(_noise_arm(lam, ("fgsf", "gaussian"), primed) for lam in DOSE_LAMS),
+    )
+
+
+# The second setting (high-rr): a high replay ratio at a small budget, D'Oro et al. (2023)'s
+# and Nikishin et al. (2022)'s other way to the bias. 10 updates per step over 3,000 learning
+# steps: 30,000 updates, as many as the dose study's priming and training together, so a run
+# costs the same. Each forgetting method at its best dose of the dose study: FGSF, its matched
+# Gaussian and ReDo at their cadence throughout; the reset after 14,000 updates (step 2,400),
+# S&P then and once more 14,000 updates later (step 3,800), as in the dose study.
+HIGH_RR = 10.0
+HIGH_RR_TASK = "cartpole-balance"
+HIGH_RR_STEPS = 4000
+HIGH_RR_ACT = 14_000  # updates before the first reset or shrink
+
+
+def _high_rr_arms() -> tuple[Arm, ...]:
+    """SAC at replay ratio 1 (the learner without the bias's cause), then each forgetting
+    method at its best curve area in results/dose, at the high replay ratio of the grid's SAC
+    and reset: FGSF with the Gaussian of its energy, and the Gaussian at its own best too."""
+    rr = {"replay_ratio": HIGH_RR}
+    return (
+        Arm("replay_ratio=1", ("sac",), {"replay_ratio": 1.0}),
+        _sp_arm(0.4, 0.1, HIGH_RR_ACT, rr),
+        _redo_arm(0.025, rr),
+        _noise_arm(5e-3, ("fgsf", "gaussian"), rr),
+        _noise_arm(5e-5, ("gaussian",), rr),
     )
 
 
@@ -336,6 +369,26 @@ BUILTIN: dict[str, Study] = {
         "dose (the priming study's protocol, 15,000 steps): FGSF at five λ, each with "
         "isotropic noise of its energy; Shrink & Perturb at three (α, p); ReDo at τ 0.025 "
         "and 0.1; a reset; primed and unprimed SAC",
+    ),
+    "high-rr": Study(
+        "high-rr",
+        ("sac", "reset"),
+        (HIGH_RR_TASK,),
+        seeds=(0, 1, 2),
+        steps=HIGH_RR_STEPS,
+        grid={"replay_ratio": (HIGH_RR,)},
+        overrides={
+            "learning_starts": PRIMING["learning_starts"],
+            "eval_every": 500,
+            "eval_episodes": PRIMING["eval_episodes"],
+            "log_every": PRIMING["log_every"],
+            "checkpoint_every": 1000,
+            "reset_every": PRIMING["learning_starts"] + HIGH_RR_ACT // round(HIGH_RR),
+        },
+        arms=_high_rr_arms(),
+        description="the dose study's methods at their best doses in a second setting: "
+        f"replay ratio {HIGH_RR:g} over {HIGH_RR_STEPS:,} steps, no priming; SAC at replay "
+        "ratio 1 as the learner without the cause of the bias",
     ),
     "structure": Study(
         "structure",
