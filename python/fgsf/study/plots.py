@@ -353,8 +353,9 @@ def _dose_figure(
     """Curve-area IQM with its 95% interval against the critic's mean dose per application, a
     line per method through its variants in the order of their knob (a method that inflates
     the weights can move less per application at a larger knob); methods that act at most once
-    a run (none, a reset when priming ends) are bands across. Nothing unless some method acts
-    more often."""
+    a run (none, a reset when priming ends) are bands across; where one method has several
+    bands (SAC unprimed and primed, at replay ratio 1 and 10), that of its smallest knob is
+    dashed. Nothing unless some method acts more often."""
     import matplotlib.pyplot as plt
 
     from fgsf.study.intervals import bootstrap_interval
@@ -368,6 +369,12 @@ def _dose_figure(
     figure, axes = plt.subplots(1, len(tasks), figsize=(6.0 * len(tasks), 4.2), squeeze=False)
     for ax, task in zip(axes.flat, tasks):
         lines: dict[str, list[tuple[float, dict[str, float], str]]] = {}
+        banded = [g for g, runs in groups.items() if g.task == task and dose(runs)[1] <= 1]
+        dashed = {
+            min((b.variant for b in banded if b.method == m), key=variant_key)
+            for m in {b.method for b in banded}
+            if sum(b.method == m for b in banded) > 1
+        }
         for g, runs in groups.items():
             if g.task != task:
                 continue
@@ -375,7 +382,7 @@ def _dose_figure(
             area = bootstrap_interval([curve_area(r) for r in runs])
             if applications <= 1:
                 colour = colour_of(g.method)
-                shade = 0.12 if "prime_updates=0" in g.variant else 0.25
+                shade = 0.12 if g.variant in dashed else 0.25
                 name = (
                     g.method if g.variant in (g.method, "default") else f"{g.method}, {g.variant}"
                 )
