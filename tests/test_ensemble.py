@@ -31,7 +31,7 @@ from fgsf.rl.networks import Actor
 from fgsf.rl.replay import Batch, ReplayBuffer
 from fgsf.rl.sac import SAC, FisherRequest, Learner, SACConfig
 from fgsf.rl.train import Trainer, compatible
-from test_train_cli import assert_same_metrics
+from test_train_cli import assert_same_metrics, metrics_of
 
 
 def _members(tmp_path, methods, **overrides):
@@ -325,22 +325,28 @@ def test_runs_trained_apart_resume_together_as_if_never_apart(tmp_path):
 
 @pytest.mark.slow
 def test_a_runs_metrics_are_the_same_alone_and_in_any_pack(tmp_path):
-    """fgsf/seed0 and reset/seed1, alone, in packs of two beside other methods, and in a pack of
-    eight (sac, fgsf, reset, gaussian × two seeds) in shuffled positions: every metrics.csv
+    """fgsf/seed0, reset/seed1, shrink-perturb/seed4 and redo/seed5, alone, in packs of two
+    beside other methods, and in a pack of eight in shuffled positions: every metrics.csv
     column but the wall-clock ones is the same, bit for bit."""
+    # S&P every 200 and ReDo every 100 of a run's 600 updates, so that both act.
+    acting = {"sp_every": 200, "redo_every": 100}
 
     def cfg(out: str, method: str, seed: int) -> TrainConfig:
-        return TrainConfig(**{**TINY, "out": str(tmp_path / out), "method": method, "seed": seed})
+        values = {**TINY, **acting, "out": str(tmp_path / out), "method": method, "seed": seed}
+        return TrainConfig(**values)
 
-    for method, seed in (("fgsf", 0), ("reset", 1)):
+    checked = (("fgsf", 0), ("reset", 1), ("shrink-perturb", 4), ("redo", 5))
+    for method, seed in checked:
         Trainer(cfg("alone", method, seed), progress=False).run()
-    Trainer([cfg("two", "sac", 3), cfg("two", "fgsf", 0)], progress=False).run()
-    Trainer([cfg("two", "reset", 1), cfg("two", "gaussian", 2)], progress=False).run()
-    eight = [(m, s) for m in ("gaussian", "reset", "sac", "fgsf") for s in (1, 0)]
+    partners = (("sac", 3), ("gaussian", 2), ("fgsf", 6), ("sac", 7))
+    for (method, seed), partner in zip(checked, partners, strict=True):
+        Trainer([cfg("two", *partner), cfg("two", method, seed)], progress=False).run()
+    eight = [*checked, ("fgsf", 1), ("reset", 0), ("sac", 0), ("gaussian", 1)]
     random.Random(5).shuffle(eight)
     Trainer([cfg("eight", m, s) for m, s in eight], progress=False).run()
-    for method, seed in (("fgsf", 0), ("reset", 1)):
+    for method, seed in checked:
         alone = cfg("alone", method, seed).run_dir()
+        assert metrics_of(alone)["applied_critic"][-1] > 0, method
         for pack in ("two", "eight"):
             assert_same_metrics(alone, cfg(pack, method, seed).run_dir())
 
