@@ -50,6 +50,7 @@ nav:
       - Priming: results/priming/README.md
       - Priming, stronger FGSF: results/priming-lam/README.md
       - Dose by dose: results/dose/README.md
+      - High replay ratio: results/high-rr/README.md
   - Research notes: research/notes.md
   - Benchmarks: benches/README.md
   - Development: development.md

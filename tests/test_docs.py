@@ -119,7 +119,7 @@ def test_the_generated_pages_hold_every_method_setting_study_and_column() -> Non
             assert f"`--{f.name.replace('_', '-')}` | `{f.default!r}`" in train
     studies = hooks.studies_page()
     assert all(f"## `{name}`" in studies for name in BUILTIN)
-    assert "| runs | 54 |" in studies  # the dose study's count, as the spec expands it
+    assert "| runs | 72 |" in studies  # the dose study's count, as the spec expands it
     metrics = hooks.metrics_page()
     assert all(f"| `{c}` |" in metrics for c in COLUMNS)
     assert all(

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 
+import fgsf
 from fgsf.rl.config import TrainConfig
 from fgsf.rl.interventions import FGSFOptions
 from fgsf.rl.methods import make_intervention
@@ -81,8 +83,6 @@ def test_fgsf_noise_is_the_fisher_shaped_scrub():
     agent, intervention, cfg = setup(
         method="fgsf", scrub="critic", scrub_every=1, max_std=0.05, lam=1e-3
     )
-    import fgsf
-
     result = agent.update(batch(0), update_target=True, fisher=FisherRequest(critic=True))
     fishers = intervention.fisher(agent, result)
     before = agent.critic.flat.params.clone()
@@ -165,3 +165,65 @@ def test_gaussian_variance_follows_the_parameter_mean():
     intervention.after_update(agent, agent.update(batch(0), update_target=True), {}, 1)
     delta = agent.actor.flat.params - before
     assert abs(float(delta.std()) - 0.02) < 5 * 0.02 / math.sqrt(2 * delta.numel()) + 1e-3
+
+
+def _shrinking(method: str, ratio: float, **cfg: object):
+    """An agent, its method with ``scrub_shrink`` at the λ whose scrub adds ``ratio`` of the
+    critic's weight energy, the Fisher of one update, and that update's result."""
+    agent, probe, config = setup(method="fgsf", scrub="critic", scrub_every=1)
+    result = agent.update(batch(0), update_target=True, fisher=FisherRequest(critic=True))
+    fishers = probe.fisher(agent, result)
+    law = FGSFOptions.parse(config.options).law_options()
+    segments = agent.critic.flat.segments()
+    energy = fgsf.scrub_stats(fishers["critic"], 1.0, segments=segments, **law).energy
+    norm_sq = float(agent.critic.flat.params.double().square().sum())
+    lam = (ratio * norm_sq / energy) ** 2  # the energy grows as λ^(1/2)
+    cfg = {"scrub": "critic", "scrub_every": 1, "lam": lam, "scrub_shrink": True, **cfg}
+    _, intervention, _ = setup(method=method, **cfg)
+    return agent, intervention, fishers, result, lam
+
+
+def test_scrub_shrink_scales_the_weights_by_the_energy_the_fgsf_scrub_will_add():
+    agent, intervention, fishers, result, lam = _shrinking("fgsf", 0.3)
+    before, actor = agent.critic.flat.params.clone(), agent.actor.flat.params.clone()
+    fgsf.manual_seed(4)
+    intervention.after_update(agent, result, fishers, 1)
+    law = intervention.opts.law_options()
+    segments = agent.critic.flat.segments()
+    twin = before * math.sqrt(1 - 0.3)  # the scrub's expected energy is 0.3 of ‖θ‖²
+    fgsf.manual_seed(4)
+    fgsf.scrub_(twin, fishers["critic"], lam, segments=segments, **law)
+    assert torch.allclose(agent.critic.flat.params, twin, rtol=1e-5, atol=1e-7)
+    assert torch.equal(agent.actor.flat.params, actor)  # --scrub critic: the actor is left
+
+
+def test_scrub_shrink_keeps_the_weight_energy_where_plain_noise_grows_it():
+    """50 matched-Gaussian scrubs of 10% of ‖θ‖² each: with the shrink, ‖θ‖² stays near where
+    it was (each scrub's draw moves it by about 1.2% on 2,754 weights, so 50 scrubs by about
+    8%; the bound is 3.5 of those); without it, ‖θ‖² grows to about 1 + 50 · 0.1 = 6 times."""
+    ratios = {}
+    for shrink in (True, False):
+        agent, intervention, fishers, result, _ = _shrinking(
+            "gaussian", 0.1, noise_match="fgsf", scrub_shrink=shrink
+        )
+        start = float(agent.critic.flat.params.double().square().sum())
+        for i in range(1, 51):
+            intervention.after_update(agent, result, fishers, i)
+        ratios[shrink] = float(agent.critic.flat.params.double().square().sum()) / start
+    assert abs(ratios[True] - 1) < 0.3 and ratios[False] > 4
+
+
+def test_scrub_shrink_zeroes_weights_the_noise_outweighs():
+    agent, intervention, fishers, result, _ = _shrinking("gaussian", 2.0, noise_match="fgsf")
+    fgsf.manual_seed(2)
+    intervention.after_update(agent, result, fishers, 1)
+    noise_only = torch.zeros_like(agent.critic.flat.params)
+    std = math.sqrt(intervention.energy["critic"] / noise_only.numel())  # its one std
+    fgsf.manual_seed(2)
+    fgsf.scrub_(noise_only, torch.zeros_like(noise_only), std**4, power=0.0, damping=1.0)
+    assert torch.allclose(agent.critic.flat.params, noise_only, rtol=1e-5, atol=1e-8)
+
+
+def test_scrub_shrink_needs_the_diagonal_fisher():
+    with pytest.raises(ValueError, match="--scrub-shrink needs --fisher-structure diag"):
+        TrainConfig(method="fgsf", fisher_structure="kfac", scrub_shrink=True).validate()

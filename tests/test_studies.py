@@ -34,7 +34,12 @@ def test_the_dose_study_primes_every_arm_but_one_and_sets_each_methods_knob(
     assert knobs[("shrink-perturb", "sp=0.5,0.5")] == (0.5, 0.5, 10_000)
     assert knobs[("redo", "redo_tau=0.025")] == 0.025
     assert knobs[("gaussian", "lam=5e-07")] == (5e-7, "fgsf")
-    assert sorted(v for (m, _), v in knobs.items() if m == "fgsf") == [5e-9, 5e-7, 5e-5, 5e-3, 1.0]
+    plain = sorted(v for (m, arm), v in knobs.items() if m == "fgsf" and "shrink" not in arm)
+    assert plain == [5e-9, 5e-7, 5e-5, 5e-3, 1.0]
+    shrinking = {
+        (r.config.method, r.config.lam) for r in runs if r.config.options.get("scrub_shrink")
+    }
+    assert shrinking == {(m, lam) for m in ("fgsf", "gaussian") for lam in (5e-7, 5e-3, 1.0)}
 
 
 def test_the_high_rr_study_runs_every_method_at_the_high_replay_ratio_but_its_reference(
@@ -68,7 +73,7 @@ def test_builtin_studies_expand_to_the_thesis_grids(tmp_path: Path) -> None:
         "noise": 220,
         "structure": 40,  # 2 tasks × 2 structures × 2 schedules × 5
         "priming": 15,  # (3 primed methods + unprimed SAC + matched Gaussian) × 3 seeds
-        "dose": 54,  # (5 λ × fgsf and its matched Gaussian + 3 S&P + 2 ReDo + 3 anchors) × 3
+        "dose": 72,  # ((5 + 3 shrinking) λ × fgsf and its Gaussian + 3 S&P + 2 ReDo + 3) × 3
         "high-rr": 24,  # (SAC at RR 10 and 1, reset, S&P, ReDo, FGSF, 2 matched Gaussians) × 3
     }
     assert len(set(ELEVEN_TASKS)) == 11 and len({t.split("-")[0] for t in ELEVEN_TASKS}) == 11

@@ -22,6 +22,11 @@
   the Fisher's shaping: at each scrub, isotropic noise with exactly the expected energy
   Σ std_i² the fgsf scrub would add to that network at that update (same Fisher, law and λ).
 
+By default the noise only adds: nothing pulls the weights back, so ‖θ‖ grows with the count of
+scrubs (results/dose). With ``scrub_shrink`` each scrub first scales the network's weights by
+√(1 − E/‖θ‖²), E the scrub's expected energy, so that the noise replaces weight energy instead
+of piling onto it: E‖θ‖² stays what it was, and the dose per scrub is about E/‖θ‖².
+
 Both noise methods record the statistics of their last scrub of each network and the noise
 energy since the previous metrics row (:meth:`Intervention.metrics`; FGSF its λ too). Each method is
 registered, with its settings and colour, in :mod:`fgsf.rl.methods`; :class:`Composite` runs
@@ -123,6 +128,12 @@ class NoiseOptions(Options):
     max_std: float | None = setting(
         None, "cap on the per-weight noise std (none: no cap)", check=positive
     )
+    scrub_shrink: bool = setting(
+        False,
+        "before each scrub, shrink the network's weights by sqrt(1 - E / |theta|^2), E the "
+        "scrub's expected energy, so that the noise replaces weight energy instead of adding "
+        "to it (diag Fisher only)",
+    )
 
     def law_options(self) -> LawKeywords:
         """The keywords of :func:`fgsf.scrub_` that this noise law takes."""
@@ -167,6 +178,14 @@ class FGSFOptions(NoiseOptions):
         "constant lambda, or adaptive (follows the Fisher-trace phases, see fgsf.rl.schedule)",
         choices=LAM_SCHEDULES,
     )
+
+    def check(self) -> list[str]:
+        kfac_shrink = self.scrub_shrink and self.fisher_structure == "kfac"
+        return super().check() + (
+            ["--scrub-shrink needs --fisher-structure diag (kfac has no expected energy)"]
+            if kfac_shrink
+            else []
+        )
 
 
 @dataclass(frozen=True)
@@ -313,6 +332,15 @@ class _Periodic(Intervention[N]):
     def _due(self, update_index: int) -> bool:
         return update_index % self.opts.scrub_every == 0
 
+    def _shrink(self, params: torch.Tensor, energy: float) -> None:
+        """With ``scrub_shrink``: scales ``params`` so that, after noise of expected energy
+        ``energy``, E‖θ‖² is what it was (all weights zeroed where the noise outweighs them).
+        Without it, noise only adds, and ‖θ‖ grows as the root of the scrubs' count
+        (results/dose: the critic's ‖θ‖ 19 → 1,500 at λ = 1)."""
+        if self.opts.scrub_shrink:
+            norm_sq = float(params.pow(2).sum(dtype=torch.float64))
+            params.mul_(math.sqrt(max(0.0, 1.0 - energy / norm_sq)) if norm_sq > 0 else 0.0)
+
     def _record(self, network: str, stats: ScrubStats) -> None:
         self.last[network] = {
             "capped": stats.capped_fraction,
@@ -412,6 +440,11 @@ class FisherScrub(_Periodic[FGSFOptions]):
                 traces[name] = kf.scrub_(net.flat.params, lam, **opts.law_options())
             else:
                 assert name in fishers, f"update {update_index} has no {name} Fisher"
+                if opts.scrub_shrink:
+                    would = fgsf.scrub_stats(
+                        fishers[name], lam, segments=net.flat.segments(), **opts.law_options()
+                    )
+                    self._shrink(net.flat.params, would.energy)
                 stats = fgsf.scrub_(
                     net.flat.params,
                     fishers[name],
@@ -470,6 +503,7 @@ class GaussianNoise(_Periodic[GaussianOptions]):
             std = self._std(name, net, fishers)
             # Isotropic noise through the same kernel: power 0 makes every std (λσ²)^(1/4) = std.
             params = net.flat.params
+            self._shrink(params, std**2 * net.flat.numel)
             self._record(
                 name,
                 fgsf.scrub_(

@@ -347,15 +347,26 @@ def _plasticity_figure(
     return _save(figure, out, f"plasticity_{task}")
 
 
+# Settings that give a method's points a line of their own (FGSF with and without the shrink).
+LINE_SETTINGS = {"scrub_shrink": "shrink"}
+
+
+def _line_of(g: Group, runs: list[RunRecord]) -> tuple[str, str]:
+    """(method, line label) of a group's point in the dose figure."""
+    on = [name for s, name in LINE_SETTINGS.items() if runs[0].config.options.get(s)]
+    return g.method, ", ".join([g.method, *on])
+
+
 def _dose_figure(
     groups: dict[Group, list[RunRecord]], tasks: list[str], study: str, out: Path
 ) -> list[Path]:
     """Curve-area IQM with its 95% interval against the critic's mean dose per application, a
     line per method through its variants in the order of their knob (a method that inflates
     the weights can move less per application at a larger knob); methods that act at most once
-    a run (none, a reset when priming ends) are bands across; where one method has several
-    bands (SAC unprimed and primed, at replay ratio 1 and 10), that of its smallest knob is
-    dashed. Nothing unless some method acts more often."""
+    a run (none, a reset when priming ends) are bands across. A method's points with a setting
+    of :data:`LINE_SETTINGS` (``scrub_shrink``) make a dashed line of their own; where one
+    method has several bands (SAC unprimed and primed, at replay ratio 1 and 10), that of its
+    smallest knob is dashed. Nothing unless some method acts more often."""
     import matplotlib.pyplot as plt
 
     from fgsf.study.intervals import bootstrap_interval
@@ -368,7 +379,7 @@ def _dose_figure(
         return []
     figure, axes = plt.subplots(1, len(tasks), figsize=(6.0 * len(tasks), 4.2), squeeze=False)
     for ax, task in zip(axes.flat, tasks):
-        lines: dict[str, list[tuple[float, dict[str, float], str]]] = {}
+        lines: dict[tuple[str, str], list[tuple[float, dict[str, float], str]]] = {}
         banded = [g for g, runs in groups.items() if g.task == task and dose(runs)[1] <= 1]
         dashed = {
             min((b.variant for b in banded if b.method == m), key=variant_key)
@@ -396,8 +407,8 @@ def _dose_figure(
                     label=f"{name} (band: 95% CI{acted})",
                 )
             elif x > 0:
-                lines.setdefault(g.method, []).append((x, area, g.variant))
-        for method, points in lines.items():
+                lines.setdefault(_line_of(g, runs), []).append((x, area, g.variant))
+        for (method, line), points in lines.items():
             points.sort(key=lambda p: variant_key(p[2]))  # by the knob: dose need not follow it
             xs = [p[0] for p in points]
             ys = [p[1]["iqm"] for p in points]
@@ -414,7 +425,8 @@ def _dose_figure(
                 ms=4,
                 lw=1.4,
                 capsize=3,
-                label=method,
+                ls="-" if line == method else "--",
+                label=line,
             )
             for x, area, variant in points:
                 ax.annotate(

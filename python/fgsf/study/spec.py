@@ -71,6 +71,9 @@ PRIMING = {
 # The dose study's FGSF λ: a noise std ∝ λ^(1/4) makes the dose per scrub ∝ λ^(1/2), about
 # 7e-5 at 5e-9 and 1 at 1 in a pilot on cartpole-balance (the default λ is 5e-7).
 DOSE_LAMS = (1.0, 5e-3, 5e-5, 5e-7, 5e-9)
+# The second part: FGSF and its matched Gaussian with --scrub-shrink, whose dose per scrub does
+# not fall as 1/k (the first part's noise piled up; results/dose/README.md).
+DOSE_SHRINK_LAMS = (1.0, 5e-3, 5e-7)
 # Shrink & Perturb (α, p): Ash & Adams's, BBF's and SR-SPR's.
 DOSE_SHRINKS = ((0.4, 0.1), (0.5, 0.5), (0.8, 0.2))
 DOSE_REDO_TAUS = (0.025, 0.1)
@@ -88,9 +91,14 @@ def _redo_arm(tau: float, base: dict[str, Any]) -> Arm:
     return Arm(f"redo_tau={tau}", ("redo",), {**base, "redo_tau": tau})
 
 
-def _noise_arm(lam: float, methods: tuple[str, ...], base: dict[str, Any]) -> Arm:
-    """FGSF and/or the Gaussian of its energy at ``lam``."""
-    return Arm(f"lam={lam}", methods, {**base, "lam": lam, "noise_match": "fgsf"})
+def _noise_arm(
+    lam: float, methods: tuple[str, ...], base: dict[str, Any], shrink: bool = False
+) -> Arm:
+    """FGSF and/or the Gaussian of its energy at ``lam``, with ``scrub_shrink`` if asked."""
+    settings = {**base, "lam": lam, "noise_match": "fgsf"}
+    if shrink:
+        return Arm(f"lam={lam},shrink", methods, {**settings, "scrub_shrink": True})
+    return Arm(f"lam={lam}", methods, settings)
 
 
 def _dose_arms() -> tuple[Arm, ...]:
@@ -104,6 +112,7 @@ def _dose_arms() -> tuple[Arm, ...]:
         *(_sp_arm(a, p, PRIME_UPDATES, primed) for a, p in DOSE_SHRINKS),
         *(_redo_arm(t, primed) for t in DOSE_REDO_TAUS),
         *(_noise_arm(lam, ("fgsf", "gaussian"), primed) for lam in DOSE_LAMS),
+        *(_noise_arm(lam, ("fgsf", "gaussian"), primed, True) for lam in DOSE_SHRINK_LAMS),
     )
 
 
@@ -367,8 +376,9 @@ BUILTIN: dict[str, Study] = {
         arms=_dose_arms(),
         description="FGSF against the field's forgetting methods on primed agents, dose by "
         "dose (the priming study's protocol, 15,000 steps): FGSF at five λ, each with "
-        "isotropic noise of its energy; Shrink & Perturb at three (α, p); ReDo at τ 0.025 "
-        "and 0.1; a reset; primed and unprimed SAC",
+        "isotropic noise of its energy, and both with --scrub-shrink at three; Shrink & "
+        "Perturb at three (α, p); ReDo at τ 0.025 and 0.1; a reset; primed and unprimed SAC; "
+        "in two parts (the shrink arms second)",
     ),
     "high-rr": Study(
         "high-rr",
