@@ -1,7 +1,7 @@
 """A study is a grid of training runs: tasks × methods × seeds × settings.
 
-The thesis's five studies (§4.3.1–4.3.5) are built in, beside priming, dose and structure; a
-custom one is a TOML file with the same axes::
+The thesis's five studies (§4.3.1–4.3.5) are built in, beside priming, dose, high-rr and
+structure; a custom one is a TOML file with the same axes::
 
     name = "my-study"
     methods = ["sac", "fgsf"]
