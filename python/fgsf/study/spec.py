@@ -72,8 +72,9 @@ PRIMING = {
 # 7e-5 at 5e-9 and 1 at 1 in a pilot on cartpole-balance (the default λ is 5e-7).
 DOSE_LAMS = (1.0, 5e-3, 5e-5, 5e-7, 5e-9)
 # The second part: FGSF and its matched Gaussian with --scrub-shrink, whose dose per scrub does
-# not fall as 1/k (the first part's noise piled up; results/dose/README.md).
-DOSE_SHRINK_LAMS = (1.0, 5e-3, 5e-7)
+# not fall as 1/k (the first part's noise piled up; results/dose/README.md). In the order they
+# run: 5e-3 first, the first part's best λ; 1 last, where a scrub replaces the weights whole.
+DOSE_SHRINK_LAMS = (5e-3, 5e-7, 1.0)
 # Shrink & Perturb (α, p): Ash & Adams's, BBF's and SR-SPR's.
 DOSE_SHRINKS = ((0.4, 0.1), (0.5, 0.5), (0.8, 0.2))
 DOSE_REDO_TAUS = (0.025, 0.1)
