@@ -375,25 +375,26 @@ def _dose_figure(
         per_run = [dose_per_application(r, "critic") for r in runs]
         return float(np.mean([d for d, _ in per_run])), float(np.mean([n for _, n in per_run]))
 
-    if not any(dose(runs)[1] > 1 for runs in groups.values()):
+    doses = {g: dose(runs) for g, runs in groups.items()}
+    if not any(n > 1 for _, n in doses.values()):
         return []
     figure, axes = plt.subplots(1, len(tasks), figsize=(6.0 * len(tasks), 4.2), squeeze=False)
     for ax, task in zip(axes.flat, tasks):
         lines: dict[tuple[str, str], list[tuple[float, dict[str, float], str]]] = {}
-        banded = [g for g, runs in groups.items() if g.task == task and dose(runs)[1] <= 1]
+        banded = [g for g in groups if g.task == task and doses[g][1] <= 1]
         dashed = {
-            min((b.variant for b in banded if b.method == m), key=variant_key)
+            (m, min((b.variant for b in banded if b.method == m), key=variant_key))
             for m in {b.method for b in banded}
             if sum(b.method == m for b in banded) > 1
         }
         for g, runs in groups.items():
             if g.task != task:
                 continue
-            x, applications = dose(runs)
+            x, applications = doses[g]
             area = bootstrap_interval([curve_area(r) for r in runs])
             if applications <= 1:
                 colour = colour_of(g.method)
-                shade = 0.12 if g.variant in dashed else 0.25
+                shade = 0.12 if (g.method, g.variant) in dashed else 0.25
                 name = (
                     g.method if g.variant in (g.method, "default") else f"{g.method}, {g.variant}"
                 )
