@@ -39,14 +39,12 @@ def _trained(members: int) -> Learner:
 
 
 def _snapshot(learner: Learner) -> dict[str, torch.Tensor]:
+    """The critic's rows as vectors of each member's parameters (no padding)."""
     rows = learner.critic
     assert rows.target is not None
-    return {
-        "params": rows.params.detach().clone(),
-        "target": rows.target.clone(),
-        "m": rows.adam.m.clone(),
-        "v": rows.adam.v.clone(),
-    }
+    kept = {"params": rows.params.detach(), "target": rows.target}
+    kept |= {"m": rows.adam.m, "v": rows.adam.v}
+    return {name: rows.layout.gather(t) for name, t in kept.items()}
 
 
 @pytest.mark.parametrize("members,k", [(1, 0), (3, 1)])
@@ -76,20 +74,20 @@ def test_reinit_units_changes_exactly_the_units_weights_moments_and_target(membe
         cw[u], cb[u], cn[:, u] = True, True, True
     assert int(changed.sum()) == 2 * layer.in_features + 2 + 2 * 8
 
-    rows = learner.critic
-    assert torch.equal(rows.params.detach()[k], want)
+    rows, now = learner.critic, _snapshot(learner)
+    assert torch.equal(now["params"][k], want)
     assert torch.equal(following.weight, nxt)
-    assert torch.equal(rows.target[k][changed], want[changed])  # the target copies them
-    assert torch.equal(rows.target[k][~changed], before["target"][k][~changed])
+    assert torch.equal(now["target"][k][changed], want[changed])  # the target copies them
+    assert torch.equal(now["target"][k][~changed], before["target"][k][~changed])
     for moment in ("m", "v"):
-        now = getattr(rows.adam, moment)
-        assert not now[k][changed].any()
-        assert torch.equal(now[k][~changed], before[moment][k][~changed])
-    assert torch.equal(rows.adam.born[k][changed], rows.adam.steps[k].expand(int(changed.sum())))
-    assert not rows.adam.born[k][~changed].any()
+        assert not now[moment][k][changed].any()
+        assert torch.equal(now[moment][k][~changed], before[moment][k][~changed])
+    born = rows.layout.gather(rows.adam.born[k])
+    assert torch.equal(born[changed], rows.adam.steps[k].expand(int(changed.sum())))
+    assert not born[~changed].any()
     for other in set(range(members)) - {k}:  # other members' rows: untouched, bit for bit
-        assert torch.equal(rows.params.detach()[other], before["params"][other])
-        assert torch.equal(rows.adam.m[other], before["m"][other])
+        assert torch.equal(now["params"][other], before["params"][other])
+        assert torch.equal(now["m"][other], before["m"][other])
     with pytest.raises(ValueError, match="layer 2 has no next layer"):
         critic.reinit_units(2, units)  # Q1's output layer
 

@@ -170,20 +170,22 @@ def _trained_critic() -> tuple[SAC, Network[TwinCritic]]:
 
 def test_reinit_layer_renews_one_layer_its_adam_moments_and_its_target() -> None:
     agent, critic = _trained_critic()
-    adam = agent.learner.critic.adam
-    before = critic.flat.params.clone()
+    rows = agent.learner.critic
+    adam = rows.adam
+    before = critic.flat.vector().clone()
     first, last = critic.layers[0], critic.layers[-1]
     slices = critic.flat.slices()
     critic.reinit_layer(len(critic.layers) - 1)
     assert torch.equal(first.weight, before[: first.weight.numel()].view_as(first.weight))
-    assert not torch.equal(critic.flat.params, before)
+    assert not torch.equal(critic.flat.vector(), before)
     renewed = [slices[n] for n in slices if n.startswith("q2.4.")]  # the last nn.Linear's
     kept = [slices[n] for n in slices if not n.startswith("q2.4.")]
+    m, v, born = (rows.layout.gather(t[0]) for t in (adam.m, adam.v, adam.born))
     for s in renewed:  # a fresh optimiser's: no moments, its bias correction from step 1
-        assert not adam.m[0, s].any() and not adam.v[0, s].any()
-        assert torch.equal(adam.born[0][s], adam.steps[0].expand(s.stop - s.start))
+        assert not m[s].any() and not v[s].any()
+        assert torch.equal(born[s], adam.steps[0].expand(s.stop - s.start))
     for s in kept:
-        assert adam.m[0, s].any() and not adam.born[0][s].any()
+        assert m[s].any() and not born[s].any()
     assert critic.target is not None
     twin = [m for m in critic.target.modules() if isinstance(m, torch.nn.Linear)][-1]
     assert torch.equal(twin.weight, last.weight) and torch.equal(twin.bias, last.bias)

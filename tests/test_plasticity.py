@@ -29,14 +29,15 @@ def _agent(cfg: TrainConfig) -> SAC:
 
 
 def _state(agent: SAC) -> dict[str, torch.Tensor]:
-    rows = agent.learner
-    assert rows.critic.target is not None
+    """The rows as vectors of each member's parameters (no padding)."""
+    critic, actor = agent.learner.critic, agent.learner.actor
+    assert critic.target is not None
     return {
-        "critic": rows.critic.params.detach().clone(),
-        "actor": rows.actor.params.detach().clone(),
-        "target": rows.critic.target.clone(),
-        "critic_m": rows.critic.adam.m.clone(),
-        "actor_m": rows.actor.adam.m.clone(),
+        "critic": critic.layout.gather(critic.params.detach()),
+        "actor": actor.layout.gather(actor.params.detach()),
+        "target": critic.layout.gather(critic.target),
+        "critic_m": critic.layout.gather(critic.adam.m),
+        "actor_m": actor.layout.gather(actor.adam.m),
     }
 
 
@@ -49,7 +50,7 @@ def test_shrink_perturb_is_alpha_theta_plus_p_fresh_on_its_networks_only(network
     agent, sp = _agent(cfg), make_intervention(cfg)
     before = _state(agent)
     assert sp.after_update(agent, None, {}, 4) == []  # not due
-    assert torch.equal(agent.critic.flat.params, before["critic"][0])
+    assert torch.equal(agent.critic.flat.vector(), before["critic"][0])
     torch.manual_seed(7)
     fresh = {}
     for name in ("critic", "actor") if networks == "both" else ("critic",):
@@ -60,23 +61,23 @@ def test_shrink_perturb_is_alpha_theta_plus_p_fresh_on_its_networks_only(network
     torch.manual_seed(7)
     assert sp.after_update(agent, None, {}, 5) == list(fresh)
     for name in ("critic", "actor"):
-        now = agent.networks[name].flat.params
+        now = agent.networks[name].flat.vector()
         if name in fresh:
             want = before[name][0] * 0.4 + fresh[name] * 0.1
             torch.testing.assert_close(now, want, rtol=0, atol=1e-7)  # one mul and one add
         else:
             assert torch.equal(now, before[name][0])
-        assert torch.equal(getattr(agent.learner, name).adam.m, before[f"{name}_m"])  # kept
+        assert torch.equal(_state(agent)[f"{name}_m"], before[f"{name}_m"])  # kept
     # The target critic takes the same shrink and the same fresh draw.
     want = before["target"][0] * 0.4 + fresh["critic"] * 0.1
-    torch.testing.assert_close(agent.learner.critic.target[0], want, rtol=0, atol=1e-7)
+    torch.testing.assert_close(_state(agent)["target"][0], want, rtol=0, atol=1e-7)
     assert sp.metrics({})["sp_applied"] == 1
 
 
 def _expected_recycling(net, scores, tau: float):
     """The row ReDo should leave, from the scores, with fresh layers drawn as the hook draws
     them (one nn.Linear per layer with dormant units, in layer order)."""
-    want = net.flat.params.detach().clone()
+    want = net.flat.vector().detach().clone()
     slices, names = net.flat.slices(), dict(net.module.named_modules())
     layer_names = [n for n, m in names.items() if isinstance(m, nn.Linear)]
     for index, score in scores.items():
@@ -113,15 +114,15 @@ def test_redo_recycles_exactly_the_dormant_units():
     want = {name: _expected_recycling(agent.networks[name], scores[name], 0.05) for name in scores}
     torch.manual_seed(11)
     assert redo.after_update(agent, None, {}, 10) == ["critic", "actor"]
+    after = _state(agent)
     for name in ("critic", "actor"):
-        now = agent.networks[name].flat.params
-        assert torch.equal(now, want[name]), name
+        assert torch.equal(agent.networks[name].flat.vector(), want[name]), name
         changed = want[name] != before[name][0]
-        m = getattr(agent.learner, name).adam.m[0]
+        m = after[f"{name}_m"][0]
         assert not m[changed].any() and torch.equal(m[~changed], before[f"{name}_m"][0][~changed])
     changed = want["critic"] != before["critic"][0]
-    assert torch.equal(agent.learner.critic.target[0][changed], want["critic"][changed])
-    assert torch.equal(agent.learner.critic.target[0][~changed], before["target"][0][~changed])
+    assert torch.equal(after["target"][0][changed], want["critic"][changed])
+    assert torch.equal(after["target"][0][~changed], before["target"][0][~changed])
     dormant = sum(int((s <= 0.05).sum()) for net in scores.values() for s in net.values())
     total = sum(s.numel() for net in scores.values() for s in net.values())
     assert redo.metrics({}) == {"redo_recycled": dormant, "redo_fraction": dormant / total}

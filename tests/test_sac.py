@@ -125,6 +125,6 @@ def test_update_reports_its_own_step_norm_and_weight_kl():
         want_kl = weight_kl(layer_gaussians(old), layer_gaussians(new))
         assert result.networks[net].update_kl == want_kl > 0
         flat_old = torch.cat([p.detach().reshape(-1) for p in old.parameters()])  # a deep copy's
-        step = agent.networks[net].flat.params.double() - flat_old.double()  # are not views
+        step = agent.networks[net].flat.vector().double() - flat_old.double()  # are not views
         assert math.isclose(result.networks[net].step_sq, float(step.square().sum()), rel_tol=1e-6)
     assert math.isnan(agent.update(batch(1), update_target=True).critic.update_kl)

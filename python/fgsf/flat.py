@@ -14,6 +14,8 @@ replaces a ``.grad`` or a parameter's storage (``zero_grad()``'s default ``set_t
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
@@ -37,7 +39,27 @@ def parameter_offsets(module: nn.Module) -> tuple[dict[torch.Tensor, int], int]:
 class _Slot:
     name: str
     param: nn.Parameter
-    offset: int
+    offset: int  # in the parameter vector: ``module.parameters()`` order, no padding
+    data: int  # where the parameter's storage and its gradient's start (data_ptr)
+    grad: int
+
+
+def _check_out(out: torch.Tensor, total: int, dtype: torch.dtype, device: torch.device) -> None:
+    """``out`` is a vector of ``total`` elements, or a matrix ``[blocks, total / blocks]`` of
+    contiguous rows, of the parameters' dtype and device."""
+    rows = out.shape[0] if out.dim() == 2 else 1
+    if (
+        out.dim() not in (1, 2)
+        or out.numel() != total
+        or out.shape[-1] * rows != total
+        or (out.dtype, out.device) != (dtype, device)
+    ):
+        raise ValueError(
+            f"out must be a {dtype} vector of {total} elements on {device}, or a matrix of "
+            f"rows that hold them, got {out.dtype} {tuple(out.shape)} on {out.device}"
+        )
+    if out.stride(-1) != 1 or (out.dim() == 1 and not out.is_contiguous()):
+        raise ValueError("out must be contiguous (a matrix: each of its rows)")
 
 
 class FlatParameters:
@@ -54,28 +76,30 @@ class FlatParameters:
             )
         dtype, device = kinds.pop()
         total = sum(p.numel() for _, p in named)
-        if out is not None and (
-            out.shape != (total,) or (out.dtype, out.device) != (dtype, device)
-        ):
-            raise ValueError(
-                f"out must be a {dtype} vector of {total} elements on {device}, got "
-                f"{out.dtype} {tuple(out.shape)} on {out.device}"
-            )
-        if out is not None and not out.is_contiguous():
-            raise ValueError("out must be contiguous")
-        self._params = torch.empty(total, dtype=dtype, device=device) if out is None else out
-        self._grads = torch.zeros(total, dtype=dtype, device=device)
+        if out is None:
+            out = torch.empty(total, dtype=dtype, device=device)
+        _check_out(out, total, dtype, device)
+        self._params = out
+        self._grads = torch.zeros(out.shape, dtype=dtype, device=device)
+        block = out.shape[-1]  # a parameter lives in one block: its block and column
         slots = []
         offset = 0
         with torch.no_grad():
             for name, p in named:
                 n = p.numel()
-                self._params[offset : offset + n].copy_(p.reshape(-1))
+                row, col = divmod(offset, block)
+                if col + n > block:
+                    raise ValueError(
+                        f"out: parameter {name!r} ({n} elements from element {offset}) would "
+                        f"straddle two of its rows of {block}"
+                    )
+                data, grad = (b.view(-1, block)[row, col : col + n] for b in (out, self._grads))
+                data.copy_(p.reshape(-1))
                 if p.grad is not None:
-                    self._grads[offset : offset + n].copy_(p.grad.reshape(-1))
-                p.data = self._params[offset : offset + n].view_as(p)
-                p.grad = self._grads[offset : offset + n].view_as(p)
-                slots.append(_Slot(name, p, offset))
+                    grad.copy_(p.grad.reshape(-1))
+                p.data = data.view_as(p)
+                p.grad = grad.view_as(p)
+                slots.append(_Slot(name, p, offset, data.data_ptr(), grad.data_ptr()))
                 offset += n
         self._slots = tuple(slots)
 
@@ -85,9 +109,38 @@ class FlatParameters:
 
     @property
     def params(self) -> torch.Tensor:
-        """Every parameter, flat, in ``module.parameters()`` order (writes go to the module)."""
+        """Every parameter, flat, in ``module.parameters()`` order (writes go to the module);
+        the ``[blocks, n]`` matrix where ``out`` was one (row b: elements ``b·n`` to
+        ``(b+1)·n - 1`` of that order)."""
         self._check("data")
         return self._params
+
+    def vector(self) -> torch.Tensor:
+        """The parameters as one contiguous vector in ``module.parameters()`` order: the buffer
+        itself, or a copy where it is a matrix of padded rows."""
+        return self.params.reshape(-1)
+
+    @contextmanager
+    def editing(self) -> Iterator[torch.Tensor]:
+        """:meth:`vector` to change in place, e.g. with :func:`fgsf.scrub_`: a copy where the
+        buffer is a matrix, written back when the block ends without an error."""
+        params = self.params
+        vector = params.reshape(-1)
+        yield vector
+        if vector.data_ptr() != params.data_ptr():
+            params.copy_(vector.view_as(params))
+
+    def index(self, where: torch.Tensor | slice) -> tuple[int | torch.Tensor | slice, ...]:
+        """``where``, an index tensor or a slice of :meth:`vector` that stays within one
+        parameter, as an index into :attr:`params`."""
+        if self._params.dim() == 1:
+            return (where,)
+        block = self._params.shape[1]
+        if isinstance(where, slice):
+            row, start = divmod(where.start or 0, block)
+            stop = block if where.stop is None else where.stop - row * block
+            return (row, slice(start, stop))
+        return (where // block, where % block)
 
     @property
     def grads(self) -> torch.Tensor:
@@ -110,11 +163,9 @@ class FlatParameters:
         self._grads.zero_()
 
     def _check(self, field: str) -> None:
-        buffer = self._params if field == "data" else self._grads
-        base, size = buffer.data_ptr(), buffer.element_size()
         for s in self._slots:
-            t = s.param if field == "data" else s.param.grad
-            if t is None or t.data_ptr() != base + s.offset * size or not t.is_contiguous():
+            t, want = (s.param, s.data) if field == "data" else (s.param.grad, s.grad)
+            if t is None or t.data_ptr() != want or not t.is_contiguous():
                 what = "storage" if field == "data" else ".grad"
                 hint = (
                     "flatten again after module.to()/.half()"
@@ -136,5 +187,10 @@ def flatten_parameters(module: nn.Module, out: torch.Tensor | None = None) -> Fl
     :func:`fgsf.scrub_`. All parameters must share one dtype and device. ``out``, a contiguous
     vector of the right length, dtype and device, becomes the parameter buffer instead of a new
     one: e.g. row k of a learner's member-major ``[K, P]`` buffer (:mod:`fgsf.rl.networks`).
+    ``out`` may also be a matrix ``[blocks, P / blocks]`` whose rows are contiguous but lie
+    apart (padded rows, as the twin critic's two heads are there): the parameters fill it row
+    by row, none across two rows, and the gaps between rows are not parameters;
+    :meth:`FlatParameters.vector` and :meth:`FlatParameters.editing` give the contiguous vector
+    the kernels take.
     """
     return FlatParameters(module, out)

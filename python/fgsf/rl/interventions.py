@@ -437,24 +437,22 @@ class FisherScrub(_Periodic[FGSFOptions]):
                     layers = result.networks[name].layers
                     assert layers is not None, f"update {update_index} did not tape the {name}"
                     kf.update_(layers)  # roots follow in this scrub_ (refresh_every = kfac_every)
-                traces[name] = kf.scrub_(net.flat.params, lam, **opts.law_options())
-            else:
-                assert name in fishers, f"update {update_index} has no {name} Fisher"
+                with net.flat.editing() as params:
+                    traces[name] = kf.scrub_(params, lam, **opts.law_options())
+                continue
+            assert name in fishers, f"update {update_index} has no {name} Fisher"
+            segments = net.flat.segments()
+            with net.flat.editing() as params:
                 if opts.scrub_shrink:
                     would = fgsf.scrub_stats(
-                        fishers[name], lam, segments=net.flat.segments(), **opts.law_options()
+                        fishers[name], lam, segments=segments, **opts.law_options()
                     )
-                    self._shrink(net.flat.params, would.energy)
+                    self._shrink(params, would.energy)
                 stats = fgsf.scrub_(
-                    net.flat.params,
-                    fishers[name],
-                    lam,
-                    segments=net.flat.segments(),
-                    stats=True,
-                    **opts.law_options(),
+                    params, fishers[name], lam, segments=segments, stats=True, **opts.law_options()
                 )
-                self._record(name, stats)
-                traces[name] = stats.trace
+            self._record(name, stats)
+            traces[name] = stats.trace
         if fresh or not self._kfac:  # K-FAC's trace changes only when its factors do
             self.schedule.observe(traces.get("critic", traces.get("actor", math.nan)))
         return list(self._networks(agent))
@@ -482,17 +480,16 @@ class GaussianNoise(_Periodic[GaussianOptions]):
     def wants_fisher(self, update_index: int) -> FisherRequest:
         return self._request(self.matched and self._due(update_index))
 
-    def _std(self, name: str, net: Network, fishers: Fishers) -> float:
-        flat = net.flat
+    def _std(self, name: str, params: torch.Tensor, segments: list[int], fishers: Fishers) -> float:
         if self.matched:  # the fgsf scrub's expected energy, spread evenly over the weights
             assert name in fishers, f"the update has no {name} Fisher"
             would = fgsf.scrub_stats(
-                fishers[name], self.opts.lam, segments=flat.segments(), **self.opts.law_options()
+                fishers[name], self.opts.lam, segments=segments, **self.opts.law_options()
             )
-            return math.sqrt(would.energy / flat.numel)
+            return math.sqrt(would.energy / params.numel())
         if self.opts.noise_std is not None:
             return self.opts.noise_std
-        return math.sqrt(0.001 * abs(float(flat.params.mean(dtype=torch.float64))))
+        return math.sqrt(0.001 * abs(float(params.mean(dtype=torch.float64))))
 
     def after_update(
         self, agent: Agent, result: UpdateResult, fishers: Fishers, update_index: int
@@ -500,16 +497,15 @@ class GaussianNoise(_Periodic[GaussianOptions]):
         if not self._due(update_index):
             return []
         for name, net in self._networks(agent).items():
-            std = self._std(name, net, fishers)
-            # Isotropic noise through the same kernel: power 0 makes every std (λσ²)^(1/4) = std.
-            params = net.flat.params
-            self._shrink(params, std**2 * net.flat.numel)
-            self._record(
-                name,
-                fgsf.scrub_(
+            with net.flat.editing() as params:
+                std = self._std(name, params, net.flat.segments(), fishers)
+                # Isotropic noise through the same kernel: power 0 makes every std (λσ²)^(1/4)
+                # = std.
+                self._shrink(params, std**2 * params.numel())
+                stats = fgsf.scrub_(
                     params, torch.zeros_like(params), std**4, power=0.0, damping=1.0, stats=True
-                ),
-            )
+                )
+            self._record(name, stats)
         return list(self._networks(agent))
 
 

@@ -1,9 +1,12 @@
 """SAC's networks: a tanh-Gaussian actor and twin Q critics, plain MLPs of nn.Linear and ReLU.
 
 Every network of K members is stored once, member-major (:class:`NetworkRows`: weights
-``[K, P]``, the Polyak target's, one :class:`~fgsf.rl.adam.RowAdam`), and member k sees it as
+``[K, W]``, the Polyak target's, one :class:`~fgsf.rl.adam.RowAdam`), and member k sees it as
 a :class:`Network`: a module whose parameters are views of row k, laid out as
-``module.parameters()``. Acting, the per-sample Fisher (:mod:`fgsf.fisher`), the diagnostics and
+``module.parameters()`` in the blocks of a :class:`RowLayout`: every member's row, and every
+head's block in it, starts on a 64-byte boundary, so each member's layers sit at the alignment
+a single run's do (MKL's single-row products give other bits at another address modulo 16
+bytes on AVX2 CPUs; see docs/harness.md, "One run alone or in a pack"). Acting, the per-sample Fisher (:mod:`fgsf.fisher`), the diagnostics and
 every intervention work on that module; the batched update (:mod:`fgsf.rl.sac`) works on the
 rows. Only ``nn.Linear`` carries parameters, so the Fisher rule covers them exactly, and ReLU
 outputs are what the dormant-neuron diagnostic reads.
@@ -13,6 +16,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Generic, TypeVar
 
 import torch
@@ -22,9 +26,11 @@ from fgsf.fisher import LayerGrad, LayerTape
 from fgsf.flat import FlatParameters, flatten_parameters, parameter_offsets
 from fgsf.rl.adam import RowAdam
 
-__all__ = ["Actor", "Network", "NetworkRows", "TwinCritic", "mlp"]
+__all__ = ["ALIGN", "Actor", "Network", "NetworkRows", "RowLayout", "TwinCritic", "mlp"]
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+# Elements (float32) in 64 bytes, the alignment of torch's CPU allocations and of a cache line.
+ALIGN = 16
 
 
 def mlp(inputs: int, hidden: tuple[int, ...], outputs: int) -> nn.Sequential:
@@ -127,10 +133,65 @@ class BatchTape:
         return [(a.detach(), d) for a, d in zip(self.inputs, deltas, strict=True)]
 
 
+@dataclass(frozen=True)
+class RowLayout:
+    """Where a member's parameters sit in its row of ``width`` elements: ``heads`` blocks of
+    ``size`` parameters (``module.parameters()`` order, head by head), block h starting at
+    ``h · stride``, ``stride`` being ``size`` rounded up to :data:`ALIGN`. The padding after
+    each block is no parameter: it gets no gradient, so Adam leaves it zero, and
+    :meth:`member` and :meth:`gather` never show it."""
+
+    heads: int
+    size: int
+
+    @property
+    def stride(self) -> int:
+        return -(-self.size // ALIGN) * ALIGN
+
+    @property
+    def width(self) -> int:
+        return self.heads * self.stride
+
+    @property
+    def numel(self) -> int:
+        """The parameters of one member."""
+        return self.heads * self.size
+
+    def blocks(self, rows: torch.Tensor) -> torch.Tensor:
+        """``rows`` (``[..., width]``) as views ``[..., heads, size]`` of the parameters."""
+        return rows.unflatten(-1, (self.heads, self.stride))[..., : self.size]
+
+    def member(self, row: torch.Tensor) -> torch.Tensor:
+        """One row's parameters as a :func:`~fgsf.flat.flatten_parameters` buffer: a vector
+        for one head, the ``[heads, size]`` matrix of blocks for more."""
+        blocks = self.blocks(row)
+        return blocks[0] if self.heads == 1 else blocks
+
+    def gather(self, rows: torch.Tensor) -> torch.Tensor:
+        """Rows' parameters (or per-parameter state), ``[..., width]``, as contiguous vectors
+        ``[..., numel]``, a copy: the form a checkpoint keeps."""
+        return self.blocks(rows).flatten(-2).clone(memory_format=torch.contiguous_format)
+
+    def scatter(self, rows: torch.Tensor, vectors: torch.Tensor) -> None:
+        """Writes :meth:`gather`'s ``vectors`` back into ``rows``."""
+        self.blocks(rows).copy_(vectors.unflatten(-1, (self.heads, self.size)))
+
+    def columns(self, where: torch.Tensor | slice) -> torch.Tensor | slice:
+        """Indices of the parameter vector (a tensor, or a slice within one head) as columns
+        of the row."""
+        if isinstance(where, slice):
+            head, start = divmod(where.start or 0, self.size)
+            stop = (head + 1) * self.size if where.stop is None else where.stop
+            shift = head * (self.stride - self.size)
+            return slice(start + head * self.stride, stop + shift)
+        return where + (where // self.size) * (self.stride - self.size)
+
+
 class NetworkRows:
-    """One network of all K members: weights ``[K, P]`` (the autograd leaf), their Adam, and
-    the Polyak target's ``[K, P]`` when the network has one. ``template`` gives the layout;
-    a network of ``heads`` equal MLPs side by side (the twin critic) runs as ``K · heads``."""
+    """One network of all K members: weights ``[K, W]`` (the autograd leaf, laid out by
+    :attr:`layout`), their Adam, and the Polyak target's ``[K, W]`` when the network has one.
+    ``template`` gives the parameters; a network of ``heads`` equal MLPs side by side (the
+    twin critic) runs as ``K · heads``."""
 
     def __init__(
         self,
@@ -144,17 +205,19 @@ class NetworkRows:
     ) -> None:
         _, numel = parameter_offsets(template)
         self.members, self.heads = members, heads
-        self.params = torch.zeros(members, numel, device=device, requires_grad=True)
-        self.target = torch.zeros(members, numel, device=device) if target else None
-        self.adam = RowAdam((members, numel), lr, device)
+        self.layout = RowLayout(heads, numel // heads)
+        width = self.layout.width
+        self.params = torch.zeros(members, width, device=device, requires_grad=True)
+        self.target = torch.zeros(members, width, device=device) if target else None
+        self.adam = RowAdam((members, width), lr, device)
         head = list(template.parameters())[: len(list(template.parameters())) // heads]
         self._shapes = [p.shape for p in head]
         self._sizes = [p.numel() for p in head]
 
     def layers(self, flat: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Each ``nn.Linear``'s ``(weight [K·heads, out, in], bias [K·heads, out])``, views of
-        ``flat`` (``[K, P]``): member k's head h is row ``k · heads + h``."""
-        rows = flat.reshape(flat.shape[0] * self.heads, -1)
+        ``flat`` (``[K, W]``): member k's head h is row ``k · heads + h``."""
+        rows = self.layout.blocks(flat).flatten(0, 1)
         pieces = [
             t.view(rows.shape[0], *shape)
             for t, shape in zip(rows.split(self._sizes, dim=1), self._shapes, strict=True)
@@ -186,6 +249,24 @@ class NetworkRows:
         self.adam.step(self.params, grad)
         return before.sub_(self.params).square_().sum(1, dtype=torch.float64).tolist()
 
+    def adam_state(self, k: int) -> dict[str, torch.Tensor]:
+        """Member ``k``'s Adam state, its per-parameter tensors as vectors of the parameters
+        (:meth:`RowLayout.gather`): a checkpoint does not depend on the padding."""
+        return {
+            name: self.layout.gather(t) if t.dim() else t
+            for name, t in self.adam.state_dict(k).items()
+        }
+
+    def load_adam_state(self, k: int, state: dict[str, torch.Tensor]) -> None:
+        padded = {}
+        for name, t in state.items():
+            if t.dim():
+                padded[name] = torch.zeros(self.layout.width, dtype=t.dtype, device=t.device)
+                self.layout.scatter(padded[name], t)
+            else:
+                padded[name] = t
+        self.adam.load_state_dict(k, padded)
+
     @torch.no_grad()
     def polyak(self, tau: float) -> None:
         assert self.target is not None, "this network has no target"
@@ -203,9 +284,11 @@ class Network(Generic[M]):
         if target is not None:
             target.requires_grad_(False)
         self.target = target
-        self.flat: FlatParameters = flatten_parameters(module, rows.params.detach()[k])
+        self.flat: FlatParameters = flatten_parameters(
+            module, rows.layout.member(rows.params.detach()[k])
+        )
         self.target_flat = (
-            flatten_parameters(target, rows.target[k])
+            flatten_parameters(target, rows.layout.member(rows.target[k]))
             if target is not None and rows.target is not None
             else None
         )
@@ -244,9 +327,10 @@ class Network(Generic[M]):
         """After new values were written at ``columns``: a fresh optimiser for them, and the
         target's copy of them."""
         for c in columns:
-            self.rows.adam.forget(self.k, c)
+            self.rows.adam.forget(self.k, self.rows.layout.columns(c))
             if self.target_flat is not None:
-                self.target_flat.params[c] = self.flat.params[c]
+                at = self.flat.index(c)
+                self.target_flat.params[at] = self.flat.params[at]
 
     @torch.no_grad()
     def reinit_layer(self, index: int) -> None:

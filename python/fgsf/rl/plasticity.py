@@ -75,7 +75,10 @@ class ShrinkPerturb(Intervention[ShrinkPerturbOptions]):
             drawn = flatten_parameters(fresh).params
             for flat in (net.flat, net.target_flat):
                 if flat is not None:
-                    flat.params.mul_(self.opts.sp_alpha).add_(drawn, alpha=self.opts.sp_perturb)
+                    params = flat.params
+                    params.mul_(self.opts.sp_alpha).add_(
+                        drawn.view_as(params), alpha=self.opts.sp_perturb
+                    )
         self.applied += 1
         return list(changed)
 

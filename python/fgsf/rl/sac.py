@@ -187,16 +187,17 @@ class Agent:
         )
 
     def state_dict(self) -> dict[str, Any]:
-        """What a checkpoint keeps of the agent: its rows, moments and update generator."""
+        """What a checkpoint keeps of the agent: its parameters, moments and update generator,
+        each network's as vectors of its parameters (no padding)."""
         learner, k = self.learner, self.k
         assert self.critic.target_flat is not None
         return {
-            "actor": self.actor.flat.params.clone(),
-            "critic": self.critic.flat.params.clone(),
-            "critic_target": self.critic.target_flat.params.clone(),
+            "actor": self.actor.flat.vector().clone(),
+            "critic": self.critic.flat.vector().clone(),
+            "critic_target": self.critic.target_flat.vector().clone(),
             "log_alpha": self.log_alpha.clone(),
-            "actor_adam": learner.actor.adam.state_dict(k),
-            "critic_adam": learner.critic.adam.state_dict(k),
+            "actor_adam": learner.actor.adam_state(k),
+            "critic_adam": learner.critic.adam_state(k),
             "alpha_adam": learner.alpha_adam.state_dict(k),
             "noise": self.noise.get_state(),
         }
@@ -204,13 +205,17 @@ class Agent:
     @torch.no_grad()
     def load_state_dict(self, state: dict[str, Any]) -> None:
         learner, k = self.learner, self.k
-        self.actor.flat.params.copy_(state["actor"])
-        self.critic.flat.params.copy_(state["critic"])
         assert self.critic.target_flat is not None
-        self.critic.target_flat.params.copy_(state["critic_target"])
+        for flat, name in (
+            (self.actor.flat, "actor"),
+            (self.critic.flat, "critic"),
+            (self.critic.target_flat, "critic_target"),
+        ):
+            with flat.editing() as params:
+                params.copy_(state[name])
         self.log_alpha.copy_(state["log_alpha"])
-        learner.actor.adam.load_state_dict(k, state["actor_adam"])
-        learner.critic.adam.load_state_dict(k, state["critic_adam"])
+        learner.actor.load_adam_state(k, state["actor_adam"])
+        learner.critic.load_adam_state(k, state["critic_adam"])
         learner.alpha_adam.load_state_dict(k, state["alpha_adam"])
         self.noise.set_state(state["noise"])
 
