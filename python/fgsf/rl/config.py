@@ -227,17 +227,24 @@ class TrainConfig:
         if problems:
             raise ValueError("invalid configuration:\n  " + "\n  ".join(problems))
 
-    def to_json(self) -> str:
+    def portable(self) -> dict[str, typing.Any]:
+        """The settings as a run records them: without ``out``, the machine's path of its
+        directory, which the directory's own place gives (:func:`fgsf.rl.layout.out_of`)."""
         data = dataclasses.asdict(self)
+        del data["out"]
         if not data["options"]:
             del data["options"]  # a method without settings: as configs always read
-        return json.dumps(data, indent=2)
+        return data
+
+    def to_json(self) -> str:
+        return json.dumps(self.portable(), indent=2)
 
     @classmethod
     def from_json(cls, text: str) -> TrainConfig:
         """A ``config.json``, of this version or an earlier one, whose settings were all flat
         fields (each method's among them, for every run): those of other methods are dropped,
-        and a run from before the relative law ran the absolute one."""
+        and a run from before the relative law ran the absolute one. Without ``out`` (as
+        runs write them now) it is the default: the caller knows where the file lies."""
         data = json.loads(text)
         flat = "options" not in data
         options = dict(data.pop("options", {}))

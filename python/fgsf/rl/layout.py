@@ -1,8 +1,10 @@
 """The run directory, in one place: where a run lives, how to read one back, when it is finished.
 
 A run of ``--out OUT`` lives in ``OUT/TASK/METHOD/seedN`` and holds ``config.json`` (written
-first), ``metrics.csv``, ``tensorboard/``, ``checkpoints/`` and, once it reached its steps,
-``summary.json``. Nothing else records a run, so everything that reads runs asks this module.
+first), ``provenance.json`` (:mod:`fgsf.rl.provenance`), ``metrics.csv``, ``tensorboard/``,
+``checkpoints/`` and, once it reached its steps, ``summary.json``. No file holds the
+directory's own path: a run directory can be moved or committed as it is. Nothing else
+records a run, so everything that reads runs asks this module.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from pathlib import Path
 __all__ = [
     "CONFIG",
     "METRICS",
+    "PROVENANCE",
     "SUMMARY",
     "find_runs",
     "finished",
@@ -22,6 +25,7 @@ __all__ = [
 ]
 
 CONFIG, METRICS, SUMMARY = "config.json", "metrics.csv", "summary.json"
+PROVENANCE = "provenance.json"
 
 
 def run_dir(out: str | Path, task: str, method: str, seed: int) -> Path:

@@ -50,6 +50,7 @@ from fgsf.rl.interventions import (
 from fgsf.rl.metrics import SCRUB_HELP
 from fgsf.rl.options import Options, Setting, settings_of
 from fgsf.rl.plasticity import ReDo, ReDoOptions, ShrinkPerturb, ShrinkPerturbOptions
+from fgsf.rl.selective import FisherShrinkPerturb, FisherSPOptions
 
 if TYPE_CHECKING:
     from fgsf.rl.config import TrainConfig
@@ -236,6 +237,22 @@ register(
         colour="#e7298a",
         width=1.4,
         columns={"sp_applied": "shrink-and-perturbs so far"},
+    )
+)
+register(
+    Method(
+        "fisher-sp",
+        FisherShrinkPerturb,
+        "ours: Shrink & Perturb with a strength per weight from the diagonal Fisher, "
+        "s ∝ (F/F̄)^power (--sp-select inverse, shuffled: the controls)",
+        options=FisherSPOptions,
+        colour="#a6761d",
+        width=1.4,
+        columns={
+            "sp_applied": "shrink-and-perturbs so far",
+            "sp_capped": "the fraction of weights whose strength s was clipped to "
+            "min(1/(1 - alpha), 1/p), at the last application",
+        },
     )
 )
 register(

@@ -6,10 +6,10 @@ a :class:`Network`: a module whose parameters are views of row k, laid out as
 ``module.parameters()`` in the blocks of a :class:`RowLayout`: every member's row, and every
 head's block in it, starts on a 64-byte boundary, so each member's layers sit at the alignment
 a single run's do (MKL's single-row products give other bits at another address modulo 16
-bytes on AVX2 CPUs; see docs/harness.md, "One run alone or in a pack"). Acting, the per-sample Fisher (:mod:`fgsf.fisher`), the diagnostics and
-every intervention work on that module; the batched update (:mod:`fgsf.rl.sac`) works on the
-rows. Only ``nn.Linear`` carries parameters, so the Fisher rule covers them exactly, and ReLU
-outputs are what the dormant-neuron diagnostic reads.
+bytes on AVX2 CPUs; see the harness docs on ensembles). Acting, the per-sample Fisher
+(:mod:`fgsf.fisher`), the diagnostics and every intervention work on that module; the batched
+update (:mod:`fgsf.rl.sac`) works on the rows. Only ``nn.Linear`` carries parameters, so the
+Fisher rule covers them exactly, and ReLU outputs are what the dormant-neuron diagnostic reads.
 """
 
 from __future__ import annotations
@@ -217,10 +217,14 @@ class NetworkRows:
     def layers(self, flat: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Each ``nn.Linear``'s ``(weight [K·heads, out, in], bias [K·heads, out])``, views of
         ``flat`` (``[K, W]``): member k's head h is row ``k · heads + h``."""
-        rows = self.layout.blocks(flat).flatten(0, 1)
+        layout = self.layout
+        rows = flat.view(-1, layout.stride)  # one head block a row, its padding at the end
+        # The padding as one more piece, left unused: autograd assembles the gradient of all
+        # the pieces in one buffer, as it would without padding.
+        padding = [layout.stride - layout.size] if layout.stride > layout.size else []
+        split = rows.split(self._sizes + padding, dim=1)
         pieces = [
-            t.view(rows.shape[0], *shape)
-            for t, shape in zip(rows.split(self._sizes, dim=1), self._shapes, strict=True)
+            t.view(rows.shape[0], *shape) for t, shape in zip(split, self._shapes, strict=False)
         ]
         return list(zip(pieces[0::2], pieces[1::2], strict=True))
 

@@ -39,7 +39,37 @@ from fgsf.rl.sac import Agent, UpdateResult
 if TYPE_CHECKING:
     from fgsf.rl.config import TrainConfig
 
-__all__ = ["ReDo", "ReDoOptions", "ShrinkPerturb", "ShrinkPerturbOptions", "unit_scores"]
+__all__ = [
+    "ReDo",
+    "ReDoOptions",
+    "ShrinkPerturb",
+    "ShrinkPerturbOptions",
+    "fresh_weights",
+    "shrink_perturb",
+    "unit_scores",
+]
+
+
+def fresh_weights(net: Network[Any]) -> torch.Tensor:
+    """A freshly initialised twin of ``net``'s module as one vector in parameter order, drawn
+    from torch's generator (each ``nn.Linear`` in order, as its constructor draws it)."""
+    fresh = copy.deepcopy(net.module)
+    for layer in (m for m in fresh.modules() if isinstance(m, nn.Linear)):
+        layer.reset_parameters()
+    return flatten_parameters(fresh).params
+
+
+@torch.no_grad()
+def shrink_perturb(
+    net: Network[Any], shrink: float | torch.Tensor, perturbation: torch.Tensor, p: float
+) -> None:
+    """θ ← shrink · θ + p · perturbation on ``net`` and, alike, on its target; ``shrink`` a
+    number or a vector in parameter order."""
+    for flat in (net.flat, net.target_flat):
+        if flat is not None:
+            params = flat.params
+            factor = shrink.view_as(params) if isinstance(shrink, torch.Tensor) else shrink
+            params.mul_(factor).add_(perturbation.view_as(params), alpha=p)
 
 
 @dataclass(frozen=True)
@@ -69,16 +99,7 @@ class ShrinkPerturb(Intervention[ShrinkPerturbOptions]):
             return []
         changed = targeted(agent, self.opts.sp_networks)
         for net in changed.values():
-            fresh = copy.deepcopy(net.module)
-            for layer in (m for m in fresh.modules() if isinstance(m, nn.Linear)):
-                layer.reset_parameters()  # in order, from torch's generator
-            drawn = flatten_parameters(fresh).params
-            for flat in (net.flat, net.target_flat):
-                if flat is not None:
-                    params = flat.params
-                    params.mul_(self.opts.sp_alpha).add_(
-                        drawn.view_as(params), alpha=self.opts.sp_perturb
-                    )
+            shrink_perturb(net, self.opts.sp_alpha, fresh_weights(net), self.opts.sp_perturb)
         self.applied += 1
         return list(changed)
 

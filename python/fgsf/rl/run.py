@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 import fgsf
-from fgsf.rl import checkpoint, layout, methods
+from fgsf.rl import checkpoint, layout, methods, provenance
 from fgsf.rl.config import TrainConfig
 from fgsf.rl.diagnostics import Diagnostics
 from fgsf.rl.dose import DoseMeter
@@ -174,6 +174,7 @@ class Run:
                 f"fgsf train --resume {self.run_dir}, or choose another --out"
             )
         (self.run_dir / layout.CONFIG).write_text(self.cfg.to_json())
+        provenance.record(self.run_dir, 0)
         self.metrics = MetricsLog(self.run_dir, tensorboard=self.cfg.tensorboard)
         self.episode = Episode(self.env)
         self.diagnostics.built(self.agent)
@@ -186,6 +187,7 @@ class Run:
         }
 
     def _restore(self, saved: dict[str, Any]) -> None:
+        provenance.record(self.run_dir, int(saved["step"]))
         self.agent.load_state_dict(saved["agent"])
         self.intervention.load_state_dict(saved.get("intervention", {}))
         self.dose.load_state_dict(saved.get("dose", {}))
@@ -207,7 +209,7 @@ class Run:
     def _payload(self) -> dict[str, Any]:
         return {
             "format": checkpoint.FORMAT,
-            "config": dataclasses.asdict(self.cfg),
+            "config": self.cfg.portable(),
             "agent": self.agent.state_dict(),
             "intervention": self.intervention.state_dict(),
             "dose": self.dose.state_dict(),

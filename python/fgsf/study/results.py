@@ -6,13 +6,15 @@ in progress and kept apart, so a table or a curve never mixes partial runs with 
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from fgsf.rl import layout, methods
+from fgsf.rl import layout, methods, provenance
 from fgsf.rl.config import TrainConfig
 from fgsf.rl.metrics import read_metrics, training_rows
 from fgsf.study.spec import RUNS
@@ -39,6 +41,7 @@ class RunRecord:
     config: TrainConfig
     metrics: dict[str, np.ndarray]
     finished: bool
+    provenance: list[dict[str, Any]] = field(default_factory=list)  # fgsf.rl.provenance
 
     @property
     def last_step(self) -> int:
@@ -67,15 +70,14 @@ def load_study_dir(root: Path) -> list[RunRecord]:
         )
     records = []
     for run_dir in paths:
+        out = layout.out_of(run_dir)
         cfg = TrainConfig.from_json((run_dir / layout.CONFIG).read_text())
+        cfg = dataclasses.replace(cfg, out=str(out))
         metrics_path = run_dir / layout.METRICS
         metrics = read_metrics(metrics_path) if metrics_path.exists() else {}
         metrics = training_rows(metrics)  # the curves are over environment steps
-        records.append(
-            RunRecord(
-                layout.out_of(run_dir).name, cfg, metrics, layout.finished(run_dir, cfg.steps)
-            )
-        )
+        finished = layout.finished(run_dir, cfg.steps)
+        records.append(RunRecord(out.name, cfg, metrics, finished, provenance.read(run_dir)))
     return records
 
 

@@ -143,6 +143,36 @@ def _high_rr_arms() -> tuple[Arm, ...]:
     )
 
 
+# The selective study: Fisher-guided Shrink & Perturb against uniform S&P at equal dose, on
+# the dose study's protocol; S&P acts as there (at the last priming update, and 10,000 updates
+# later). The controls at Ash & Adams's (0.4, 0.1) only.
+SELECTIVE_SHRINKS = ((0.4, 0.1), (0.8, 0.2))
+
+
+def _fisher_sp_arm(
+    alpha: float, perturb: float, base: dict[str, Any], select: str = "fisher"
+) -> Arm:
+    settings = {**base, "sp_alpha": alpha, "sp_perturb": perturb, "sp_every": PRIME_UPDATES}
+    label = f"fsp={alpha},{perturb}" + ("" if select == "fisher" else f",{select}")
+    return Arm(label, ("fisher-sp",), {**settings, "sp_select": select})
+
+
+def _selective_arms() -> tuple[Arm, ...]:
+    """The anchors first, then uniform and Fisher-selective S&P at each strength, then the
+    controls: 24 runs beside the grid's primed SAC."""
+    primed = {"prime_updates": PRIME_UPDATES}
+    return (
+        Arm("prime_updates=0", ("sac",), {"prime_updates": 0}),
+        Arm("reset", ("reset",), primed),
+        *(
+            arm
+            for a, p in SELECTIVE_SHRINKS
+            for arm in (_sp_arm(a, p, PRIME_UPDATES, primed), _fisher_sp_arm(a, p, primed))
+        ),
+        *(_fisher_sp_arm(0.4, 0.1, primed, select) for select in ("inverse", "shuffled")),
+    )
+
+
 # A variant's runs live under STUDY/runs/VARIANT, in the fgsf train layout (fgsf.rl.layout).
 RUNS = "runs"
 # The run's identity comes from the study's axes, not from overrides.
@@ -380,6 +410,20 @@ BUILTIN: dict[str, Study] = {
         "isotropic noise of its energy, and both with --scrub-shrink at three; Shrink & "
         "Perturb at three (α, p); ReDo at τ 0.025 and 0.1; a reset; primed and unprimed SAC; "
         "in two parts (the shrink arms second)",
+    ),
+    "selective": Study(
+        "selective",
+        ("sac",),
+        ("cartpole-balance",),
+        seeds=(0, 1, 2),
+        steps=15_000,
+        grid={"prime_updates": (PRIME_UPDATES,)},
+        overrides=PRIMING,
+        arms=_selective_arms(),
+        description="Fisher-guided Shrink & Perturb (fisher-sp) against uniform S&P at "
+        "(0.4, 0.1) and (0.8, 0.2) on primed agents (the dose study's protocol), with the "
+        "inverse and shuffled selections as controls; primed and unprimed SAC and a reset "
+        "as anchors",
     ),
     "high-rr": Study(
         "high-rr",

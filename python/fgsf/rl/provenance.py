@@ -1,0 +1,109 @@
+"""What made a run: the code, the libraries and the machine, in the run's ``provenance.json``.
+
+A run records one entry when it starts and one more each time it is resumed (``from_step``
+says where that part began), so a run resumed by other code, or on another CPU, says so.
+The git commit is that of the checkout the ``fgsf`` package is imported from (an editable
+install), with ``dirty`` when its code differs from the commit; an installed wheel has none.
+Nothing here is a path of the machine.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import subprocess
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from fgsf.rl import layout
+
+__all__ = ["collect", "read", "record", "signature"]
+
+# The files of a checkout that make the code (results/ and docs/ do not).
+CODE = ("python", "rust", "Cargo.toml", "Cargo.lock", "pyproject.toml")
+
+
+def _version(package: str) -> str | None:
+    try:
+        return metadata.version(package)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def _git(root: Path, *args: str) -> str | None:
+    try:
+        done = subprocess.run(
+            ["git", "-C", str(root), *args], capture_output=True, text=True, timeout=10
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return done.stdout.strip() if done.returncode == 0 else None
+
+
+def _checkout() -> dict[str, Any]:
+    """The commit of the checkout whose ``python/fgsf`` is the imported package, if any."""
+    package = Path(__file__).resolve().parents[1]
+    top = _git(package, "rev-parse", "--show-toplevel")
+    if top is None or (Path(top) / "python" / "fgsf").resolve() != package:
+        return {"commit": None, "dirty": None}
+    changed = _git(Path(top), "status", "--porcelain", "--untracked-files=no", "--", *CODE)
+    return {"commit": _git(Path(top), "rev-parse", "HEAD"), "dirty": bool(changed)}
+
+
+def _cpu() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def collect() -> dict[str, Any]:
+    """This process's code, libraries and machine."""
+    return {
+        "fgsf": _version("fgsf"),
+        **_checkout(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "mujoco": _version("mujoco"),
+        "dm_control": _version("dm-control"),
+        "cpu": _cpu(),
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "torch_threads": torch.get_num_threads(),
+        "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
+    }
+
+
+def read(run_dir: Path) -> list[dict[str, Any]]:
+    """The run's entries, oldest first ([] for a run made before fgsf recorded them)."""
+    path = run_dir / layout.PROVENANCE
+    return list(json.loads(path.read_text())) if path.exists() else []
+
+
+def record(run_dir: Path, from_step: int) -> None:
+    """Appends this process's entry for the part of the run that starts at ``from_step``."""
+    entries = read(run_dir) + [{"from_step": from_step, **collect()}]
+    path = run_dir / layout.PROVENANCE
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(entries, indent=2))
+    tmp.replace(path)
+
+
+def signature(entry: dict[str, Any]) -> tuple[str, str]:
+    """``(code, machine)`` of an entry, as a report lists them: the fgsf version with its
+    commit (``+dirty`` where changed), and the CPU with torch's capability on it."""
+    commit = entry.get("commit")
+    code = f"fgsf {entry.get('fgsf')}"
+    if commit:
+        code += f" @ {commit[:10]}{'+dirty' if entry.get('dirty') else ''}"
+    machine = f"{entry.get('cpu')} ({entry.get('cpu_capability')})"
+    if entry.get("cuda"):
+        machine += f", {entry['cuda']}"
+    return code, machine
