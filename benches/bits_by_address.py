@@ -24,6 +24,7 @@ import torch.nn.functional as F
 import fgsf
 
 OUT, IN = 256, 67  # a hidden layer fed by a locomotion task's observation and action
+CRITIC = 2 * (IN * OUT + OUT + OUT * OUT + OUT + OUT + 1)  # a twin critic's parameters
 
 
 def _cpu() -> str:
@@ -48,7 +49,7 @@ def _ops() -> dict[str, tuple[Callable[[torch.Tensor], torch.Tensor], torch.Tens
     b = torch.randn(OUT, generator=g)
     x = {n: torch.randn(n, IN, generator=g) for n in (1, 8, 64, 256)}
     delta = torch.randn(256, OUT, generator=g)
-    grad = torch.randn(OUT * IN, generator=g)
+    grad = torch.randn(CRITIC, generator=g)
     ops: dict[str, tuple[Callable[[torch.Tensor], torch.Tensor], torch.Tensor]] = {}
     for n, xs in x.items():
         ops[f"linear, batch {n}"] = (lambda w, xs=xs: F.linear(xs, w, b), w)

@@ -120,3 +120,34 @@ def test_refuses_mixed_or_empty_modules():
     mixed = nn.Sequential(nn.Linear(2, 2), nn.Linear(2, 2).double())
     with pytest.raises(ValueError, match="one dtype and device"):
         fgsf.flatten_parameters(mixed)
+
+
+def test_a_matrix_of_padded_rows_holds_the_parameters_block_by_block():
+    """Two equal heads in the rows of a [2, 24] buffer, 4 elements of padding after each: the
+    parameters and gradients are views there, vector() and editing() give them in order, and
+    the padding stays untouched."""
+    heads = nn.ModuleList([nn.Linear(3, 4), nn.Linear(3, 4)])  # 16 parameters a head
+    values = torch.cat([p.detach().reshape(-1) for p in heads.parameters()])
+    storage = torch.full((2, 20), -7.0)
+    flat = fgsf.flatten_parameters(heads, storage[:, :16])
+    assert torch.equal(flat.vector(), values) and flat.numel == 32
+    assert torch.equal(storage[:, 16:], torch.full((2, 4), -7.0))
+    assert heads[1].weight.data_ptr() == storage[1].data_ptr()
+    with flat.editing() as vector:
+        vector.mul_(2.0)
+    assert torch.equal(flat.vector(), 2 * values) and torch.equal(heads[1].bias, 2 * values[28:])
+    at = flat.index(torch.tensor([3, 17]))
+    assert torch.equal(flat.params[at], 2 * values[[3, 17]])
+    assert torch.equal(flat.params[flat.index(slice(28, 32))], heads[1].bias.detach())
+    with pytest.raises(RuntimeError):
+        with flat.editing() as vector:  # an error inside: nothing is written back
+            vector.zero_()
+            raise RuntimeError("stop")
+    assert torch.equal(flat.vector(), 2 * values)
+    (heads[0](torch.ones(1, 3)).sum() + heads[1](torch.ones(1, 3)).sum()).backward()
+    assert torch.equal(flat.grads[1, 12:], torch.ones(4))  # head 1's bias gradient, in place
+
+
+def test_a_parameter_across_two_rows_is_refused():
+    with pytest.raises(ValueError, match="straddle two of its rows"):
+        fgsf.flatten_parameters(nn.Linear(3, 4), torch.zeros(2, 8))

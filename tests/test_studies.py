@@ -61,6 +61,22 @@ def test_the_high_rr_study_runs_every_method_at_the_high_replay_ratio_but_its_re
     assert fgsf.lam == gaussian.lam and gaussian.noise_match == "fgsf"
 
 
+def test_the_selective_study_pairs_each_fisher_arm_with_uniform_sp(tmp_path: Path) -> None:
+    runs = {(r.variant, r.config.method): r.config for r in BUILTIN["selective"].runs(tmp_path)}
+    for a, p in ((0.4, 0.1), (0.8, 0.2)):
+        uniform, fisher = (
+            runs[(f"sp={a},{p}", "shrink-perturb")],
+            runs[(f"fsp={a},{p}", "fisher-sp")],
+        )
+        for cfg in (uniform, fisher):
+            assert (cfg.sp_alpha, cfg.sp_perturb, cfg.sp_every) == (a, p, 10_000)
+            assert cfg.prime_updates == 10_000 and cfg.steps == 15_000
+        assert fisher.sp_select == "fisher" and fisher.sp_power == -0.25
+    for select in ("inverse", "shuffled"):
+        assert runs[(f"fsp=0.4,0.1,{select}", "fisher-sp")].sp_select == select
+    assert runs[("prime_updates=0", "sac")].prime_updates == 0
+
+
 def test_builtin_studies_expand_to_the_thesis_grids(tmp_path: Path) -> None:
     sizes = {name: len(study.runs(tmp_path)) for name, study in BUILTIN.items()}
     # 11 tasks × 3 methods × 5 seeds; 2 tasks × 2 targets × 5; 2 × 4 λ × 5; 2 × 2 RR × 3 × 5;
@@ -75,6 +91,7 @@ def test_builtin_studies_expand_to_the_thesis_grids(tmp_path: Path) -> None:
         "priming": 15,  # (3 primed methods + unprimed SAC + matched Gaussian) × 3 seeds
         "dose": 72,  # ((5 + 3 shrinking) λ × fgsf and its Gaussian + 3 S&P + 2 ReDo + 3) × 3
         "high-rr": 24,  # (SAC at RR 10 and 1, reset, S&P, ReDo, FGSF, 2 matched Gaussians) × 3
+        "selective": 27,  # (2 SAC, reset, 2 × (S&P, fisher-sp), inverse, shuffled) × 3
     }
     assert len(set(ELEVEN_TASKS)) == 11 and len({t.split("-")[0] for t in ELEVEN_TASKS}) == 11
     lam = BUILTIN["lambda"].runs(tmp_path)

@@ -98,10 +98,14 @@ class ShrinkPerturb(Intervention[ShrinkPerturbOptions]):
         if update_index % self.opts.sp_every:
             return []
         changed = targeted(agent, self.opts.sp_networks)
-        for net in changed.values():
-            shrink_perturb(net, self.opts.sp_alpha, fresh_weights(net), self.opts.sp_perturb)
+        self.apply(agent, changed)
         self.applied += 1
         return list(changed)
+
+    def apply(self, agent: Agent, changed: dict[str, Network[Any]]) -> None:
+        """One shrink and perturb of the ``changed`` networks, each toward its own draw."""
+        for net in changed.values():
+            shrink_perturb(net, self.opts.sp_alpha, fresh_weights(net), self.opts.sp_perturb)
 
     def metrics(self, step_sq: dict[str, float]) -> dict[str, float]:
         return {"sp_applied": self.applied}

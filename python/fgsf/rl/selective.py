@@ -33,10 +33,10 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
-from fgsf.rl.interventions import Fishers, targeted
+from fgsf.rl.networks import Network
 from fgsf.rl.options import at_least, positive, setting
 from fgsf.rl.plasticity import ShrinkPerturb, ShrinkPerturbOptions, fresh_weights, shrink_perturb
-from fgsf.rl.sac import Agent, UpdateResult
+from fgsf.rl.sac import Agent
 
 if TYPE_CHECKING:
     from fgsf.rl.config import TrainConfig
@@ -113,15 +113,11 @@ class FisherShrinkPerturb(ShrinkPerturb):
         super().__init__(cfg, opts)
         self.capped = float("nan")  # the fraction of s at s_max, at the last application
 
-    def after_update(
-        self, agent: Agent, result: UpdateResult, fishers: Fishers, update_index: int
-    ) -> list[str]:
-        if update_index % self.opts.sp_every:
-            return []
-        changed = targeted(agent, self.opts.sp_networks)
+    def apply(self, agent: Agent, changed: dict[str, Network[Any]]) -> None:
         drawn = {name: fresh_weights(net) for name, net in changed.items()}  # as S&P draws
         batch = self.sample(self.opts.sp_fisher_batch)
-        measured = dict(zip(("critic", "actor"), agent.fisher(batch), strict=True))
+        with torch.enable_grad():  # the per-sample gradients (S&P acts under no_grad)
+            measured = dict(zip(("critic", "actor"), agent.fisher(batch), strict=True))
         alpha, p = self.opts.sp_alpha, self.opts.sp_perturb
         cap, capped, total = s_max(self.opts), 0, 0
         for name, net in changed.items():
@@ -130,9 +126,7 @@ class FisherShrinkPerturb(ShrinkPerturb):
             shrink_perturb(net, shrink, s * drawn[name], p)
             capped += int((s >= cap * (1 - 1e-6)).sum())
             total += s.numel()
-        self.applied += 1
         self.capped = capped / total
-        return list(changed)
 
     def metrics(self, step_sq: dict[str, float]) -> dict[str, float]:
         return {**super().metrics(step_sq), "sp_capped": self.capped}

@@ -338,6 +338,22 @@ def identity(cfg: TrainConfig) -> dict[str, Any]:
     return d
 
 
+def _primed_study(name: str, arms: tuple[Arm, ...], description: str) -> Study:
+    """A study on the dose study's protocol: primed SAC on cartpole-balance as the grid, the
+    priming protocol, 15,000 steps, 3 seeds, and ``arms`` beside it."""
+    return Study(
+        name,
+        ("sac",),
+        ("cartpole-balance",),
+        seeds=(0, 1, 2),
+        steps=15_000,
+        grid={"prime_updates": (PRIME_UPDATES,)},
+        overrides=PRIMING,
+        arms=arms,
+        description=description,
+    )
+
+
 BUILTIN: dict[str, Study] = {
     "baseline": Study(
         "baseline",
@@ -396,31 +412,19 @@ BUILTIN: dict[str, Study] = {
         "right after learning starts, then SAC, a reset, FGSF and FGSF-matched "
         "Gaussian noise, against unprimed SAC; sized for two cores",
     ),
-    "dose": Study(
+    "dose": _primed_study(
         "dose",
-        ("sac",),
-        ("cartpole-balance",),
-        seeds=(0, 1, 2),
-        steps=15_000,
-        grid={"prime_updates": (PRIME_UPDATES,)},
-        overrides=PRIMING,
-        arms=_dose_arms(),
-        description="FGSF against the field's forgetting methods on primed agents, dose by "
+        _dose_arms(),
+        "FGSF against the field's forgetting methods on primed agents, dose by "
         "dose (the priming study's protocol, 15,000 steps): FGSF at five λ, each with "
         "isotropic noise of its energy, and both with --scrub-shrink at three; Shrink & "
         "Perturb at three (α, p); ReDo at τ 0.025 and 0.1; a reset; primed and unprimed SAC; "
         "in two parts (the shrink arms second)",
     ),
-    "selective": Study(
+    "selective": _primed_study(
         "selective",
-        ("sac",),
-        ("cartpole-balance",),
-        seeds=(0, 1, 2),
-        steps=15_000,
-        grid={"prime_updates": (PRIME_UPDATES,)},
-        overrides=PRIMING,
-        arms=_selective_arms(),
-        description="Fisher-guided Shrink & Perturb (fisher-sp) against uniform S&P at "
+        _selective_arms(),
+        "Fisher-guided Shrink & Perturb (fisher-sp) against uniform S&P at "
         "(0.4, 0.1) and (0.8, 0.2) on primed agents (the dose study's protocol), with the "
         "inverse and shuffled selections as controls; primed and unprimed SAC and a reset "
         "as anchors",
