@@ -10,7 +10,15 @@ import pytest
 
 from conftest import TINY
 from fgsf.study.estimate import estimate
-from fgsf.study.spec import BUILTIN, ELEVEN_TASKS, RUN_AXES, Study, identity, load_study
+from fgsf.study.spec import (
+    BUILTIN,
+    ELEVEN_TASKS,
+    RUN_AXES,
+    Arm,
+    Study,
+    identity,
+    load_study,
+)
 
 SETTINGS = {k: v for k, v in TINY.items() if k not in RUN_AXES}
 
@@ -263,3 +271,56 @@ def test_bad_arms_are_refused_with_their_label(tmp_path: Path) -> None:
     bad.write_text('methods = ["fgsf"]\ntasks = ["cartpole-balance"]\n[[arms]]\nlabel = "x"\n')
     with pytest.raises(ValueError, match="each \\[\\[arms\\]\\] has a label, methods"):
         load_study(str(bad))
+
+
+def _parted(tmp_path: Path) -> Study:
+    return Study(
+        "p",
+        ("sac", "fgsf"),
+        ("cartpole-balance", "walker-walk"),
+        seeds=(0, 1),
+        steps=2000,
+        overrides=SETTINGS,
+        arms=(Arm("lam=5e-06", ("fgsf",), {"lam": 5e-6}, tasks=("walker-walk",)),),
+        parts=(("default/walker-walk/*",), ("default/*/fgsf/*", "lam=*")),
+    )
+
+
+def test_parts_take_their_runs_in_order_and_an_arm_its_own_tasks(tmp_path: Path) -> None:
+    study = _parted(tmp_path)
+    runs = study.runs(tmp_path)
+    arm = [r for r in runs if r.variant == "lam=5e-06"]
+    assert {r.config.task for r in arm} == {"walker-walk"} and len(arm) == 2
+    parts = {r.name: study.part_of(r) for r in runs}
+    assert parts["default/walker-walk/fgsf/seed0"] == 1  # the first part that names it
+    assert parts["default/cartpole-balance/fgsf/seed1"] == 2
+    assert parts["lam=5e-06/walker-walk/fgsf/seed0"] == 2
+    assert parts["default/cartpole-balance/sac/seed0"] == 3  # named by no part: the last
+    assert sorted(parts.values()).count(1) == 4 and sorted(parts.values()).count(2) == 4
+    with pytest.raises(ValueError, match=r"tasks \['hopper-hop'\] are not the study's"):
+        bad = Arm("x", ("sac",), tasks=("hopper-hop",))
+        dataclasses.replace(study, arms=(bad,)).runs(tmp_path)
+
+
+def test_a_study_file_takes_parts_and_arm_tasks(tmp_path: Path) -> None:
+    path = tmp_path / "p.toml"
+    path.write_text(
+        'methods = ["sac"]\ntasks = ["cartpole-balance", "walker-walk"]\nseeds = 1\n'
+        'parts = [["arm/*"]]\n'
+        '[[arms]]\nlabel = "arm"\nmethods = ["fgsf"]\ntasks = ["walker-walk"]\n'
+    )
+    study = load_study(str(path))
+    assert study.arms[0].tasks == ("walker-walk",) and study.parts == (("arm/*",),)
+    assert [study.part_of(r) for r in study.runs(tmp_path)] == [2, 2, 1]
+
+
+def test_the_estimate_counts_a_methods_own_work(tmp_path: Path) -> None:
+    """FGSF's scrubs and Fisher tapes make its update dearer than SAC's, and a study's
+    dry-run prices it so: a scrub every update costs more than one every 10."""
+    base = {**SETTINGS, "learning_starts": 1000, "hidden": (64, 64), "batch_size": 64}
+    study = Study("t", ("sac", "fgsf"), ("cartpole-balance",), seeds=(0,), steps=3000,
+                  overrides=base, arms=(Arm("every", ("fgsf",), {"scrub_every": 1}),))  # fmt: skip
+    sac, fgsf, every = study.runs(tmp_path)
+    costs = estimate([sac, fgsf, every], {})
+    assert costs[sac.name].seconds < costs[every.name].seconds
+    assert costs[fgsf.name].seconds < costs[every.name].seconds

@@ -213,6 +213,12 @@ def _study_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     p.add_argument("--seeds", type=int, metavar="N", help="seeds 0..N-1 (default: the study's, 5)")
     p.add_argument("--steps", type=int, metavar="N", help="environment steps per run (default 1e6)")
     p.add_argument(
+        "--part",
+        type=int,
+        metavar="N",
+        help="only the runs of the study's part N (--dry-run lists every part's time)",
+    )
+    p.add_argument(
         "--dry-run",
         action="store_true",
         help="list the runs with their state, estimated time and memory; run nothing",
@@ -265,7 +271,7 @@ def _study(args: argparse.Namespace) -> int:
         for run in runs:
             runner.inspect(run)  # a directory holding another run is refused before any start
         if args.dry_run:
-            _dry_run(runs, args)
+            _dry_run(study, runs, args)
             return 0
         lock = DirectoryLock(args.out, "study directory")  # one study process per --out
         backend = _backend(args, threads)
@@ -315,7 +321,16 @@ def _study_runs(args: argparse.Namespace) -> tuple[Study, list[Run], int]:
         raise ValueError(f"--retries must be >= 0, got {args.retries}")
     if args.ensemble < 1:
         raise ValueError(f"--ensemble must be >= 1, got {args.ensemble}")
-    return study, plan(study, args.out, None if "torch_threads" in overrides else threads), threads
+    runs = plan(study, args.out, None if "torch_threads" in overrides else threads)
+    if args.part is not None:
+        last = len(study.parts) + 1
+        if not study.parts or not 1 <= args.part <= last:
+            raise ValueError(
+                f"--part {args.part}: study {study.name!r} has "
+                + (f"parts 1 to {last}" if study.parts else "no parts")
+            )
+        runs = [r for r in runs if study.part_of(r) == args.part]
+    return study, runs, threads
 
 
 def _backend(args: argparse.Namespace, threads: int) -> Backend:
@@ -326,7 +341,7 @@ def _backend(args: argparse.Namespace, threads: int) -> Backend:
     return runner.LocalBackend(args.workers or runner.usable_cpus(), threads)
 
 
-def _dry_run(runs: list[Run], args: argparse.Namespace) -> None:
+def _dry_run(study: Study, runs: list[Run], args: argparse.Namespace) -> None:
     from fgsf.study import runner
     from fgsf.study.estimate import estimate
 
@@ -344,17 +359,20 @@ def _dry_run(runs: list[Run], args: argparse.Namespace) -> None:
             f"{r.name:<{width}}  {state:<16}  {_hours(c.seconds) if c else '-':>9}  "
             f"{f'{c.bytes / 2**30:.2f} GB' if c else '-':>8}"
         )
-    total = sum(c.seconds for c in costs.values())
     slots = args.workers or runner.usable_cpus() if args.backend == "local" else None
-    print(
-        f"{len(runs)} runs, {len(costs)} to do: {_hours(total)} of run time"
-        + (
-            f", about {_hours(total / min(slots, max(1, len(costs))))} on {slots} workers"
-            if slots
-            else ""
-        )
-        + " (measured here on the CPU; see fgsf.study.estimate)"
-    )
+
+    def total(what: str, chosen: list[Run]) -> str:
+        left = [costs[r.name].seconds for r in chosen if r.name in costs]
+        line = f"{what}: {len(chosen)} runs, {len(left)} to do: {_hours(sum(left))} of run time"
+        if slots:
+            wall = sum(left) / min(slots, max(1, len(left)))
+            line += f", about {_hours(wall)} on {slots} workers"
+        return line
+
+    if study.parts:
+        for number in sorted({study.part_of(r) for r in runs}):
+            print(total(f"part {number}", [r for r in runs if study.part_of(r) == number]))
+    print(total("all", runs) + " (measured here on the CPU; see fgsf.study.estimate)")
     if args.ensemble > 1:
         jobs = runner.pack(runs, args.ensemble)
         packs = [j for j in jobs if isinstance(j, runner.Pack)]

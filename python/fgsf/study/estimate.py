@@ -1,23 +1,27 @@
 """What a study will cost, measured on this machine before it runs (``fgsf study --dry-run``).
 
 For every distinct (task, network, batch, threads) the real parts are timed for a moment:
-200 environment steps, 50 policy actions and 5 SAC updates. A run's time is then
+200 environment steps, 50 policy actions; and for every distinct method with its settings, a
+cycle of 20 SAC updates with what the method adds to each (the Fisher tapes it asks for, its
+``after_update``: FGSF's scrubs every 10 updates, say). A run's time is then
 
     steps · (t_env + t_act) + (updates + priming updates) · t_update
         + evaluations · episodes · T · (t_env + t_act)
 
 with T the task's episode length (a run stopped at the priming step counts all its priming
-updates as left). FGSF's Fisher passes and the diagnostics add a few percent on top
-(benches/README.md). Memory is the replay buffer's filled part (numpy touches its pages only
-as it fills) plus the process's own footprint (PyTorch, MuJoCo, networks), measured at about
-0.75 GB here.
+updates as left). The diagnostics of a metrics row add about 1% on top (benches/README.md,
+"What a run costs", where this is checked against trained runs). Memory is the replay buffer's
+filled part (numpy touches its pages only as it fills) plus the process's own footprint
+(PyTorch, MuJoCo, networks), measured at about 0.75 GB here.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -39,12 +43,18 @@ class Cost:
 class _Unit:
     env: float
     act: float
-    update: float
     episode_length: int
     transition_bytes: int
+    obs_dim: int
+    act_dim: int
 
 
-def _measure(cfg: TrainConfig) -> _Unit:
+# Updates timed per method: two of FGSF's scrub cycles (every 10), after one warm-up update.
+UPDATES = 20
+
+
+def _environment(cfg: TrainConfig) -> tuple[_Unit, Any]:
+    """The task's step and the policy's action, timed; and a replay buffer of 200 steps."""
     import torch
 
     from fgsf.rl.envs import DMCEnv
@@ -68,30 +78,59 @@ def _measure(cfg: TrainConfig) -> _Unit:
     for _ in range(50):
         agent.act(obs, deterministic=False)
     t_act = (time.perf_counter() - t0) / 50
-    agent.update(buffer.sample(cfg.batch_size, rng, agent.device), update_target=True)  # warm-up
-    t0 = time.perf_counter()
-    for _ in range(5):
-        agent.update(buffer.sample(cfg.batch_size, rng, agent.device), update_target=True)
-    t_update = (time.perf_counter() - t0) / 5
-    return _Unit(
+    unit = _Unit(
         t_env,
         t_act,
-        t_update,
         env.episode_length,
         ReplayBuffer.bytes_per_transition(env.obs_dim, env.act_dim),
+        env.obs_dim,
+        env.act_dim,
     )
+    return unit, buffer
+
+
+def _update(cfg: TrainConfig, unit: _Unit, buffer: Any) -> float:
+    """One update of ``cfg``'s method, timed over :data:`UPDATES`: SAC's step with the Fisher
+    tapes the method asks for, then the method's own work after it."""
+    import torch
+
+    from fgsf.rl.methods import make_intervention
+    from fgsf.rl.sac import SAC
+
+    torch.set_num_threads(cfg.torch_threads)
+    rng, device = np.random.default_rng(1), torch.device("cpu")
+    agent = SAC(unit.obs_dim, unit.act_dim, cfg.agent_config(), device)
+    method = make_intervention(cfg)
+    method.bind(lambda size: buffer.sample(size, rng, device))
+
+    def update(i: int) -> None:
+        ask = method.wants_fisher(i)
+        batch = buffer.sample(cfg.batch_size, rng, device)
+        result = agent.update(batch, update_target=True, fisher=ask)
+        method.after_update(agent, result, method.fisher(agent, result), i)
+
+    update(0)  # a warm-up at an index every periodic method acts on: first calls cost more
+    t0 = time.perf_counter()
+    for i in range(1, UPDATES + 1):
+        update(i)
+    return (time.perf_counter() - t0) / UPDATES
 
 
 def estimate(runs: list[Run], done_steps: dict[str, int]) -> dict[str, Cost]:
     """Remaining time and peak memory of each run, from ``done_steps`` already trained."""
-    units: dict[tuple[object, ...], _Unit] = {}
+    units: dict[tuple[object, ...], tuple[_Unit, Any]] = {}
+    updates: dict[tuple[object, ...], float] = {}
     costs = {}
     for run in runs:
         cfg = run.config
         key = (cfg.task, cfg.hidden, cfg.batch_size, cfg.torch_threads)
         if key not in units:
-            units[key] = _measure(dataclasses.replace(cfg, method="sac"))
-        u = units[key]
+            units[key] = _environment(dataclasses.replace(cfg, method="sac"))
+        u, buffer = units[key]
+        method = (*key, cfg.method, json.dumps(cfg.options, sort_keys=True), cfg.fisher)
+        if method not in updates:
+            updates[method] = _update(cfg, u, buffer)
+        t_update = updates[method]
         start = done_steps.get(run.name, 0)
         steps = cfg.steps - start
         learning = max(0, cfg.steps - max(start, cfg.learning_starts))
@@ -99,8 +138,8 @@ def estimate(runs: list[Run], done_steps: dict[str, int]) -> dict[str, Cost]:
         priming = cfg.prime_updates if start <= cfg.learning_starts else 0
         seconds = (
             steps * u.env
-            + learning * (u.act + cfg.replay_ratio * u.update)
-            + priming * u.update
+            + learning * (u.act + cfg.replay_ratio * t_update)
+            + priming * t_update
             + evals * cfg.eval_episodes * u.episode_length * (u.env + u.act)
         )
         costs[run.name] = Cost(

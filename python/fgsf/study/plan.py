@@ -29,6 +29,12 @@ def narrow(
     study = dataclasses.replace(study, overrides=dict(study.overrides), grid=dict(study.grid))
     if tasks:
         study.tasks = tuple(tasks)
+        kept = []
+        for arm in study.arms:  # an arm of chosen tasks keeps those that remain, if any
+            left = tuple(t for t in arm.tasks if t in tasks)
+            if left or not arm.tasks:
+                kept.append(dataclasses.replace(arm, tasks=left))
+        study.arms = tuple(kept)
     if methods:
         study.methods = tuple(methods)
         arms = [

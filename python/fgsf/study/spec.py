@@ -28,6 +28,7 @@ so on. Each run directory is the only record of its run.
 from __future__ import annotations
 
 import dataclasses
+import fnmatch
 import itertools
 import json
 import tomllib
@@ -158,18 +159,26 @@ def _fisher_sp_arm(
 
 
 def _selective_arms() -> tuple[Arm, ...]:
-    """The anchors first, then uniform and Fisher-selective S&P at each strength, then the
-    controls: 24 runs beside the grid's primed SAC."""
+    """24 runs beside the grid's primed SAC, in the order they answer the question: uniform
+    and Fisher-selective S&P at (0.4, 0.1) with the controls, then both at (0.8, 0.2), then the
+    anchors the dose study measured already (unprimed SAC, a reset)."""
     primed = {"prime_updates": PRIME_UPDATES}
     return (
-        Arm("prime_updates=0", ("sac",), {"prime_updates": 0}),
-        Arm("reset", ("reset",), primed),
         *(
             arm
             for a, p in SELECTIVE_SHRINKS
-            for arm in (_sp_arm(a, p, PRIME_UPDATES, primed), _fisher_sp_arm(a, p, primed))
+            for arm in (
+                _sp_arm(a, p, PRIME_UPDATES, primed),
+                _fisher_sp_arm(a, p, primed),
+                *(
+                    _fisher_sp_arm(a, p, primed, select)
+                    for select in ("shuffled", "inverse")
+                    if (a, p) == SELECTIVE_SHRINKS[0]
+                ),
+            )
         ),
-        *(_fisher_sp_arm(0.4, 0.1, primed, select) for select in ("inverse", "shuffled")),
+        Arm("prime_updates=0", ("sac",), {"prime_updates": 0}),
+        Arm("reset", ("reset",), primed),
     )
 
 
@@ -201,11 +210,13 @@ class Run:
 @dataclass(frozen=True)
 class Arm:
     """A variant outside the grid: ``methods`` with ``settings`` on top of the overrides, on
-    every task and seed (e.g. the noise study's Gaussian noise matched to FGSF's energy)."""
+    every seed and every task of the study, or those of ``tasks`` (e.g. the noise study's
+    Gaussian noise matched to FGSF's energy)."""
 
     label: str
     methods: tuple[str, ...]
     settings: dict[str, Any] = field(default_factory=dict)
+    tasks: tuple[str, ...] = ()
 
 
 @dataclass
@@ -221,6 +232,10 @@ class Study:
     grid: dict[str, tuple[Any, ...]] = field(default_factory=dict)
     arms: tuple[Arm, ...] = ()
     description: str = ""
+    # Parts run one after the other (fgsf study --part N): part N holds the runs whose name
+    # (VARIANT/TASK/METHOD/seedN) matches one of its fnmatch patterns and no earlier part's;
+    # the runs no part names come last, as one more part.
+    parts: tuple[tuple[str, ...], ...] = ()
 
     def validate(self) -> None:
         """Raises ``ValueError`` naming every bad axis (values are checked per run later)."""
@@ -244,6 +259,12 @@ class Study:
                 problems.append(
                     f"arm {arm.label!r}: methods must be among the registered "
                     f"methods ({', '.join(registry.names())}), got {list(arm.methods)}"
+                )
+        for arm in self.arms:
+            if set(arm.tasks) - set(self.tasks):
+                problems.append(
+                    f"arm {arm.label!r}: tasks {sorted(set(arm.tasks) - set(self.tasks))} "
+                    "are not the study's"
                 )
         labels = [a.label for a in self.arms]
         if len(set(labels)) != len(labels) or set(labels) & {v for v, _ in self.variants()}:
@@ -281,10 +302,12 @@ class Study:
         """Every run, variant-major then task, method, seed; each config validated."""
         self.validate()
         runs, problems = [], []
-        variants = [(label, settings, self.methods) for label, settings in self.variants()]
-        variants += [(a.label, a.settings, a.methods) for a in self.arms]
-        for label, settings, methods in variants:
-            for task, method, seed in itertools.product(self.tasks, methods, self.seeds):
+        variants = [
+            (label, settings, self.methods, self.tasks) for label, settings in self.variants()
+        ]
+        variants += [(a.label, a.settings, a.methods, a.tasks or self.tasks) for a in self.arms]
+        for label, settings, methods, tasks in variants:
+            for task, method, seed in itertools.product(tasks, methods, self.seeds):
                 values = {
                     **self.overrides,
                     **settings,
@@ -304,6 +327,13 @@ class Study:
         if problems:
             raise ValueError(f"study {self.name!r} has invalid runs:\n" + "\n".join(problems))
         return runs
+
+    def part_of(self, run: Run) -> int:
+        """The part (1, 2, …) ``run`` belongs to; 1 in a study without parts."""
+        for number, patterns in enumerate(self.parts, 1):
+            if any(fnmatch.fnmatchcase(run.name, p) for p in patterns):
+                return number
+        return len(self.parts) + 1
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=2)
@@ -483,6 +513,7 @@ def load_study(name_or_path: str) -> Study:
         "grid",
         "arms",
         "description",
+        "parts",
     }
     unknown = sorted(set(data) - allowed)
     if unknown:
@@ -498,10 +529,17 @@ def load_study(name_or_path: str) -> Study:
     if not isinstance(arms, list) or not all(
         isinstance(a, dict)
         and {"label", "methods"} <= set(a)
-        and set(a) <= {"label", "methods", "settings"}
+        and set(a) <= {"label", "methods", "settings", "tasks"}
         for a in arms
     ):
-        raise ValueError(f"{path}: each [[arms]] has a label, methods and optional settings")
+        raise ValueError(
+            f"{path}: each [[arms]] has a label, methods and optional settings and tasks"
+        )
+    parts = data.get("parts", [])
+    if not isinstance(parts, list) or not all(
+        isinstance(p, list) and all(isinstance(x, str) for x in p) for p in parts
+    ):
+        raise ValueError(f"{path}: parts is a list of lists of run-name patterns")
     return Study(
         name=str(data.get("name", path.stem)),
         methods=tuple(data["methods"]),
@@ -511,7 +549,14 @@ def load_study(name_or_path: str) -> Study:
         overrides=dict(data.get("overrides", {})),
         grid={k: tuple(v) for k, v in grid.items()},
         arms=tuple(
-            Arm(str(a["label"]), tuple(a["methods"]), dict(a.get("settings", {}))) for a in arms
+            Arm(
+                str(a["label"]),
+                tuple(a["methods"]),
+                dict(a.get("settings", {})),
+                tuple(a.get("tasks", ())),
+            )
+            for a in arms
         ),
         description=str(data.get("description", "")),
+        parts=tuple(tuple(p) for p in parts),
     )
