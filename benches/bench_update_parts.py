@@ -7,7 +7,10 @@ observations, 6 actions, 256 × 256, batch 256) at one member and one thread:
 - ``adam``: an Adam step of the critic's row by torch's fused kernel (``RowAdam.step``)
   against the elementwise formula (the path of a row with aged elements);
 - ``compile``: the batched critic's forward and backward eager against ``torch.compile``'s
-  (its compile time reported apart).
+  (its compile time reported apart);
+- ``layout``: one whole SAC update (``Learner.update``) with rows padded to 64-byte blocks
+  (``RowLayout``'s default) against the same rows without padding (``align=1``, the layout
+  before the padding), on the same batch.
 
     python benches/bench_update_parts.py [--reps 50] [--rounds 5]
 """
@@ -22,7 +25,9 @@ from collections.abc import Callable
 import torch
 
 from fgsf.rl.adam import RowAdam
-from fgsf.rl.networks import NetworkRows, TwinCritic, mlp
+from fgsf.rl.networks import Actor, NetworkRows, TwinCritic, mlp
+from fgsf.rl.replay import Batch
+from fgsf.rl.sac import NO_FISHER, Learner, SACConfig
 
 OBS, ACT, BATCH, HIDDEN = 24, 6, 256, (256, 256)
 CPU = torch.device("cpu")
@@ -41,6 +46,21 @@ def critic_rows() -> NetworkRows:
     with torch.no_grad():
         rows.params.normal_(0, 0.05)
     return rows
+
+
+def learner(align: int | None) -> Learner:
+    """A one-member learner on walker-walk's sizes; ``align`` replaces its rows' padding."""
+    cfg = SACConfig(hidden=HIDDEN)
+    sac = Learner(1, OBS, ACT, cfg, CPU)
+    if align is not None:
+        dims = (OBS, ACT, HIDDEN)
+        sac.actor = NetworkRows(Actor(*dims), 1, cfg.lr, target=False, heads=1, device=CPU,
+                                align=align)  # fmt: skip
+        sac.critic = NetworkRows(TwinCritic(*dims), 1, cfg.lr, target=True, heads=2,
+                                 device=CPU, align=align)  # fmt: skip
+    torch.manual_seed(0)
+    sac.member(0)
+    return sac
 
 
 def main() -> None:
@@ -75,6 +95,19 @@ def main() -> None:
         both = x.expand(2, -1, -1)
         torch.autograd.grad(compiled(rows.params, both, None).sum(), [rows.params])
 
+    g = torch.Generator().manual_seed(0)
+    batch = [
+        Batch(
+            torch.randn(BATCH, OBS, generator=g),
+            torch.rand(BATCH, ACT, generator=g) * 2 - 1,
+            torch.randn(BATCH, generator=g),
+            torch.randn(BATCH, OBS, generator=g),
+            torch.zeros(BATCH),
+        )
+    ]
+    padded, plain = learner(None), learner(1)
+    asks = [NO_FISHER]
+
     contenders = {
         ("twin critic", "one batched MLP"): batched,
         ("twin critic", "one MLP per critic"): per_head,
@@ -82,6 +115,8 @@ def main() -> None:
         ("adam", "elementwise formula"): lambda: aged.step(weights, grad),
         ("compile", "eager"): batched,
         ("compile", "torch.compile"): compiled_step,
+        ("layout", "padded rows"): lambda: padded.update(batch, asks, update_target=True),
+        ("layout", "no padding"): lambda: plain.update(batch, asks, update_target=True),
     }
     times: dict[tuple[str, str], list[float]] = {k: [] for k in contenders}
     for _ in range(args.rounds):

@@ -208,7 +208,7 @@ def test_a_reset_or_a_divergence_in_one_member_leaves_the_others_bit_identical(t
 
     def poison(agent, result, fishers, update_index):
         if update_index == 50:
-            agent.critic.flat.params[7] = float("nan")
+            agent.critic.layers[0].weight.data.view(-1)[7] = float("nan")
             return ["critic"]
         return []
 

@@ -137,16 +137,18 @@ class BatchTape:
 class RowLayout:
     """Where a member's parameters sit in its row of ``width`` elements: ``heads`` blocks of
     ``size`` parameters (``module.parameters()`` order, head by head), block h starting at
-    ``h · stride``, ``stride`` being ``size`` rounded up to :data:`ALIGN`. The padding after
-    each block is no parameter: it gets no gradient, so Adam leaves it zero, and
+    ``h · stride``, ``stride`` being ``size`` rounded up to ``align`` elements (:data:`ALIGN`;
+    1 is the layout without padding, which benches/bench_update_parts.py times beside it). The
+    padding after each block is no parameter: it gets no gradient, so Adam leaves it zero, and
     :meth:`member` and :meth:`gather` never show it."""
 
     heads: int
     size: int
+    align: int = ALIGN
 
     @property
     def stride(self) -> int:
-        return -(-self.size // ALIGN) * ALIGN
+        return -(-self.size // self.align) * self.align
 
     @property
     def width(self) -> int:
@@ -202,10 +204,11 @@ class NetworkRows:
         target: bool,
         heads: int,
         device: torch.device,
+        align: int = ALIGN,
     ) -> None:
         _, numel = parameter_offsets(template)
         self.members, self.heads = members, heads
-        self.layout = RowLayout(heads, numel // heads)
+        self.layout = RowLayout(heads, numel // heads, align)
         width = self.layout.width
         self.params = torch.zeros(members, width, device=device, requires_grad=True)
         self.target = torch.zeros(members, width, device=device) if target else None
