@@ -242,10 +242,10 @@ def test_the_docs_study_file_is_valid(tmp_path: Path) -> None:
     block = readme.split("```toml\n", 1)[1].split("```", 1)[0]
     (tmp_path / "readme.toml").write_text(block)
     runs = load_study(str(tmp_path / "readme.toml")).runs(tmp_path)
-    # fgsf × 2 tasks × 3 seeds × 2 λ, and the arm: gaussian × 2 tasks × 3 seeds.
-    assert len(runs) == 1 * 2 * 3 * 2 + 2 * 3 and {r.config.learning_starts for r in runs} == {2000}
+    # fgsf × 2 tasks × 3 seeds × 2 λ, and the arm: gaussian × its 1 task × 3 seeds.
+    assert len(runs) == 1 * 2 * 3 * 2 + 1 * 3 and {r.config.learning_starts for r in runs} == {2000}
     arm = [r for r in runs if r.variant == "matched"]
-    assert len(arm) == 6 and {
+    assert {r.config.task for r in arm} == {"walker-stand"} and len(arm) == 3 and {
         (r.config.method, r.config.options.get("noise_match")) for r in arm
     } == {("gaussian", "fgsf")}
 
