@@ -200,7 +200,9 @@ def _ensemble_command(job: Pack, log: Path) -> list[str]:
         if states[run.name] == "new" and run.dir.exists():
             shutil.rmtree(run.dir)  # no checkpoint: nothing a fresh start would not rewrite
     listing = log.with_suffix(".members.json")
-    listing.write_text(json.dumps([json.loads(r.config.to_json()) for r in members], indent=1))
+    # Whole configs, ``out`` too: a run's config.json leaves it out, a listing says where to train.
+    configs = [dataclasses.asdict(r.config) for r in members]
+    listing.write_text(json.dumps(configs, indent=1))
     return [sys.executable, "-m", "fgsf.cli", "ensemble", "--members", str(listing)]
 
 
