@@ -96,10 +96,8 @@ def test_without_the_plugin_its_method_is_unknown(tiny_config) -> None:
         timeout=120,
     )
     assert result.returncode == 2
-    assert (
-        "unknown method 'shrink'; registered: sac, reset, fgsf, gaussian, shrink-perturb, redo"
-        in result.stderr
-    )
+    registered = "sac, reset, fgsf, gaussian, shrink-perturb, fisher-sp, redo"
+    assert f"unknown method 'shrink'; registered: {registered}" in result.stderr
 
 
 def test_reset_and_fgsf_compose_in_one_run(tiny_config) -> None:

@@ -245,9 +245,12 @@ def test_the_docs_study_file_is_valid(tmp_path: Path) -> None:
     # fgsf × 2 tasks × 3 seeds × 2 λ, and the arm: gaussian × its 1 task × 3 seeds.
     assert len(runs) == 1 * 2 * 3 * 2 + 1 * 3 and {r.config.learning_starts for r in runs} == {2000}
     arm = [r for r in runs if r.variant == "matched"]
-    assert {r.config.task for r in arm} == {"walker-stand"} and len(arm) == 3 and {
-        (r.config.method, r.config.options.get("noise_match")) for r in arm
-    } == {("gaussian", "fgsf")}
+    assert (
+        {r.config.task for r in arm} == {"walker-stand"}
+        and len(arm) == 3
+        and {(r.config.method, r.config.options.get("noise_match")) for r in arm}
+        == {("gaussian", "fgsf")}
+    )
 
 
 def test_bad_arms_are_refused_with_their_label(tmp_path: Path) -> None:
