@@ -153,9 +153,11 @@ SELECTIVE_SHRINKS = ((0.4, 0.1), (0.8, 0.2))
 def _fisher_sp_arm(
     alpha: float, perturb: float, base: dict[str, Any], select: str = "fisher"
 ) -> Arm:
-    settings = {**base, "sp_alpha": alpha, "sp_perturb": perturb, "sp_every": PRIME_UPDATES}
-    label = f"fsp={alpha},{perturb}" + ("" if select == "fisher" else f",{select}")
-    return Arm(label, ("fisher-sp",), {**settings, "sp_select": select})
+    """The uniform S&P arm of the same (α, p) with each weight's strength chosen by ``select``:
+    every other setting is the uniform arm's."""
+    uniform = _sp_arm(alpha, perturb, PRIME_UPDATES, base)
+    label = "f" + uniform.label + ("" if select == "fisher" else f",{select}")
+    return Arm(label, ("fisher-sp",), {**uniform.settings, "sp_select": select})
 
 
 def _selective_arms() -> tuple[Arm, ...]:
