@@ -320,7 +320,9 @@ def test_a_study_file_takes_parts_and_arm_tasks(tmp_path: Path) -> None:
 def test_the_estimate_counts_a_methods_own_work(tmp_path: Path) -> None:
     """FGSF's scrubs and Fisher tapes make its update dearer than SAC's, and a study's
     dry-run prices it so: a scrub every update costs more than one every 10."""
-    base = {**SETTINGS, "learning_starts": 1000, "hidden": (64, 64), "batch_size": 64}
+    # At 256 × 256 a scrub with its Fisher tapes costs a large part of an update, so scrubbing
+    # every update is dearer than every 10 by far more than the timing noise of a loaded core.
+    base = {**SETTINGS, "learning_starts": 1000, "hidden": (256, 256), "batch_size": 256}
     study = Study("t", ("sac", "fgsf"), ("cartpole-balance",), seeds=(0,), steps=3000,
                   overrides=base, arms=(Arm("every", ("fgsf",), {"scrub_every": 1}),))  # fmt: skip
     sac, fgsf, every = study.runs(tmp_path)
