@@ -1,4 +1,4 @@
-"""Where fgsf plot marks resets."""
+"""Where fgsf plot marks resets, and which points of the dose figure share a line."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import matplotlib
 import numpy as np
 
 from fgsf.rl.config import TrainConfig
-from fgsf.study.plots import _markers
-from fgsf.study.results import RunRecord
+from fgsf.study.plots import _line_of, _markers
+from fgsf.study.results import Group, RunRecord
 
 
 def test_a_reset_is_marked_at_its_own_step_not_at_the_next_row() -> None:
@@ -25,3 +25,22 @@ def test_a_reset_is_marked_at_its_own_step_not_at_the_next_row() -> None:
     _markers(ax, [record])
     assert sorted(line.get_xdata()[0] for line in ax.get_lines()) == [100, 300, 600]
     plt.close("all")
+
+
+def test_the_dose_figure_gives_each_selection_and_the_shrink_a_line_of_its_own() -> None:
+    """fisher-sp's controls are other selections, not other doses: one line each, as FGSF
+    with the shrink; S&P at any (α, p) stays on its method's one line."""
+
+    def line(method: str, variant: str, **options: object) -> tuple[str, str]:
+        cfg = TrainConfig(method=method, **options)
+        return _line_of(
+            Group(variant, "cartpole-balance", method), [RunRecord(variant, cfg, {}, True)]
+        )
+
+    assert line("fisher-sp", "fsp=0.4,0.1") == ("fisher-sp", "fisher-sp")
+    assert line("fisher-sp", "fsp=0.8,0.2", sp_alpha=0.8) == ("fisher-sp", "fisher-sp")
+    assert line("fisher-sp", "x", sp_select="shuffled") == ("fisher-sp", "fisher-sp, shuffled")
+    assert line("fisher-sp", "x", sp_select="inverse") == ("fisher-sp", "fisher-sp, inverse")
+    assert line("fgsf", "lam=0.5,shrink", scrub_shrink=True) == ("fgsf", "fgsf, shrink")
+    assert line("fgsf", "lam=0.5") == ("fgsf", "fgsf")
+    assert line("shrink-perturb", "sp=0.18,0.1", sp_alpha=0.18) == ("shrink-perturb",) * 2

@@ -82,7 +82,32 @@ def test_the_selective_study_pairs_each_fisher_arm_with_uniform_sp(tmp_path: Pat
         assert fisher.sp_select == "fisher" and fisher.sp_power == -0.25
     for select in ("inverse", "shuffled"):
         assert runs[(f"fsp=0.4,0.1,{select}", "fisher-sp")].sp_select == select
+    for a in (0.31, 0.18):  # uniform S&P at the controls' doses: only α differs
+        assert runs[(f"sp={a},0.1", "shrink-perturb")].sp_every == 10_000
     assert runs[("prime_updates=0", "sac")].prime_updates == 0
+
+
+def test_the_thesis_study_keeps_the_thesis_settings_scaled_to_its_horizon(tmp_path: Path) -> None:
+    study = BUILTIN["thesis"]
+    runs = study.runs(tmp_path)
+    for r in runs:
+        c = r.config
+        assert (c.steps, c.replay_ratio, c.eval_every, c.eval_episodes) == (100_000, 1.0, 5000, 10)
+        if c.method == "reset":  # five segments, as 2×10^5 of the thesis's 10^6
+            assert c.steps // c.reset_every == 5
+        if c.method == "fgsf" and r.variant == "default":
+            assert (c.lam, c.scrub_every, c.scrub) == (5e-7, 10, "both")
+    variants = {(r.variant, r.config.method, r.config.task) for r in runs}
+    q = study.tasks[0]
+    thesis_noise = next(r.config for r in runs if r.variant == "thesis-noise")
+    assert (thesis_noise.noise_std, thesis_noise.noise_match) == (None, "none")  # N(0, 0.001 μ)
+    assert {v for v, _, t in variants if t != q} == {"default", "noise_match=fgsf"}
+    parts = [[r for r in runs if study.part_of(r) == n] for n in range(1, len(study.parts) + 2)]
+    assert [len(p) for p in parts] == [3, 6, 6, 6, 6, 6, 6]
+    assert {(r.config.method, r.config.task) for r in parts[0]} == {("sac", q)}
+    # The pilot's run of the chosen task is the study's SAC seed 0: copied in, it counts as done.
+    pilot = {r.config.task: r for r in BUILTIN["thesis-pilot"].runs(tmp_path)}
+    assert identity(pilot[q].config) == identity(parts[0][0].config)
 
 
 def test_builtin_studies_expand_to_the_thesis_grids(tmp_path: Path) -> None:
@@ -99,7 +124,11 @@ def test_builtin_studies_expand_to_the_thesis_grids(tmp_path: Path) -> None:
         "priming": 15,  # (3 primed methods + unprimed SAC + matched Gaussian) × 3 seeds
         "dose": 72,  # ((5 + 3 shrinking) λ × fgsf and its Gaussian + 3 S&P + 2 ReDo + 3) × 3
         "high-rr": 24,  # (SAC at RR 10 and 1, reset, S&P, ReDo, FGSF, 2 matched Gaussians) × 3
-        "selective": 27,  # (2 SAC, reset, 2 × (S&P, fisher-sp), inverse, shuffled) × 3
+        # (2 SAC, reset, 2 × (S&P, fisher-sp), inverse, shuffled, 2 dose-matched S&P) × 3
+        "selective": 33,
+        "thesis-pilot": 2,  # SAC on quadruped-walk and quadruped-run, one seed
+        # 2 tasks × (SAC, reset, FGSF, matched Gaussian) + 5 quadruped arms, × 3 seeds
+        "thesis": 39,
     }
     assert len(set(ELEVEN_TASKS)) == 11 and len({t.split("-")[0] for t in ELEVEN_TASKS}) == 11
     lam = BUILTIN["lambda"].runs(tmp_path)

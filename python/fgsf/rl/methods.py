@@ -246,7 +246,7 @@ register(
         "ours: Shrink & Perturb with a strength per weight from the diagonal Fisher, "
         "s ∝ (F/F̄)^power (--sp-select inverse, shuffled: the controls)",
         options=FisherSPOptions,
-        colour="#a6761d",
+        colour="#1f4e9e",  # dark blue: apart from SAC's gold, whose bands it sits in
         width=1.4,
         columns={
             "sp_applied": "shrink-and-perturbs so far",

@@ -347,14 +347,20 @@ def _plasticity_figure(
     return _save(figure, out, f"plasticity_{task}")
 
 
-# Settings that give a method's points a line of their own (FGSF with and without the shrink).
-LINE_SETTINGS = {"scrub_shrink": "shrink"}
+# Settings that give a method's points a line of their own, and what each adds to the line's
+# label where it is not the method's default: FGSF with the shrink; fisher-sp's controls (a
+# selection other than by the Fisher is another method, not another dose of it).
+LINE_SETTINGS: dict[str, Callable[[object], str | None]] = {
+    "scrub_shrink": lambda on: "shrink" if on else None,
+    "sp_select": lambda select: None if select in (None, "fisher") else str(select),
+}
 
 
 def _line_of(g: Group, runs: list[RunRecord]) -> tuple[str, str]:
     """(method, line label) of a group's point in the dose figure."""
-    on = [name for s, name in LINE_SETTINGS.items() if runs[0].config.options.get(s)]
-    return g.method, ", ".join([g.method, *on])
+    options = runs[0].config.options
+    on = [label(options.get(s)) for s, label in LINE_SETTINGS.items()]
+    return g.method, ", ".join([g.method, *(o for o in on if o)])
 
 
 def _dose_figure(
@@ -364,9 +370,10 @@ def _dose_figure(
     line per method through its variants in the order of their knob (a method that inflates
     the weights can move less per application at a larger knob); methods that act at most once
     a run (none, a reset when priming ends) are bands across. A method's points with a setting
-    of :data:`LINE_SETTINGS` (``scrub_shrink``) make a dashed line of their own; where one
-    method has several bands (SAC unprimed and primed, at replay ratio 1 and 10), that of its
-    smallest knob is dashed. Nothing unless some method acts more often."""
+    of :data:`LINE_SETTINGS` (``scrub_shrink``, ``sp_select``) make a line of their own,
+    dashed or dotted; where one method has several bands (SAC unprimed and primed, at replay
+    ratio 1 and 10), that of its smallest knob is dashed. Nothing unless some method acts
+    more often."""
     import matplotlib.pyplot as plt
 
     from fgsf.study.intervals import bootstrap_interval
@@ -409,7 +416,8 @@ def _dose_figure(
                 )
             elif x > 0:
                 lines.setdefault(_line_of(g, runs), []).append((x, area, g.variant))
-        for (method, line), points in lines.items():
+        for i, ((method, line), points) in enumerate(sorted(lines.items())):
+            rank = sum(m == method for m, _ in sorted(lines)[:i])  # its method's lines before it
             points.sort(key=lambda p: variant_key(p[2]))  # by the knob: dose need not follow it
             xs = [p[0] for p in points]
             ys = [p[1]["iqm"] for p in points]
@@ -426,7 +434,7 @@ def _dose_figure(
                 ms=4,
                 lw=1.4,
                 capsize=3,
-                ls="-" if line == method else "--",
+                ls=STYLES[rank % len(STYLES)],
                 label=line,
             )
             for x, area, variant in points:

@@ -148,6 +148,10 @@ def _high_rr_arms() -> tuple[Arm, ...]:
 # the dose study's protocol; S&P acts as there (at the last priming update, and 10,000 updates
 # later). The controls at Ash & Adams's (0.4, 0.1) only.
 SELECTIVE_SHRINKS = ((0.4, 0.1), (0.8, 0.2))
+# Uniform S&P at the doses of the (0.4, 0.1) controls, for comparisons at equal dose: a
+# uniform shrink moves the weights by about (1 − α)² of their norm per application, so these
+# α give the critic doses the first seeds measured, 0.48 (shuffled) and 0.68 (inverse).
+SELECTIVE_MATCHED = ((0.31, 0.1), (0.18, 0.1))
 
 
 def _fisher_sp_arm(
@@ -161,9 +165,10 @@ def _fisher_sp_arm(
 
 
 def _selective_arms() -> tuple[Arm, ...]:
-    """24 runs beside the grid's primed SAC, in the order they answer the question: uniform
-    and Fisher-selective S&P at (0.4, 0.1) with the controls, then both at (0.8, 0.2), then the
-    anchors the dose study measured already (unprimed SAC, a reset)."""
+    """30 runs beside the grid's primed SAC, in the order they answer the question: uniform
+    and Fisher-selective S&P at (0.4, 0.1) with the controls and uniform S&P at the controls'
+    doses, then both at (0.8, 0.2), then the anchors the dose study measured already
+    (unprimed SAC, a reset)."""
     primed = {"prime_updates": PRIME_UPDATES}
     return (
         *(
@@ -175,6 +180,11 @@ def _selective_arms() -> tuple[Arm, ...]:
                 *(
                     _fisher_sp_arm(a, p, primed, select)
                     for select in ("shuffled", "inverse")
+                    if (a, p) == SELECTIVE_SHRINKS[0]
+                ),
+                *(
+                    _sp_arm(am, pm, PRIME_UPDATES, primed)
+                    for am, pm in SELECTIVE_MATCHED
                     if (a, p) == SELECTIVE_SHRINKS[0]
                 ),
             )
@@ -386,6 +396,49 @@ def _primed_study(name: str, arms: tuple[Arm, ...], description: str) -> Study:
     )
 
 
+# The thesis on its own tasks (§5), at the scale two cores allow: 10^5 steps, a reset every
+# 2×10^4 (the thesis's 2×10^5 of 10^6: five segments), 3 seeds, the thesis's settings otherwise
+# (λ 5e-7, a scrub every 10 updates on both networks, replay ratio 1). An evaluation every
+# 5,000 steps on 10 episodes: 20 points for the curve area and the steps to 90% of the final
+# return. The pilot (thesis-pilot) chooses the quadruped task; cheetah-run is the thesis's
+# Walker-or-Cheetah task that has a number (830 ± 20, §5.1.1).
+THESIS_STEPS = 100_000
+THESIS_PROTOCOL = {"reset_every": 20_000, "eval_every": 5000, "eval_episodes": 10,
+                   "checkpoint_every": 10_000}  # fmt: skip
+THESIS_PILOT_TASKS = ("quadruped-walk", "quadruped-run")
+THESIS_QUADRUPED = "quadruped-run"  # the pilot's choice: results/thesis/README.md
+THESIS_TASKS = (THESIS_QUADRUPED, "cheetah-run")
+
+
+def _thesis_arms() -> tuple[Arm, ...]:
+    """The controls beside the grid's SAC, reset and FGSF: isotropic noise of FGSF's energy on
+    both tasks; on the quadruped only, the thesis's own Gaussian N(0, 0.001 μ) (§5.4), FGSF on
+    the critic only (§5.2), at λ 5e-6 and 5e-8 (§5.3.1), and with the thesis's absolute law."""
+    q = (THESIS_QUADRUPED,)
+    return (
+        Arm("noise_match=fgsf", ("gaussian",), {"noise_match": "fgsf"}),
+        Arm("thesis-noise", ("gaussian",), tasks=q),
+        Arm("scrub=critic", ("fgsf",), {"scrub": "critic"}, tasks=q),
+        Arm("law=absolute", ("fgsf",), {"law": "absolute"}, tasks=q),
+        *(Arm(f"lam={lam}", ("fgsf",), {"lam": lam}, tasks=q) for lam in (5e-6, 5e-8)),
+    )
+
+
+def _thesis_parts() -> tuple[tuple[str, ...], ...]:
+    """Parts of about 150 minutes on two workers of an AMD EPYC (6 runs), in the issue's
+    order: SAC on the quadruped (SB3's runs beside it), §5.1.1 with the matched control on
+    both tasks, then the rest of §5 on the quadruped; the λ arms are the last part."""
+    q, c = THESIS_TASKS
+    return (
+        (f"default/{q}/sac/*",),
+        (f"default/{q}/reset/*", f"default/{q}/fgsf/*"),
+        (f"noise_match=fgsf/{q}/*", f"default/{c}/sac/*"),
+        (f"default/{c}/reset/*", f"default/{c}/fgsf/*"),
+        (f"noise_match=fgsf/{c}/*", f"thesis-noise/{q}/*"),
+        (f"scrub=critic/{q}/*", f"law=absolute/{q}/*"),
+    )
+
+
 BUILTIN: dict[str, Study] = {
     "baseline": Study(
         "baseline",
@@ -460,6 +513,31 @@ BUILTIN: dict[str, Study] = {
         "(0.4, 0.1) and (0.8, 0.2) on primed agents (the dose study's protocol), with the "
         "inverse and shuffled selections as controls; primed and unprimed SAC and a reset "
         "as anchors",
+    ),
+    "thesis-pilot": Study(
+        "thesis-pilot",
+        ("sac",),
+        THESIS_PILOT_TASKS,
+        seeds=(0,),
+        steps=THESIS_STEPS,
+        overrides=THESIS_PROTOCOL,
+        description="the thesis study's pilot: SAC on quadruped-walk and quadruped-run at "
+        "its protocol, one seed each, to choose the quadruped task in which SAC learns "
+        "visibly within 10^5 steps",
+    ),
+    "thesis": Study(
+        "thesis",
+        ("sac", "reset", "fgsf"),
+        THESIS_TASKS,
+        seeds=(0, 1, 2),
+        steps=THESIS_STEPS,
+        overrides=THESIS_PROTOCOL,
+        arms=_thesis_arms(),
+        parts=_thesis_parts(),
+        description="§5 on the thesis's own tasks at 10^5 steps (a reset every 2×10^4): "
+        "SAC, reset and FGSF with the energy-matched Gaussian on a quadruped task and "
+        "cheetah-run; on the quadruped the thesis's Gaussian, FGSF on the critic only, "
+        "at λ 5e-6 and 5e-8 and with the absolute law; in seven parts",
     ),
     "high-rr": Study(
         "high-rr",
