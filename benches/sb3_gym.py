@@ -8,9 +8,13 @@ import numpy as np
 from fgsf.rl.envs import DMCEnv
 
 
-def make_sb3_sac(task: str, seed: int, learning_starts: int):  # type: ignore[no-untyped-def]
-    """SB3's SAC on ``task`` with fgsf's defaults: hidden (256, 256), batch 256, lr 3e-4,
-    γ 0.99, τ 0.005, one update per step, automatic temperature (target entropy −|A|)."""
+def make_sb3_sac(task: str, seed: int, learning_starts: int, cfg=None):  # type: ignore[no-untyped-def]
+    """SB3's SAC on ``task`` with fgsf's defaults, or those of the ``TrainConfig`` ``cfg``:
+    hidden (256, 256), batch 256, lr 3e-4, γ 0.99, τ 0.005, a buffer of 10^6, one update per
+    step, automatic temperature (target entropy −|A|)."""
+    from fgsf.rl.config import TrainConfig
+
+    cfg = cfg or TrainConfig()
     import gymnasium as gym
     from stable_baselines3 import SAC
 
@@ -32,15 +36,15 @@ def make_sb3_sac(task: str, seed: int, learning_starts: int):  # type: ignore[no
     return SAC(
         "MlpPolicy",
         DMCGym(),
-        learning_rate=3e-4,
-        buffer_size=1_000_000,
+        learning_rate=cfg.lr,
+        buffer_size=cfg.buffer_size,
         learning_starts=learning_starts,
-        batch_size=256,
-        tau=0.005,
-        gamma=0.99,
+        batch_size=cfg.batch_size,
+        tau=cfg.tau,
+        gamma=cfg.gamma,
         train_freq=1,
         gradient_steps=1,
-        policy_kwargs={"net_arch": [256, 256]},
+        policy_kwargs={"net_arch": list(cfg.hidden)},
         seed=seed,
         device="cpu",
         verbose=0,

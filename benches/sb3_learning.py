@@ -1,14 +1,23 @@
 """Does fgsf's SAC learn like an independent implementation? Stable-Baselines3's SAC and
-fgsf's, same task, budget, seeds, networks and evaluation protocol, learning curves side by side.
+fgsf's, same tasks, budget, seeds, networks and evaluation protocol, learning curves side by side.
 
 Both train from ``--learning-starts`` uniformly random actions, one update per step, and are
 evaluated every ``--eval-every`` steps on ``--eval-episodes`` episodes with the mean action, in a
 task seeded as fgsf's trainer seeds its evaluations (``seed + 1``, reseeded to
-``seed · 100003 + k`` at the k-th evaluation). Each (implementation, seed) is one process with
-one torch thread; results go to ``OUT/IMPL-seedN.json`` and a rerun skips the finished ones.
+``seed · 100003 + k`` at the k-th evaluation). Each (task, implementation, seed) is one process
+with one torch thread; results go to ``OUT/TASK/IMPL-seedN.json`` and a rerun skips the
+finished ones. With ``--fgsf-study STUDY`` fgsf's side is the study's finished SAC runs
+(``STUDY/runs/default/TASK/sac/seedN``), not trained again, and the protocol is theirs.
 
-    python benches/sb3_learning.py --out /tmp/sb3-walker [--task walker-stand] [--seeds 0 1 2]
-                                   [--steps 16000] [--jobs 2]
+Prints, per task, the evaluation returns step by step and the IQM [95% bootstrap interval] over
+seeds of the final return and the curve area (mean return over training), and writes
+``OUT/learning_curves.png``: a panel per task, each implementation's mean over seeds with its
+min–max band.
+
+    python benches/sb3_learning.py --out /tmp/sb3-walker [--task walker-stand ...]
+                                   [--seeds 0 1 2] [--steps 16000] [--jobs 2]
+    python benches/sb3_learning.py --out results/thesis/sb3 --fgsf-study results/thesis \\
+                                   --task quadruped-run
 """
 
 from __future__ import annotations
@@ -19,19 +28,24 @@ import sys
 import tempfile
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+if TYPE_CHECKING:
+    from fgsf.study.results import RunRecord
+
 IMPLS = ("fgsf", "sb3")
+Curve = list[tuple[int, float]]
 
 
-def _sb3_curve(args: argparse.Namespace, seed: int) -> list[tuple[int, float]]:
+def _sb3_curve(args: argparse.Namespace, task: str, seed: int) -> Curve:
     from stable_baselines3.common.callbacks import BaseCallback
 
     from fgsf.rl.envs import DMCEnv, evaluate
     from sb3_gym import make_sb3_sac
 
-    eval_env, curve = DMCEnv(args.task, seed + 1), []
+    eval_env, curve = DMCEnv(task, seed + 1), []
 
     class Evaluate(BaseCallback):
         def _on_step(self) -> bool:
@@ -46,19 +60,27 @@ def _sb3_curve(args: argparse.Namespace, seed: int) -> list[tuple[int, float]]:
                 curve.append((self.num_timesteps, mean))
             return True
 
-    make_sb3_sac(args.task, seed, args.learning_starts).learn(args.steps, callback=Evaluate())
+    sac = make_sb3_sac(task, seed, args.learning_starts, args.fgsf_config)
+    sac.learn(args.steps, callback=Evaluate())
     return curve
 
 
-def _fgsf_curve(args: argparse.Namespace, seed: int) -> list[tuple[int, float]]:
+def _record_curve(record: RunRecord) -> Curve:
+    from fgsf.study.results import eval_curve
+
+    steps, returns = eval_curve(record)
+    return [(int(s), float(r)) for s, r in zip(steps, returns)]
+
+
+def _fgsf_curve(args: argparse.Namespace, task: str, seed: int) -> Curve:
     from fgsf.rl.config import TrainConfig
     from fgsf.rl.metrics import read_metrics
     from fgsf.rl.train import Trainer
-    from fgsf.study.results import RunRecord, eval_curve
+    from fgsf.study.results import RunRecord
 
     with tempfile.TemporaryDirectory() as tmp:
         cfg = TrainConfig(
-            task=args.task,
+            task=task,
             method="sac",
             seed=seed,
             steps=args.steps,
@@ -72,20 +94,106 @@ def _fgsf_curve(args: argparse.Namespace, seed: int) -> list[tuple[int, float]]:
             out=tmp,
         )
         Trainer(cfg, progress=False).run()
-        record = RunRecord("", cfg, read_metrics(cfg.run_dir() / "metrics.csv"), True)
-        steps, returns = eval_curve(record)
-    return [(int(s), float(r)) for s, r in zip(steps, returns)]
+        return _record_curve(RunRecord("", cfg, read_metrics(cfg.run_dir() / "metrics.csv"), True))
 
 
-def _run(job: tuple[argparse.Namespace, str, int]) -> Path:
-    args, impl, seed = job
+def _path(args: argparse.Namespace, task: str, impl: str, seed: int) -> Path:
+    return args.out / task / f"{impl}-seed{seed}.json"
+
+
+def _run(job: tuple[argparse.Namespace, str, str, int]) -> Path:
+    args, task, impl, seed = job
     import torch
 
     torch.set_num_threads(1)
     torch.manual_seed(seed)
-    curve = (_sb3_curve if impl == "sb3" else _fgsf_curve)(args, seed)
-    path = args.out / f"{impl}-seed{seed}.json"
-    path.write_text(json.dumps({"impl": impl, "seed": seed, "task": args.task, "curve": curve}))
+    curve = (_sb3_curve if impl == "sb3" else _fgsf_curve)(args, task, seed)
+    path = _path(args, task, impl, seed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"impl": impl, "seed": seed, "task": task, "curve": curve}))
+    return path
+
+
+def _from_study(args: argparse.Namespace) -> dict[str, list[Curve]]:
+    """fgsf's curves from the study's finished SAC runs, the protocol and SAC's settings set
+    from theirs (``args.fgsf_config``: what SB3's SAC is built with)."""
+    from fgsf.study.results import load_study_dir
+
+    records = {
+        (r.config.task, r.config.seed): r
+        for r in load_study_dir(args.fgsf_study)
+        if r.variant == "default" and r.config.method == "sac" and r.finished
+    }
+    missing = [f"{t}/sac/seed{s}" for t in args.task for s in args.seeds if (t, s) not in records]
+    if missing:
+        sys.exit(f"--fgsf-study {args.fgsf_study}: no finished run default/{', '.join(missing)}")
+    configs = [records[k].config for k in records if k[0] in args.task]
+    protocols = {
+        (c.steps, c.learning_starts, c.eval_every, c.eval_episodes, c.replay_ratio, c.lr,
+         c.gamma, c.tau, c.batch_size, c.hidden, c.buffer_size)
+        for c in configs
+    }  # fmt: skip
+    if len(protocols) > 1:
+        sys.exit(f"--fgsf-study {args.fgsf_study}: its SAC runs differ in settings: {protocols}")
+    if configs[0].replay_ratio != 1:
+        sys.exit(f"--fgsf-study {args.fgsf_study}: SB3's side runs one update per step only")
+    args.steps, args.learning_starts, args.eval_every, args.eval_episodes = protocols.pop()[:4]
+    args.fgsf_config = configs[0]
+    return {t: [_record_curve(records[(t, s)]) for s in args.seeds] for t in args.task}
+
+
+def _summary(task: str, curves: dict[str, list[Curve]], args: argparse.Namespace) -> None:
+    from fgsf.study.intervals import bootstrap_interval
+    from fgsf.study.results import area_per_step
+
+    def interval(values: list[float]) -> str:
+        i = bootstrap_interval(values)
+        return f"{i['iqm']:.0f} [{i['low']:.0f}, {i['high']:.0f}]"
+
+    print(f"\n# {task}, {args.steps} steps, seeds {args.seeds}: evaluation return per seed (mean)")
+    print("| step | " + " | ".join(IMPLS) + " |")
+    print("|---|" + "---|" * len(IMPLS))
+    for i, (step, _) in enumerate(curves["fgsf"][0]):
+        cells = []
+        for impl in IMPLS:
+            values = [c[i][1] for c in curves[impl]]
+            cells.append(" / ".join(f"{v:.0f}" for v in values) + f" ({np.mean(values):.0f})")
+        print(f"| {step:,} | " + " | ".join(cells) + " |")
+    print("\n| implementation | final return IQM [95% CI] | curve area IQM [95% CI] |")
+    print("|---|---|---|")
+    for impl in IMPLS:
+        arrays = [np.array(c, float).T for c in curves[impl]]
+        final = interval([float(r[-1]) for _, r in arrays])
+        print(f"| {impl} | {final} | {interval([area_per_step(s, r) for s, r in arrays])} |")
+
+
+def _figure(curves: dict[str, dict[str, list[Curve]]], out: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from fgsf.rl.methods import colour_of
+
+    colours = {"fgsf": colour_of("sac"), "sb3": "#1f4e9e"}
+    figure, axes = plt.subplots(1, len(curves), figsize=(5.0 * len(curves), 3.6), squeeze=False)
+    for ax, (task, by_impl) in zip(axes.flat, curves.items()):
+        for impl, runs in by_impl.items():
+            steps = np.array([s for s, _ in runs[0]])
+            ys = np.array([[r for _, r in c] for c in runs])
+            ax.fill_between(steps, ys.min(0), ys.max(0), color=colours[impl], alpha=0.2, lw=0)
+            label = f"{'fgsf SAC' if impl == 'fgsf' else 'Stable-Baselines3 SAC'} ({len(runs)})"
+            ax.plot(steps, ys.mean(0), color=colours[impl], lw=1.6, label=label)
+        ax.set_title(task, fontsize=10)
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel("evaluation return (mean over seeds, min–max)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, frameon=False)
+    figure.tight_layout()
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "learning_curves.png"
+    figure.savefig(path, dpi=130)
+    plt.close(figure)
     return path
 
 
@@ -94,42 +202,44 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--task", default="walker-stand")
+    parser.add_argument("--task", nargs="+", default=["walker-stand"])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--steps", type=int, default=16_000)
     parser.add_argument("--learning-starts", type=int, default=1000)
     parser.add_argument("--eval-every", type=int, default=2000)
     parser.add_argument("--eval-episodes", type=int, default=5)
+    parser.add_argument(
+        "--fgsf-study",
+        type=Path,
+        help="take fgsf's side, and the protocol, from this study's finished SAC runs",
+    )
     parser.add_argument("--jobs", type=int, default=2)
     args = parser.parse_args()
-    args.out.mkdir(parents=True, exist_ok=True)
+    args.fgsf_config = None  # fgsf's defaults, unless a study sets them
+    studied = _from_study(args) if args.fgsf_study else {}
+    trained = [impl for impl in IMPLS if not (studied and impl == "fgsf")]
     jobs = [
-        (args, impl, seed)
+        (args, task, impl, seed)
+        for task in args.task
         for seed in args.seeds
-        for impl in IMPLS
-        if not (args.out / f"{impl}-seed{seed}.json").exists()
+        for impl in trained
+        if not _path(args, task, impl, seed).exists()
     ]
     with ProcessPoolExecutor(args.jobs) as pool:
         for path in pool.map(_run, jobs):
             print(f"wrote {path}", file=sys.stderr, flush=True)
     curves = {
-        impl: [
-            json.loads((args.out / f"{impl}-seed{s}.json").read_text())["curve"] for s in args.seeds
-        ]
-        for impl in IMPLS
+        task: {
+            impl: studied[task]
+            if impl not in trained
+            else [json.loads(_path(args, task, impl, s).read_text())["curve"] for s in args.seeds]
+            for impl in IMPLS
+        }
+        for task in args.task
     }
-    steps = [s for s, _ in curves["fgsf"][0]]
-    print(
-        f"# {args.task}, {args.steps} steps, seeds {args.seeds}: evaluation return per seed (mean)"
-    )
-    print("| step | " + " | ".join(IMPLS) + " |")
-    print("|---|" + "---|" * len(IMPLS))
-    for i, step in enumerate(steps):
-        cells = []
-        for impl in IMPLS:
-            values = [c[i][1] for c in curves[impl]]
-            cells.append(" / ".join(f"{v:.0f}" for v in values) + f" ({np.mean(values):.0f})")
-        print(f"| {step:,} | " + " | ".join(cells) + " |")
+    for task, by_impl in curves.items():
+        _summary(task, by_impl, args)
+    print(f"\nwrote {_figure(curves, args.out)}")
 
 
 if __name__ == "__main__":

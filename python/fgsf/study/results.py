@@ -22,6 +22,7 @@ from fgsf.study.spec import RUNS
 __all__ = [
     "Group",
     "RunRecord",
+    "area_per_step",
     "as_float",
     "curve_area",
     "dose_per_application",
@@ -133,7 +134,11 @@ def final_return(r: RunRecord) -> float:
 def curve_area(r: RunRecord) -> float:
     """The area under the evaluation curve over the steps it spans, divided by that span: the
     run's mean evaluation return over training (trapezoids between evaluations)."""
-    steps, returns = eval_curve(r)
+    return area_per_step(*eval_curve(r))
+
+
+def area_per_step(steps: np.ndarray, returns: np.ndarray) -> float:
+    """:func:`curve_area` of any evaluation curve, e.g. another implementation's."""
     if len(steps) < 2:
         return float(returns[0]) if len(returns) else math.nan
     area = np.sum(np.diff(steps) * (returns[1:] + returns[:-1]) / 2)
