@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import matplotlib
+import matplotlib.image
 import numpy as np
 
 from fgsf.rl.config import TrainConfig
-from fgsf.study.plots import _line_of, _markers
+from fgsf.study.plots import FIGURES, _by_arm_figure, _line_of, _markers
 from fgsf.study.results import Group, RunRecord
 
 
@@ -44,3 +47,34 @@ def test_the_dose_figure_gives_each_selection_and_the_shrink_a_line_of_its_own()
     assert line("fgsf", "lam=0.5,shrink", scrub_shrink=True) == ("fgsf", "fgsf, shrink")
     assert line("fgsf", "lam=0.5") == ("fgsf", "fgsf")
     assert line("shrink-perturb", "sp=0.18,0.1", sp_alpha=0.18) == ("shrink-perturb",) * 2
+
+
+def _record(variant: str, method: str, seed: int) -> tuple[Group, RunRecord]:
+    cfg = TrainConfig(task="cartpole-balance", method=method, seed=seed, eval_every=100)
+    steps = np.arange(100, 1001, 100)
+    metrics = {
+        "step": steps,
+        "eval_return": np.linspace(100, 500, len(steps)) + seed,
+        "episode_return": np.full(len(steps), np.nan),
+        "resets": np.zeros(len(steps)),
+    }
+    return Group(variant, cfg.task, method), RunRecord(variant, cfg, metrics, True)
+
+
+def test_a_crowded_figure_is_also_drawn_arm_by_arm_beside_sac(tmp_path: Path) -> None:
+    """Five groups in one task's panel: the figure comes again as small multiples, a panel
+    per arm with SAC beside it; four fit in one panel and get none."""
+    matplotlib.use("Agg")
+    arms = [("default", "sac"), ("default", "fgsf"), ("lam=5e-06", "fgsf"), ("noise", "gaussian")]
+    groups: dict[Group, list[RunRecord]] = {}
+    for variant, method in [*arms, ("law=absolute", "fgsf")]:
+        for seed in (0, 1):
+            g, r = _record(variant, method, seed)
+            groups.setdefault(g, []).append(r)
+    variants = sorted({g.variant for g in groups})
+    few = {g: runs for g, runs in groups.items() if (g.variant, g.method) in arms}
+    assert _by_arm_figure(few, ["cartpole-balance"], variants, FIGURES[0], "t", tmp_path) == []
+    paths = _by_arm_figure(groups, ["cartpole-balance"], variants, FIGURES[0], "t", tmp_path)
+    assert [p.name for p in paths] == ["learning_curves_by_arm.png", "learning_curves_by_arm.pdf"]
+    image = matplotlib.image.imread(paths[0])
+    assert image.shape[1] > 4 * image.shape[0] / 2  # four panels side by side: default and 3 arms

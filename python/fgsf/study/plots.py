@@ -8,7 +8,9 @@ lighter shades of it, and dashed, lighter meaning a larger value (the thesis's c
 Methods are drawn widest first, so a curve that coincides with another still shows under it.
 Traces are averaged in log space (a geometric mean), as they span orders of magnitude. Every
 panel marks learning start (dotted grey) and every reset of its runs (dotted teal);
-returns are on the tasks' 0–1000 scale with the random policy's return dashed. One more figure,
+returns are on the tasks' 0–1000 scale with the random policy's return dashed. A figure whose
+task panels would hold more than four groups comes again as small multiples, ``NAME_by_arm``:
+a panel per task and variant beside SAC. One more figure,
 ``phase_analysis``, is the thesis's Fig. 4.1 per task: a run's log Tr(F) with its
 Savitzky–Golay fit, ΔTr(F), and the detected peak.
 """
@@ -20,7 +22,7 @@ import math
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
@@ -148,7 +150,7 @@ THESIS = {
 }
 
 
-def _style(group: Group, variants: list[str]) -> dict[str, object]:
+def _style(group: Group, variants: list[str]) -> dict[str, Any]:
     from matplotlib.colors import to_rgb
 
     i = variants.index(group.variant)
@@ -455,6 +457,82 @@ def _dose_figure(
     return _save(figure, out, "dose_response")
 
 
+def _draw(
+    ax: Axes, g: Group, runs: list[RunRecord], fig: Figure, style: dict[str, Any], label: str
+) -> None:
+    """A group's mean over seeds with its min–max band."""
+    steps, mean, low, high = _aggregate(runs, fig)
+    ax.plot(steps, mean, label=f"{label} ({len(runs)} seeds)", lw=width_of(g.method), **style)
+    ax.fill_between(steps, low, high, color=style["color"], alpha=0.15, lw=0)
+
+
+def _decorate(ax: Axes, here: dict[Group, list[RunRecord]], fig: Figure, title: str) -> None:
+    """A panel's markers, axes, title and (for returns) the random policy's return."""
+    _markers(ax, [r for runs in here.values() for r in runs])
+    if fig.returns:
+        ax.set_ylim(0, 1000)
+        rnd = _random_return([r for runs in here.values() for r in runs])
+        if math.isfinite(rnd):
+            ax.axhline(rnd, color="0.3", ls="--", lw=1.0, label="random policy")
+    ax.set_title(title, fontsize=10)
+    ax.set_ylabel(fig.ylabel, fontsize=9)
+    _thousands(ax)
+    if fig.log:
+        ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+
+
+# A task panel with more groups than this also gets the figure as small multiples.
+MAX_LINES = 4
+
+
+def _by_arm_figure(
+    groups: dict[Group, list[RunRecord]],
+    tasks: list[str],
+    variants: list[str],
+    fig: Figure,
+    title: str,
+    out: Path,
+) -> list[Path]:
+    """``fig`` as small multiples, ``NAME_by_arm``: a panel per task and variant, its groups
+    beside the task's SAC groups (the reference every claim is made against, dotted), so that
+    each panel holds one arm's lines. Nothing when every task's panel of the main figure holds
+    at most :data:`MAX_LINES` groups."""
+    import matplotlib.pyplot as plt
+
+    if max(sum(g.task == t for g in groups) for t in tasks) <= MAX_LINES:
+        return []
+    panels = [  # SAC's own variants are in every panel already
+        (task, variant)
+        for task in tasks
+        for variant in variants
+        if any(g.task == task and g.variant == variant and g.method != "sac" for g in groups)
+    ]
+    cols = min(4, len(panels))
+    rows = math.ceil(len(panels) / cols)
+    figure, axes = plt.subplots(
+        rows, cols, figsize=(4.2 * cols, 3.0 * rows + 0.4), squeeze=False, sharey=True
+    )
+    for ax, (task, variant) in zip(axes.flat, panels):
+        here = {
+            g: runs
+            for g, runs in groups.items()
+            if g.task == task and (g.variant == variant or g.method == "sac")
+        }
+        for g, runs in sorted(here.items(), key=lambda kv: -width_of(kv[0].method)):
+            style = _style(g, variants)
+            if g.variant != variant:  # the reference: dotted, so the arm's lines stand out
+                style = {**style, "linestyle": ":"}
+            _draw(ax, g, runs, fig, style, g.label(len(variants)))
+        _decorate(ax, here, fig, f"{task}: {variant}")
+        ax.legend(fontsize=7, frameon=False)
+    for ax in axes.flat[len(panels) :]:
+        ax.set_visible(False)
+    figure.suptitle(f"{title}, arm by arm beside SAC", fontsize=10)
+    figure.set_layout_engine("constrained")
+    return _save(figure, out, f"{fig.name}_by_arm")
+
+
 def write_figures(root: Path, out: Path) -> list[Path]:
     """Every figure of :data:`FIGURES` and the phase figure for the study in ``root``, into
     ``out``; their paths."""
@@ -485,34 +563,15 @@ def write_figures(root: Path, out: Path) -> list[Path]:
         for ax, task in zip(axes.flat, tasks):
             here = {g: runs for g, runs in groups.items() if g.task == task}
             for g, runs in sorted(here.items(), key=lambda kv: -width_of(kv[0].method)):
-                steps, mean, low, high = _aggregate(runs, fig)
-                style = _style(g, variants)
-                ax.plot(
-                    steps,
-                    mean,
-                    label=f"{g.label(len(variants))} ({len(runs)} seeds)",
-                    lw=width_of(g.method),
-                    **style,
-                )
-                ax.fill_between(steps, low, high, color=style["color"], alpha=0.15, lw=0)
-            _markers(ax, [r for runs in here.values() for r in runs])
-            if fig.returns:
-                ax.set_ylim(0, 1000)
-                rnd = _random_return([r for runs in here.values() for r in runs])
-                if math.isfinite(rnd):
-                    ax.axhline(rnd, color="0.3", ls="--", lw=1.0, label="random policy")
-            ax.set_title(task, fontsize=10)
-            ax.set_ylabel(fig.ylabel, fontsize=9)
-            _thousands(ax)
-            if fig.log:
-                ax.set_yscale("log")
-            ax.grid(alpha=0.3)
+                _draw(ax, g, runs, fig, _style(g, variants), g.label(len(variants)))
+            _decorate(ax, here, fig, task)
         for ax in axes.flat[len(tasks) :]:
             ax.set_visible(False)
         thesis = THESIS.get(study, {}).get(fig.name)
         title = f"{fig.title}: study {study}" + (f" (cf. thesis Fig. {thesis})" if thesis else "")
         _legend_and_title(figure, axes, len(tasks), title)
         written += _save(figure, out, fig.name)
+        written += _by_arm_figure(groups, tasks, variants, fig, title, out)
     written += _phase_figure(groups, tasks, study, out)
     for task in tasks:
         here = {g: runs for g, runs in groups.items() if g.task == task}
