@@ -51,6 +51,8 @@ nav:
       - Priming, stronger FGSF: results/priming-lam/README.md
       - Dose by dose: results/dose/README.md
       - High replay ratio: results/high-rr/README.md
+      - Selective S&P: results/selective/README.md
+      - The thesis on its tasks: results/thesis/README.md
   - Research notes: research/notes.md
   - Benchmarks: benches/README.md
   - Development: development.md
