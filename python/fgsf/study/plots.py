@@ -36,6 +36,7 @@ from fgsf.study.results import (
     eval_curve,
     group_runs,
     load_study_dir,
+    reset_steps,
     variant_key,
 )
 
@@ -196,18 +197,11 @@ def _thousands(ax: Axes) -> None:
 
 
 def _markers(ax: Axes, runs: list[RunRecord]) -> None:
-    """Learning start, and every run's resets after it. A reset at step s acts after the row
-    of step s is logged, so it shows in the next row's ``resets``: the marker goes at the row
-    before the count grew (s itself when reset_every is a multiple of log_every)."""
+    """Learning start, and every run's resets after it (:func:`reset_steps`)."""
     starts = {r.config.learning_starts for r in runs}
     for x in starts:
         ax.axvline(x, color="0.5", ls=":", lw=1.0, zorder=0)
-    resets = set()
-    for r in runs:
-        steps, count = r.metrics["step"], r.metrics["resets"]
-        before = np.flatnonzero(np.diff(count) > 0)  # row i: the count grew by row i + 1
-        resets |= {int(steps[i]) for i in before} - starts
-    for x in sorted(resets):
+    for x in sorted({s for r in runs for s in reset_steps(r)} - starts):
         ax.axvline(x, color=colour_of("reset"), ls=":", lw=1.0, zorder=0)
 
 

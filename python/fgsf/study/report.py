@@ -10,6 +10,8 @@ Written as ``report.md`` (for reading) and ``report.json`` (the same numbers, fo
   recipe);
 - steps to 90% of final return: per run, the first evaluation reaching 0.9 × that run's final
   return, then mean ± std over seeds (runs whose final return is ≤ 0 have none);
+- the drops at resets (methods that reset after learning starts): per run, the mean over its
+  resets of the return at the reset minus the first evaluation after it;
 - the primacy-bias characterisation per task × method × network: the Savitzky–Golay phase
   analysis of each run's Tr(F) after learning starts, reset by reset
   (:func:`fgsf.rl.metrics.segment_phases`): in how many segments the two-phase pattern is present,
@@ -56,6 +58,7 @@ from fgsf.study.results import (
     group_runs,
     last_value,
     load_study_dir,
+    reset_drops,
     steps_to_fraction,
 )
 
@@ -85,6 +88,10 @@ def _stats(values: list[float]) -> dict[str, float]:
         "min": float(v.min()),
         "max": float(v.max()),
     }
+
+
+def _mean(values: list[float]) -> float:
+    return float(np.mean(values)) if values else math.nan
 
 
 def _dormant_at(r: RunRecord, column: str, fraction: float) -> float:
@@ -152,6 +159,7 @@ def build_report(root: Path) -> dict[str, Any]:
                 "final_return_iqm": bootstrap_interval([final_return(r) for r in runs]),
                 "curve_area_iqm": bootstrap_interval([curve_area(r) for r in runs]),
                 "steps_to_90": _stats([steps_to_fraction(r) for r in runs]),
+                "reset_drop": _stats([_mean(reset_drops(r)) for r in runs]),
                 "primacy": primacy,
                 "peak_trace_ratio": _stats(ratio),
                 "dormant": {
@@ -387,6 +395,17 @@ def render(report: dict[str, Any]) -> str:
         "",
     ]
     out += _table([*lead, "steps"], [key(r) + [_steps(r["steps_to_90"])] for r in rows])
+    dropped = [r for r in rows if r["reset_drop"]["n"]]
+    if dropped:
+        out += [
+            "## Drops at resets",
+            "",
+            "Per run, the mean over its resets after learning starts of the evaluation return at "
+            "the reset minus the first evaluation after it (§5.1.1's drops); mean ± std over "
+            "seeds, (min–max).",
+            "",
+        ]
+        out += _table([*lead, "drop"], [key(r) + [_pm(r["reset_drop"])] for r in dropped])
     out += [
         "## Primacy-bias characterisation",
         "",

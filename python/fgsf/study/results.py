@@ -31,6 +31,8 @@ __all__ = [
     "group_runs",
     "last_value",
     "load_study_dir",
+    "reset_drops",
+    "reset_steps",
     "steps_to_fraction",
     "variant_key",
 ]
@@ -152,6 +154,29 @@ def steps_to_fraction(r: RunRecord, fraction: float = 0.9) -> float:
     if not final > 0:
         return math.nan
     return float(steps[np.argmax(returns >= fraction * final)])
+
+
+def reset_steps(r: RunRecord) -> list[int]:
+    """The steps of the run's resets after learning starts. A reset at step s acts after the
+    row of step s is logged, so it shows in the next row's ``resets``: the step is that of the
+    row before the count grew (s itself when reset_every is a multiple of log_every)."""
+    count = r.metrics.get("resets")
+    if count is None or not len(count):
+        return []
+    before = np.flatnonzero(np.diff(count) > 0)  # row i: the count grew by row i + 1
+    return sorted({int(r.metrics["step"][i]) for i in before} - {r.config.learning_starts})
+
+
+def reset_drops(r: RunRecord) -> list[float]:
+    """Per reset after learning starts, how far the evaluation return fell (§5.1.1's "sharp
+    drops"): the last evaluation at or before the reset minus the first one after it."""
+    steps, returns = eval_curve(r)
+    drops = []
+    for s in reset_steps(r):
+        before, after = returns[steps <= s], returns[steps > s]
+        if len(before) and len(after):
+            drops.append(float(before[-1] - after[0]))
+    return drops
 
 
 def dose_per_application(r: RunRecord, net: str) -> tuple[float, int]:
