@@ -8,13 +8,13 @@ import numpy as np
 from fgsf.rl.envs import DMCEnv
 
 
-def make_sb3_sac(task: str, seed: int, learning_starts: int, cfg=None):  # type: ignore[no-untyped-def]
-    """SB3's SAC on ``task`` with fgsf's defaults, or those of the ``TrainConfig`` ``cfg``:
-    hidden (256, 256), batch 256, lr 3e-4, γ 0.99, τ 0.005, a buffer of 10^6, one update per
-    step, automatic temperature (target entropy −|A|)."""
+def make_sb3_sac(task: str, seed: int, learning_starts: int):  # type: ignore[no-untyped-def]
+    """SB3's SAC on ``task`` with fgsf's defaults (``TrainConfig``'s): hidden (256, 256),
+    batch 256, lr 3e-4, γ 0.99, τ 0.005, a buffer of 10^6, one update per step, automatic
+    temperature (target entropy −|A|)."""
     from fgsf.rl.config import TrainConfig
 
-    cfg = cfg or TrainConfig()
+    cfg = TrainConfig()
     import gymnasium as gym
     from stable_baselines3 import SAC
 

@@ -7,7 +7,8 @@ task seeded as fgsf's trainer seeds its evaluations (``seed + 1``, reseeded to
 ``seed · 100003 + k`` at the k-th evaluation). Each (task, implementation, seed) is one process
 with one torch thread; results go to ``OUT/TASK/IMPL-seedN.json`` and a rerun skips the
 finished ones. With ``--fgsf-study STUDY`` fgsf's side is the study's finished SAC runs
-(``STUDY/runs/default/TASK/sac/seedN``), not trained again, and the protocol is theirs.
+(``STUDY/runs/default/TASK/sac/seedN``), not trained again: SB3's can train while they do, and
+the comparison is printed once both are done, after checking that both were trained alike.
 
 Prints, per task, the evaluation returns step by step and the IQM [95% bootstrap interval] over
 seeds of the final return and the curve area (mean return over training), and writes
@@ -17,7 +18,8 @@ min–max band.
     python benches/sb3_learning.py --out /tmp/sb3-walker [--task walker-stand ...]
                                    [--seeds 0 1 2] [--steps 16000] [--jobs 2]
     python benches/sb3_learning.py --out results/thesis/sb3 --fgsf-study results/thesis \\
-                                   --task quadruped-run
+        --task quadruped-run --steps 100000 --learning-starts 5000 --eval-every 5000 \\
+        --eval-episodes 10
 """
 
 from __future__ import annotations
@@ -60,8 +62,7 @@ def _sb3_curve(args: argparse.Namespace, task: str, seed: int) -> Curve:
                 curve.append((self.num_timesteps, mean))
             return True
 
-    sac = make_sb3_sac(task, seed, args.learning_starts, args.fgsf_config)
-    sac.learn(args.steps, callback=Evaluate())
+    make_sb3_sac(task, seed, args.learning_starts).learn(args.steps, callback=Evaluate())
     return curve
 
 
@@ -114,9 +115,15 @@ def _run(job: tuple[argparse.Namespace, str, str, int]) -> Path:
     return path
 
 
+# What must match between a study's SAC runs and SB3's: the protocol and SAC's settings.
+SHARED = ("steps", "learning_starts", "eval_every", "eval_episodes", "replay_ratio", "lr",
+          "gamma", "tau", "batch_size", "hidden", "buffer_size")  # fmt: skip
+
+
 def _from_study(args: argparse.Namespace) -> dict[str, list[Curve]]:
-    """fgsf's curves from the study's finished SAC runs, the protocol and SAC's settings set
-    from theirs (``args.fgsf_config``: what SB3's SAC is built with)."""
+    """fgsf's curves from the study's finished SAC runs, each checked to have been trained
+    as SB3's were (:data:`SHARED`: this script's protocol, fgsf's defaults otherwise)."""
+    from fgsf.rl.config import TrainConfig
     from fgsf.study.results import load_study_dir
 
     records = {
@@ -126,19 +133,21 @@ def _from_study(args: argparse.Namespace) -> dict[str, list[Curve]]:
     }
     missing = [f"{t}/sac/seed{s}" for t in args.task for s in args.seeds if (t, s) not in records]
     if missing:
-        sys.exit(f"--fgsf-study {args.fgsf_study}: no finished run default/{', '.join(missing)}")
-    configs = [records[k].config for k in records if k[0] in args.task]
-    protocols = {
-        (c.steps, c.learning_starts, c.eval_every, c.eval_episodes, c.replay_ratio, c.lr,
-         c.gamma, c.tau, c.batch_size, c.hidden, c.buffer_size)
-        for c in configs
-    }  # fmt: skip
-    if len(protocols) > 1:
-        sys.exit(f"--fgsf-study {args.fgsf_study}: its SAC runs differ in settings: {protocols}")
-    if configs[0].replay_ratio != 1:
-        sys.exit(f"--fgsf-study {args.fgsf_study}: SB3's side runs one update per step only")
-    args.steps, args.learning_starts, args.eval_every, args.eval_episodes = protocols.pop()[:4]
-    args.fgsf_config = configs[0]
+        sys.exit(
+            f"--fgsf-study {args.fgsf_study}: not finished yet: default/{', '.join(missing)}; "
+            "rerun once they are (SB3's finished runs are kept)"
+        )
+    sb3 = TrainConfig(
+        steps=args.steps,
+        learning_starts=args.learning_starts,
+        eval_every=args.eval_every,
+        eval_episodes=args.eval_episodes,
+    )
+    for (task, seed), r in records.items():
+        differ = [f"{k} {getattr(r.config, k)} (SB3: {getattr(sb3, k)})" for k in SHARED
+                  if getattr(r.config, k) != getattr(sb3, k)]  # fmt: skip
+        if task in args.task and seed in args.seeds and differ:
+            sys.exit(f"--fgsf-study: {task}/sac/seed{seed} differs from SB3's: {'; '.join(differ)}")
     return {t: [_record_curve(records[(t, s)]) for s in args.seeds] for t in args.task}
 
 
@@ -215,9 +224,7 @@ def main() -> None:
     )
     parser.add_argument("--jobs", type=int, default=2)
     args = parser.parse_args()
-    args.fgsf_config = None  # fgsf's defaults, unless a study sets them
-    studied = _from_study(args) if args.fgsf_study else {}
-    trained = [impl for impl in IMPLS if not (studied and impl == "fgsf")]
+    trained = ["sb3"] if args.fgsf_study else list(IMPLS)
     jobs = [
         (args, task, impl, seed)
         for task in args.task
@@ -228,6 +235,7 @@ def main() -> None:
     with ProcessPoolExecutor(args.jobs) as pool:
         for path in pool.map(_run, jobs):
             print(f"wrote {path}", file=sys.stderr, flush=True)
+    studied = _from_study(args) if args.fgsf_study else {}
     curves = {
         task: {
             impl: studied[task]

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from conftest import TINY
-from fgsf.study.estimate import estimate
+from fgsf.study.estimate import estimate, makespan
 from fgsf.study.spec import (
     BUILTIN,
     ELEVEN_TASKS,
@@ -358,3 +358,11 @@ def test_the_estimate_counts_a_methods_own_work(tmp_path: Path) -> None:
     costs = estimate([sac, fgsf, every], {})
     assert costs[sac.name].seconds < costs[every.name].seconds
     assert costs[fgsf.name].seconds < costs[every.name].seconds
+
+
+def test_the_wall_time_of_a_part_counts_its_workers_rounds() -> None:
+    hour = 3600.0
+    assert makespan([hour] * 3, 2) == 2 * hour  # the third run waits for a worker
+    assert makespan([hour] * 4, 2) == 2 * hour
+    assert makespan([3 * hour, hour, hour, hour], 2) == 3 * hour  # the short ones fill the gap
+    assert makespan([], 2) == 0.0 and makespan([hour], 8) == hour

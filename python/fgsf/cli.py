@@ -343,7 +343,7 @@ def _backend(args: argparse.Namespace, threads: int) -> Backend:
 
 def _dry_run(study: Study, runs: list[Run], args: argparse.Namespace) -> None:
     from fgsf.study import runner
-    from fgsf.study.estimate import estimate
+    from fgsf.study.estimate import estimate, makespan
 
     states = {r.name: runner.inspect(r) for r in runs}
     costs = estimate(
@@ -365,8 +365,7 @@ def _dry_run(study: Study, runs: list[Run], args: argparse.Namespace) -> None:
         left = [costs[r.name].seconds for r in chosen if r.name in costs]
         line = f"{what}: {len(chosen)} runs, {len(left)} to do: {_hours(sum(left))} of run time"
         if slots:
-            wall = sum(left) / min(slots, max(1, len(left)))
-            line += f", about {_hours(wall)} on {slots} workers"
+            line += f", about {_hours(makespan(left, slots))} on {slots} workers"
         return line
 
     if study.parts:

@@ -18,6 +18,7 @@ filled part (numpy touches its pages only as it fills) plus the process's own fo
 from __future__ import annotations
 
 import dataclasses
+import heapq
 import json
 import time
 from dataclasses import dataclass
@@ -28,7 +29,7 @@ import numpy as np
 from fgsf.rl.config import TrainConfig
 from fgsf.study.spec import Run
 
-__all__ = ["Cost", "estimate"]
+__all__ = ["Cost", "estimate", "makespan"]
 
 PROCESS_BYTES = 750 * 2**20  # maxrss of a hidden-256 walker run less its buffer, measured here
 
@@ -146,3 +147,13 @@ def estimate(runs: list[Run], done_steps: dict[str, int]) -> dict[str, Cost]:
             seconds, PROCESS_BYTES + min(cfg.buffer_size, cfg.steps) * u.transition_bytes
         )
     return costs
+
+
+def makespan(seconds: list[float], workers: int) -> float:
+    """Wall time of runs of these durations taken in order by ``workers`` workers, each run
+    going to the first worker free (as the study's workers take them): 3 runs of an hour on
+    2 workers take 2 hours, not 1.5."""
+    free = [0.0] * max(1, workers)
+    for s in seconds:
+        heapq.heapreplace(free, free[0] + s)
+    return max(free)
