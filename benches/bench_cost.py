@@ -1,16 +1,18 @@
 """What a run costs on this machine, task by task: trained env steps/s of SAC and FGSF at one
-thread, the hours of one run at 10^5 and 10^6 steps, and ``fgsf study --dry-run``'s estimate
-of the same runs beside them.
+thread, the hours of one run at 10^5 steps (the thesis study's protocol) and at 10^6 (the
+baseline study's), and ``fgsf study --dry-run``'s estimate of the same runs beside them.
 
 Each (task, method) trains one real run (``Trainer``, every diagnostic on) of
 ``--learning-starts`` random steps and ``--measured`` learning steps, with one evaluation of
 one episode at its end, one at a time in this process at one torch thread. The learning rate
 is taken between the first and the last metrics row after learning starts (the first learning
 row pays the warm-up); the evaluation cost per episode from the evaluation's timer. A run of N
-steps at the thesis's protocol (5,000 random steps, an evaluation of 10 episodes every 10,000)
-then takes
+steps with L random steps and an evaluation of E episodes every V steps then takes
 
-    5,000 / random rate + (N − 5,000) / learning rate + N / 10,000 · 10 · episode seconds
+    L / random rate + (N − L) / learning rate + N / V · E · episode seconds
+
+(the thesis study: L = 5,000, E = 10 every V = 5,000; the baseline study: E = 10 every 10,000).
+Run two of these side by side (``--tasks`` split in two) to measure as a two-worker study runs.
 
     python benches/bench_cost.py [--tasks walker-walk quadruped-walk] [--measured 1500]
 """
@@ -28,9 +30,17 @@ from fgsf.rl.config import TrainConfig
 from fgsf.rl.metrics import read_metrics
 from fgsf.rl.train import Trainer
 from fgsf.study.estimate import estimate
-from fgsf.study.spec import BUILTIN, Run
+from fgsf.study.spec import BUILTIN, THESIS_PROTOCOL, THESIS_STEPS, Run
 
-PROTOCOL = {"learning_starts": 5000, "eval_every": 10_000, "eval_episodes": 10}
+EVALS = ("learning_starts", "eval_every", "eval_episodes")
+# (steps, protocol) of the two columns: the thesis study's runs and the baseline study's.
+SETTINGS = {
+    "thesis": (
+        THESIS_STEPS,
+        {"learning_starts": 5000, **{k: THESIS_PROTOCOL[k] for k in EVALS[1:]}},
+    ),
+    "baseline": (10**6, {"learning_starts": 5000, "eval_every": 10_000, "eval_episodes": 10}),
+}
 
 
 def _cpu() -> str:
@@ -64,8 +74,8 @@ def measure(task: str, method: str, args: argparse.Namespace) -> dict[str, float
     }
 
 
-def hours(rate: dict[str, float], steps: int) -> float:
-    ls, every, episodes = (PROTOCOL[k] for k in ("learning_starts", "eval_every", "eval_episodes"))
+def hours(rate: dict[str, float], steps: int, protocol: dict[str, int]) -> float:
+    ls, every, episodes = (protocol[k] for k in EVALS)
     seconds = ls / rate["random"] + (steps - ls) / rate["learning"]
     return (seconds + steps // every * episodes * rate["episode"]) / 3600
 
@@ -81,24 +91,28 @@ def main() -> None:
     print(f"{_cpu()} ({torch.backends.cpu.get_cpu_capability()}), one torch thread")
     print()
     print(
-        "| task | method | env steps/s (learning) | h at 10^5 | h at 10^6 "
-        "| --dry-run h at 10^6 | dry-run / measured |"
+        "| task | method | env steps/s (learning) | h at 10^5 (thesis) | --dry-run | "
+        "h at 10^6 (baseline) | --dry-run | dry-run / measured |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as root:
         for task in args.tasks:
             for method in args.methods:
                 rate = measure(task, method, args)
-                cfg = TrainConfig(
-                    task=task, method=method, steps=10**6, torch_threads=1, out=root,
-                    **PROTOCOL,
-                )  # fmt: skip
-                run = Run("default", cfg)
-                guess = estimate([run], {})[run.name].seconds / 3600
-                full = hours(rate, 10**6)
+                cells = []
+                for steps, protocol in SETTINGS.values():
+                    cfg = TrainConfig(
+                        task=task, method=method, steps=steps, torch_threads=1, out=root,
+                        **protocol,
+                    )  # fmt: skip
+                    run = Run("default", cfg)
+                    guess = estimate([run], {})[run.name].seconds / 3600
+                    cells.append((hours(rate, steps, protocol), guess))
+                (short, short_guess), (full, full_guess) = cells
                 print(
-                    f"| {task} | {method} | {rate['learning']:.1f} | {hours(rate, 10**5):.2f} "
-                    f"| {full:.1f} | {guess:.1f} | {guess / full:.2f} |",
+                    f"| {task} | {method} | {rate['learning']:.1f} | {short:.2f} | "
+                    f"{short_guess:.2f} | {full:.1f} | {full_guess:.1f} | "
+                    f"{short_guess / short:.2f}, {full_guess / full:.2f} |",
                     flush=True,
                 )
 
