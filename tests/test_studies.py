@@ -82,8 +82,8 @@ def test_the_selective_study_pairs_each_fisher_arm_with_uniform_sp(tmp_path: Pat
         assert fisher.sp_select == "fisher" and fisher.sp_power == -0.25
     for select in ("inverse", "shuffled"):
         assert runs[(f"fsp=0.4,0.1,{select}", "fisher-sp")].sp_select == select
-    for a in (0.31, 0.18):  # uniform S&P at the controls' doses: only α differs
-        assert runs[(f"sp={a},0.1", "shrink-perturb")].sp_every == 10_000
+    for a, p in ((0.31, 0.1), (0.18, 0.1), (0.77, 0.2)):  # uniform S&P at the selective doses
+        assert runs[(f"sp={a},{p}", "shrink-perturb")].sp_every == 10_000
     assert runs[("prime_updates=0", "sac")].prime_updates == 0
 
 
@@ -124,8 +124,8 @@ def test_builtin_studies_expand_to_the_thesis_grids(tmp_path: Path) -> None:
         "priming": 15,  # (3 primed methods + unprimed SAC + matched Gaussian) × 3 seeds
         "dose": 72,  # ((5 + 3 shrinking) λ × fgsf and its Gaussian + 3 S&P + 2 ReDo + 3) × 3
         "high-rr": 24,  # (SAC at RR 10 and 1, reset, S&P, ReDo, FGSF, 2 matched Gaussians) × 3
-        # (2 SAC, reset, 2 × (S&P, fisher-sp), inverse, shuffled, 2 dose-matched S&P) × 3
-        "selective": 33,
+        # (2 SAC, reset, 2 × (S&P, fisher-sp), inverse, shuffled, 3 dose-matched S&P) × 3
+        "selective": 36,
         "thesis-pilot": 2,  # SAC on quadruped-walk and quadruped-run, one seed
         # 2 tasks × (SAC, reset, FGSF, matched Gaussian) + 5 quadruped arms, × 3 seeds
         "thesis": 39,

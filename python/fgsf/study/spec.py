@@ -148,10 +148,12 @@ def _high_rr_arms() -> tuple[Arm, ...]:
 # the dose study's protocol; S&P acts as there (at the last priming update, and 10,000 updates
 # later). The controls at Ash & Adams's (0.4, 0.1) only.
 SELECTIVE_SHRINKS = ((0.4, 0.1), (0.8, 0.2))
-# Uniform S&P at the doses of the (0.4, 0.1) controls, for comparisons at equal dose: a
-# uniform shrink moves the weights by about (1 − α)² of their norm per application, so these
-# α give the critic doses the first seeds measured, 0.48 (shuffled) and 0.68 (inverse).
-SELECTIVE_MATCHED = ((0.31, 0.1), (0.18, 0.1))
+# Uniform S&P at the doses of the selective arms more than 20% from their uniform arm's, for
+# comparisons at equal dose: a uniform shrink moves the weights by about (1 − α)² of their
+# norm per application (plus p²‖θ_fresh‖²/‖θ‖², 0.005 at p = 0.1, 0.019 at p = 0.2), so these
+# α give the critic doses the first seeds measured: 0.48 (shuffled) and 0.68 (inverse) at
+# (0.4, 0.1), 0.073 (fisher-sp) at (0.8, 0.2).
+SELECTIVE_MATCHED = {(0.4, 0.1): ((0.31, 0.1), (0.18, 0.1)), (0.8, 0.2): ((0.77, 0.2),)}
 
 
 def _fisher_sp_arm(
@@ -165,10 +167,10 @@ def _fisher_sp_arm(
 
 
 def _selective_arms() -> tuple[Arm, ...]:
-    """30 runs beside the grid's primed SAC, in the order they answer the question: uniform
+    """33 runs beside the grid's primed SAC, in the order they answer the question: uniform
     and Fisher-selective S&P at (0.4, 0.1) with the controls and uniform S&P at the controls'
-    doses, then both at (0.8, 0.2), then the anchors the dose study measured already
-    (unprimed SAC, a reset)."""
+    doses, then both at (0.8, 0.2) and uniform S&P at fisher-sp's dose there, then the
+    anchors the dose study measured already (unprimed SAC, a reset)."""
     primed = {"prime_updates": PRIME_UPDATES}
     return (
         *(
@@ -182,11 +184,7 @@ def _selective_arms() -> tuple[Arm, ...]:
                     for select in ("shuffled", "inverse")
                     if (a, p) == SELECTIVE_SHRINKS[0]
                 ),
-                *(
-                    _sp_arm(am, pm, PRIME_UPDATES, primed)
-                    for am, pm in SELECTIVE_MATCHED
-                    if (a, p) == SELECTIVE_SHRINKS[0]
-                ),
+                *(_sp_arm(am, pm, PRIME_UPDATES, primed) for am, pm in SELECTIVE_MATCHED[(a, p)]),
             )
         ),
         Arm("prime_updates=0", ("sac",), {"prime_updates": 0}),
