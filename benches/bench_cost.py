@@ -32,15 +32,12 @@ from fgsf.rl.train import Trainer
 from fgsf.study.estimate import estimate
 from fgsf.study.spec import BUILTIN, THESIS_PROTOCOL, THESIS_STEPS, Run
 
-EVALS = ("learning_starts", "eval_every", "eval_episodes")
-# (steps, protocol) of the two columns: the thesis study's runs and the baseline study's.
-SETTINGS = {
-    "thesis": (
-        THESIS_STEPS,
-        {"learning_starts": 5000, **{k: THESIS_PROTOCOL[k] for k in EVALS[1:]}},
-    ),
-    "baseline": (10**6, {"learning_starts": 5000, "eval_every": 10_000, "eval_episodes": 10}),
-}
+# (steps, settings) of the two columns: the thesis study's runs, the baseline study's
+# (fgsf train's defaults: 5,000 random steps, 10 evaluation episodes every 10,000).
+SETTINGS = (
+    (THESIS_STEPS, {k: THESIS_PROTOCOL[k] for k in ("eval_every", "eval_episodes")}),
+    (10**6, {}),
+)
 
 
 def _cpu() -> str:
@@ -74,10 +71,11 @@ def measure(task: str, method: str, args: argparse.Namespace) -> dict[str, float
     }
 
 
-def hours(rate: dict[str, float], steps: int, protocol: dict[str, int]) -> float:
-    ls, every, episodes = (protocol[k] for k in EVALS)
-    seconds = ls / rate["random"] + (steps - ls) / rate["learning"]
-    return (seconds + steps // every * episodes * rate["episode"]) / 3600
+def hours(rate: dict[str, float], cfg: TrainConfig) -> float:
+    """The measured rates applied to ``cfg``'s steps, random steps and evaluations."""
+    ls = cfg.learning_starts
+    seconds = ls / rate["random"] + (cfg.steps - ls) / rate["learning"]
+    return (seconds + cfg.steps // cfg.eval_every * cfg.eval_episodes * rate["episode"]) / 3600
 
 
 def main() -> None:
@@ -100,14 +98,14 @@ def main() -> None:
             for method in args.methods:
                 rate = measure(task, method, args)
                 cells = []
-                for steps, protocol in SETTINGS.values():
+                for steps, settings in SETTINGS:
                     cfg = TrainConfig(
                         task=task, method=method, steps=steps, torch_threads=1, out=root,
-                        **protocol,
+                        **settings,
                     )  # fmt: skip
                     run = Run("default", cfg)
                     guess = estimate([run], {})[run.name].seconds / 3600
-                    cells.append((hours(rate, steps, protocol), guess))
+                    cells.append((hours(rate, cfg), guess))
                 (short, short_guess), (full, full_guess) = cells
                 print(
                     f"| {task} | {method} | {rate['learning']:.1f} | {short:.2f} | "

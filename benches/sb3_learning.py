@@ -143,11 +143,14 @@ def _from_study(args: argparse.Namespace) -> dict[str, list[Curve]]:
         eval_every=args.eval_every,
         eval_episodes=args.eval_episodes,
     )
-    for (task, seed), r in records.items():
-        differ = [f"{k} {getattr(r.config, k)} (SB3: {getattr(sb3, k)})" for k in SHARED
-                  if getattr(r.config, k) != getattr(sb3, k)]  # fmt: skip
-        if task in args.task and seed in args.seeds and differ:
-            sys.exit(f"--fgsf-study: {task}/sac/seed{seed} differs from SB3's: {'; '.join(differ)}")
+    for task in args.task:
+        for seed in args.seeds:
+            c = records[(task, seed)].config
+            differ = [f"{k} {getattr(c, k)} (SB3: {getattr(sb3, k)})" for k in SHARED
+                      if getattr(c, k) != getattr(sb3, k)]  # fmt: skip
+            if differ:
+                sys.exit(f"--fgsf-study: {task}/sac/seed{seed} differs from SB3's: "
+                         + "; ".join(differ))  # fmt: skip
     return {t: [_record_curve(records[(t, s)]) for s in args.seeds] for t in args.task}
 
 

@@ -412,8 +412,9 @@ def _dose_figure(
                 )
             elif x > 0:
                 lines.setdefault(_line_of(g, runs), []).append((x, area, g.variant))
-        for i, ((method, line), points) in enumerate(sorted(lines.items())):
-            rank = sum(m == method for m, _ in sorted(lines)[:i])  # its method's lines before it
+        ranks: dict[str, int] = {}  # a method's lines so far: its plain one first (sorted)
+        for (method, line), points in sorted(lines.items()):
+            rank = ranks[method] = ranks.get(method, -1) + 1
             points.sort(key=lambda p: variant_key(p[2]))  # by the knob: dose need not follow it
             xs = [p[0] for p in points]
             ys = [p[1]["iqm"] for p in points]
