@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from conftest import TINY
-from fgsf.study.estimate import estimate, makespan
+from fgsf.study.estimate import busy, estimate, makespan
 from fgsf.study.spec import (
     BUILTIN,
     ELEVEN_TASKS,
@@ -366,3 +366,11 @@ def test_the_wall_time_of_a_part_counts_its_workers_rounds() -> None:
     assert makespan([hour] * 4, 2) == 2 * hour
     assert makespan([3 * hour, hour, hour, hour], 2) == 3 * hour  # the short ones fill the gap
     assert makespan([], 2) == 0.0 and makespan([hour], 8) == hour
+
+
+def test_a_dry_run_on_busy_cores_says_its_times_read_high() -> None:
+    assert busy(0.3, cores=2, threads=1) is None  # idle enough for a one-thread timing
+    assert busy(1.0, cores=2, threads=1) is None  # one core taken, the other free
+    warning = busy(2.1, cores=2, threads=1)  # a study on both cores
+    assert warning is not None and "load 2.1 on 2 cores" in warning
+    assert busy(1.0, cores=2, threads=2) is not None  # a two-thread timing needs both cores

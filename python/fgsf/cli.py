@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -343,8 +344,9 @@ def _backend(args: argparse.Namespace, threads: int) -> Backend:
 
 def _dry_run(study: Study, runs: list[Run], args: argparse.Namespace) -> None:
     from fgsf.study import runner
-    from fgsf.study.estimate import estimate, makespan
+    from fgsf.study.estimate import busy, estimate, makespan
 
+    load = os.getloadavg()[0]  # before the timing below adds its own
     states = {r.name: runner.inspect(r) for r in runs}
     costs = estimate(
         [r for r in runs if states[r.name].status != "done"],
@@ -372,6 +374,9 @@ def _dry_run(study: Study, runs: list[Run], args: argparse.Namespace) -> None:
         for number in sorted({study.part_of(r) for r in runs}):
             print(total(f"part {number}", [r for r in runs if study.part_of(r) == number]))
     print(total("all", runs) + " (measured here on the CPU; see fgsf.study.estimate)")
+    threads = max((r.config.torch_threads for r in runs), default=1)
+    if warning := busy(load, runner.usable_cpus(), threads):
+        print(warning)
     if args.ensemble > 1:
         jobs = runner.pack(runs, args.ensemble)
         packs = [j for j in jobs if isinstance(j, runner.Pack)]

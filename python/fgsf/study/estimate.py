@@ -29,7 +29,7 @@ import numpy as np
 from fgsf.rl.config import TrainConfig
 from fgsf.study.spec import Run
 
-__all__ = ["Cost", "estimate", "makespan"]
+__all__ = ["Cost", "busy", "estimate", "makespan"]
 
 PROCESS_BYTES = 750 * 2**20  # maxrss of a hidden-256 walker run less its buffer, measured here
 
@@ -147,6 +147,18 @@ def estimate(runs: list[Run], done_steps: dict[str, int]) -> dict[str, Cost]:
             seconds, PROCESS_BYTES + min(cfg.buffer_size, cfg.steps) * u.transition_bytes
         )
     return costs
+
+
+def busy(load: float, cores: int, threads: int) -> str | None:
+    """A warning when other work holds the cores the timings need: they are measured live, so
+    under load they read high (beside two one-thread runs on two cores, 2-3x the quiet
+    times). ``load`` is the 1-minute load average taken before the timing starts."""
+    if load <= cores - threads:
+        return None
+    return (
+        f"warning: the CPU is busy (load {load:.1f} on {cores} cores): the times above were "
+        "measured under contention and read high; rerun --dry-run on idle cores"
+    )
 
 
 def makespan(seconds: list[float], workers: int) -> float:
