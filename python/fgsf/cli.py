@@ -375,7 +375,7 @@ def _dry_run(study: Study, runs: list[Run], args: argparse.Namespace) -> None:
             print(total(f"part {number}", [r for r in runs if study.part_of(r) == number]))
     print(total("all", runs) + " (measured here on the CPU; see fgsf.study.estimate)")
     threads = max((r.config.torch_threads for r in runs), default=1)
-    if warning := busy(load, runner.usable_cpus(), threads):
+    if costs and (warning := busy(load, runner.usable_cpus(), threads)):  # costs: timed
         print(warning)
     if args.ensemble > 1:
         jobs = runner.pack(runs, args.ensemble)

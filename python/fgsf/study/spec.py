@@ -404,7 +404,7 @@ THESIS_STEPS = 100_000
 THESIS_PROTOCOL = {"reset_every": 20_000, "eval_every": 5000, "eval_episodes": 10,
                    "checkpoint_every": 10_000}  # fmt: skip
 THESIS_PILOT_TASKS = ("quadruped-walk", "quadruped-run")
-THESIS_QUADRUPED = "quadruped-walk"  # the pilot's rule (results/thesis/README.md): run did not learn
+THESIS_QUADRUPED = "quadruped-walk"  # by the pilot's rule: results/thesis/README.md
 THESIS_TASKS = (THESIS_QUADRUPED, "cheetah-run")
 
 
