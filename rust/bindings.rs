@@ -533,5 +533,12 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(simd_backend, m)?)?;
     m.add("CHUNK", crate::rng::CHUNK)?;
     m.add("HIST_SHIFT", scrub::HIST_SHIFT)?;
+    // The commit the extension was built from (build.rs), None outside a checkout.
+    let commit = env!("FGSF_BUILD_COMMIT");
+    m.add("BUILD_COMMIT", (!commit.is_empty()).then_some(commit))?;
+    m.add(
+        "BUILD_DIRTY",
+        env!("FGSF_BUILD_DIRTY").parse::<u8>().ok().map(|d| d == 1),
+    )?;
     Ok(())
 }

@@ -13,16 +13,18 @@ import torch
 
 import fgsf
 from conftest import run_cli
+from fgsf import _native
 from fgsf.rl import layout, provenance
 from fgsf.rl.config import to_flags
 from fgsf.study.report import build_report, render
 
 
-def _checkout_commit() -> str | None:
-    """HEAD of the checkout the imported package comes from, where it comes from one."""
+def _code_commit() -> str | None:
+    """HEAD of the checkout the imported package comes from, where it comes from one; else the
+    commit the installed package was built from."""
     root = Path(fgsf.__file__).resolve().parents[2]
     if not (root / ".git").exists() or not (root / "python" / "fgsf").is_dir():
-        return None
+        return _native.BUILD_COMMIT
     return subprocess.run(
         ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, check=True
     ).stdout.strip()
@@ -40,8 +42,11 @@ def test_a_run_records_each_part_and_no_path_of_the_machine(tiny_config, tmp_pat
         assert e["torch"] == torch.__version__ and e["torch_threads"] == 1
         assert e["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
         assert e["cpu"] and e["python"] and e["numpy"] and e["mujoco"] and e["dm_control"]
-        assert e["commit"] == _checkout_commit()
+        assert e["commit"] == _code_commit()
         assert e["dirty"] in ((None,) if e["commit"] is None else (True, False))
+        commit, dirty = _native.BUILD_COMMIT, _native.BUILD_DIRTY
+        built = None if commit is None else commit + ("+dirty" if dirty else "")
+        assert e["built_from"] == built
     # No file of the run, checkpoints included, holds the machine's path of its directory.
     for path in cfg.run_dir().rglob("*"):
         if path.is_file():

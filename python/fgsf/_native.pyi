@@ -4,6 +4,8 @@ import numpy as np
 import numpy.typing as npt
 
 __all__ = [
+    "BUILD_COMMIT",
+    "BUILD_DIRTY",
     "CHUNK",
     "HIST_SHIFT",
     "accumulate_",
@@ -23,6 +25,8 @@ __all__ = [
     "simd_backend",
 ]
 
+BUILD_COMMIT: str | None
+BUILD_DIRTY: bool | None
 CHUNK: int
 HIST_SHIFT: int
 

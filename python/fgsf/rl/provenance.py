@@ -3,7 +3,10 @@
 A run records one entry when it starts and one more each time it is resumed (``from_step``
 says where that part began), so a run resumed by other code, or on another CPU, says so.
 The git commit is that of the checkout the ``fgsf`` package is imported from (an editable
-install), with ``dirty`` when its code differs from the commit; an installed wheel has none.
+install), with ``dirty`` when its code differs from the commit; for an installed wheel it is
+the commit the wheel was built from (``build.rs``), and ``null`` for one built outside a
+checkout. ``built_from`` is always the extension's build commit: in an editable install it
+says whether the Rust kernels were rebuilt since the Python changed.
 Nothing here is a path of the machine.
 """
 
@@ -19,12 +22,13 @@ from typing import Any
 import numpy as np
 import torch
 
+from fgsf import _native
 from fgsf.rl import layout
 
 __all__ = ["collect", "read", "record", "signature"]
 
 # The files of a checkout that make the code (results/ and docs/ do not).
-CODE = ("python", "rust", "Cargo.toml", "Cargo.lock", "pyproject.toml")
+CODE = ("python", "rust", "build.rs", "Cargo.toml", "Cargo.lock", "pyproject.toml")
 
 
 def _version(package: str) -> str | None:
@@ -44,12 +48,20 @@ def _git(root: Path, *args: str) -> str | None:
     return done.stdout.strip() if done.returncode == 0 else None
 
 
-def _checkout() -> dict[str, Any]:
-    """The commit of the checkout whose ``python/fgsf`` is the imported package, if any."""
+def _built_from() -> str | None:
+    """The commit the Rust extension was built from, ``+dirty`` where its code had changed."""
+    if _native.BUILD_COMMIT is None:
+        return None
+    return _native.BUILD_COMMIT + ("+dirty" if _native.BUILD_DIRTY else "")
+
+
+def _code() -> dict[str, Any]:
+    """The commit of the checkout whose ``python/fgsf`` is the imported package, or else the
+    one the installed package was built from."""
     package = Path(__file__).resolve().parents[1]
     top = _git(package, "rev-parse", "--show-toplevel")
     if top is None or (Path(top) / "python" / "fgsf").resolve() != package:
-        return {"commit": None, "dirty": None}
+        return {"commit": _native.BUILD_COMMIT, "dirty": _native.BUILD_DIRTY}
     changed = _git(Path(top), "status", "--porcelain", "--untracked-files=no", "--", *CODE)
     return {"commit": _git(Path(top), "rev-parse", "HEAD"), "dirty": bool(changed)}
 
@@ -68,7 +80,8 @@ def collect() -> dict[str, Any]:
     """This process's code, libraries and machine."""
     return {
         "fgsf": _version("fgsf"),
-        **_checkout(),
+        **_code(),
+        "built_from": _built_from(),
         "python": platform.python_version(),
         "torch": torch.__version__,
         "numpy": np.__version__,
