@@ -52,7 +52,7 @@ fn main() {
     );
     if inside {
         // Built again when HEAD moves, a branch advances or the code changes.
-        for name in ["HEAD", "index", "packed-refs"] {
+        for name in ["HEAD", "packed-refs"] {
             watch(git(&["rev-parse", "--git-path", name]));
         }
         watch(
@@ -60,8 +60,23 @@ fn main() {
                 .and_then(|r| git(&["rev-parse", "--git-path", &r])),
         );
         for path in CODE {
-            println!("cargo:rerun-if-changed={path}");
+            watch_tree(Path::new(path));
         }
+    }
+}
+
+/// Watches every file under `path` but the built extension (which a build writes into
+/// `python/fgsf`, and would make every next build a rebuild) and bytecode.
+fn watch_tree(path: &Path) {
+    if path.is_dir() {
+        for entry in std::fs::read_dir(path).into_iter().flatten().flatten() {
+            watch_tree(&entry.path());
+        }
+    } else if path
+        .extension()
+        .is_none_or(|e| !matches!(e.to_str(), Some("so" | "pyd" | "pyc")))
+    {
+        watch(path.to_str().map(str::to_owned));
     }
 }
 
