@@ -1,14 +1,15 @@
-"""What the report reads off a run's metrics: the resets' steps and the drops at them."""
+"""What the report reads off a run's metrics: resets' steps, drops at them, the update KL."""
 
 from __future__ import annotations
 
 import math
 
 import numpy as np
+import pytest
 
 from fgsf.rl.config import TrainConfig
 from fgsf.study.report import _mean
-from fgsf.study.results import RunRecord, reset_drops, reset_steps
+from fgsf.study.results import RunRecord, reset_drops, reset_steps, update_kl
 
 
 def _reset_run(returns: list[float]) -> RunRecord:
@@ -38,3 +39,18 @@ def test_a_run_without_resets_has_no_drops() -> None:
     run = RunRecord("default", cfg, metrics, True)
     assert reset_steps(run) == [] and reset_drops(run) == []
     assert math.isnan(_mean(reset_drops(run)))
+
+
+def test_the_update_kl_is_read_after_learning_starts_as_a_level_and_its_spikes() -> None:
+    cfg = TrainConfig(method="sac", learning_starts=100)
+    # The row at learning start (step 100) is left out, whatever it holds; a NaN row is too.
+    kl = [1000.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, math.nan, 1.0, 1.0, 1.0, 1.0]
+    kl += [1.0, 1.0, 1.0, 1.0, 1.0, 21.0]  # 19 finite rows, one a spike of 21
+    metrics = {"step": np.arange(100, 100 * (len(kl) + 1), 100), "kl_critic": np.array(kl)}
+    run = RunRecord("default", cfg, metrics, True)
+    median, spikes = update_kl(run, "critic")
+    # numpy's linear 95th percentile of 18 ones and a 21 lies at rank 17.1: 1 + 0.1 × 20 = 3.
+    assert median == 1.0 and spikes == pytest.approx(3.0)
+    flat = RunRecord("default", cfg, {**metrics, "kl_critic": np.full(len(kl), 0.5)}, True)
+    assert update_kl(flat, "critic") == (0.5, 1.0)
+    assert all(math.isnan(x) for x in update_kl(run, "actor"))  # no such column

@@ -17,6 +17,8 @@ Written as ``report.md`` (for reading) and ``report.json`` (the same numbers, fo
   (:func:`fgsf.rl.metrics.segment_phases`): in how many segments the two-phase pattern is present,
   and the peak step of those where it is; the peak Tr(F) of each network and their ratio
   (§5.1.2);
+- the update KL per network (§5.1.3, :func:`fgsf.study.results.update_kl`): each run's median
+  after learning starts, and its 95th percentile over that median (the spikes);
 - the dormant fractions (τ = 0.1 and 0.025) at a quarter, half, three quarters and the end of
   the run;
 - the plasticity diagnostics at the end of the run, per network (:mod:`fgsf.rl.metrics`):
@@ -60,6 +62,7 @@ from fgsf.study.results import (
     load_study_dir,
     reset_drops,
     steps_to_fraction,
+    update_kl,
 )
 
 __all__ = ["build_report", "write_report"]
@@ -162,6 +165,13 @@ def build_report(root: Path) -> dict[str, Any]:
                 "reset_drop": _stats([_mean(reset_drops(r)) for r in runs]),
                 "primacy": primacy,
                 "peak_trace_ratio": _stats(ratio),
+                "update_kl": {
+                    net: {
+                        k: _stats([update_kl(r, net)[i] for r in runs])
+                        for i, k in enumerate(("median", "spikes"))
+                    }
+                    for net in NETWORKS
+                },
                 "dormant": {
                     net: {
                         tau: {
@@ -432,6 +442,24 @@ def render(report: dict[str, Any]) -> str:
     ]
     out += _table(
         [*lead, "critic / actor"], [key(r) + [_pm(r["peak_trace_ratio"], 2)] for r in rows]
+    )
+    out += [
+        "## Update KL",
+        "",
+        "KL between Gaussian fits of each layer's weights just before and just after an "
+        "optimiser step, summed over layers (§5.1.3's local delta; the method's own change is "
+        "not in it), on the rows after learning starts: each run's median, and its 95th "
+        "percentile over that median (how far the spikes rise: 1 for a flat trace); mean ± std "
+        "over seeds.",
+        "",
+    ]
+    out += _table(
+        [*lead, "network", "median", "p95 / median"],
+        [
+            key(r) + [net, _sci(kl["median"]), _pm(kl["spikes"], 2, spread=False)]
+            for r in rows
+            for net, kl in r["update_kl"].items()
+        ],
     )
     out += [
         "## Dormant neurons",

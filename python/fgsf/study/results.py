@@ -193,3 +193,16 @@ def last_value(r: RunRecord, column: str) -> float:
     values = r.metrics.get(column, np.zeros(0))
     values = values[np.isfinite(values)]
     return float(values[-1]) if values.size else math.nan
+
+
+def update_kl(r: RunRecord, net: str) -> tuple[float, float]:
+    """The run's update KL of network ``net`` after learning starts (§5.1.3's local delta): its
+    median over the rows, and its 95th percentile over that median, how far its spikes rise
+    above its level (1 for a flat trace); NaN for both without any (or before the column)."""
+    kl = r.metrics.get(f"kl_{net}")
+    if kl is not None:
+        kl = kl[(r.metrics["step"] > r.config.learning_starts) & np.isfinite(kl)]
+    if kl is None or not kl.size:
+        return math.nan, math.nan
+    median = float(np.median(kl))
+    return median, float(np.percentile(kl, 95)) / median if median > 0 else math.nan
