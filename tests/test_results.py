@@ -1,4 +1,4 @@
-"""What the report reads off a run's metrics: resets' steps, drops at them, the update KL."""
+"""What the report reads off a run's metrics: resets, drops at them, update KL, late Tr(F)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from fgsf.rl.config import TrainConfig
-from fgsf.study.report import _mean
+from fgsf.study.report import _late_trace, _mean
 from fgsf.study.results import RunRecord, reset_drops, reset_steps, update_kl
 
 
@@ -54,3 +54,12 @@ def test_the_update_kl_is_read_after_learning_starts_as_a_level_and_its_spikes()
     flat = RunRecord("default", cfg, {**metrics, "kl_critic": np.full(len(kl), 0.5)}, True)
     assert update_kl(flat, "critic") == (0.5, 1.0)
     assert all(math.isnan(x) for x in update_kl(run, "actor"))  # no such column
+
+
+def test_the_late_trace_is_the_median_over_the_last_quarter_of_the_run() -> None:
+    cfg = TrainConfig(method="sac", steps=800, learning_starts=100)
+    trace = np.array([1e2, 1e6, 1e6, 1e5, 1e5, 1e5, 3e4, math.nan, 1e4, 2e4], float)
+    metrics = {"step": np.array([0, 100, 200, 300, 400, 500, 600, 650, 700, 800])}
+    run = RunRecord("default", cfg, {**metrics, "trace_critic": trace}, True)
+    # The rows after step 600 (the last quarter of 800): NaN, 1e4 and 2e4; 3e4 at 600 is out.
+    assert _late_trace(run, "critic") == 1.5e4

@@ -15,8 +15,8 @@ Written as ``report.md`` (for reading) and ``report.json`` (the same numbers, fo
 - the primacy-bias characterisation per task × method × network: the Savitzky–Golay phase
   analysis of each run's Tr(F) after learning starts, reset by reset
   (:func:`fgsf.rl.metrics.segment_phases`): in how many segments the two-phase pattern is present,
-  and the peak step of those where it is; the peak Tr(F) of each network and their ratio
-  (§5.1.2);
+  and the peak step of those where it is; the peak Tr(F) of each network, its median over the
+  run's last quarter, and the critic's peak over the actor's (§5.1.2);
 - the update KL per network (§5.1.3, :func:`fgsf.study.results.update_kl`): each run's median
   after learning starts, and its 95th percentile over that median (the spikes);
 - the dormant fractions (τ = 0.1 and 0.025) at a quarter, half, three quarters and the end of
@@ -112,6 +112,15 @@ def _peak_trace(r: RunRecord, net: str) -> float:
     return float(after.max()) if after.size else math.nan
 
 
+def _late_trace(r: RunRecord, net: str) -> float:
+    """The median Tr(F) of a network over the last quarter of the run (§5.1.2: where FGSF's
+    trace is said to stay lower than SAC's)."""
+    m = r.metrics
+    late = np.asarray(m[f"trace_{net}"])[m["step"] > 0.75 * r.config.steps]
+    late = late[np.isfinite(late)]
+    return float(np.median(late)) if late.size else math.nan
+
+
 def _dimensions(tasks: list[str]) -> dict[str, dict[str, int]]:
     """Each task's observation and action sizes, from dm-control (thesis Table 4.1)."""
     from fgsf.rl.envs import DMCEnv
@@ -140,6 +149,7 @@ def build_report(root: Path) -> dict[str, Any]:
                 "of": len(segments),
                 "peak_step": _stats([as_float(p["peak_step"]) for p in present]),
                 "peak_trace": _stats([_peak_trace(r, net) for r in runs]),
+                "late_trace": _stats([_late_trace(r, net) for r in runs]),
             }
         ratio = [_peak_trace(r, "critic") / _peak_trace(r, "actor") for r in runs]
         update_time = [
@@ -423,14 +433,16 @@ def render(report: dict[str, Any]) -> str:
         "learning starts, and for runs with resets on each stretch between resets apart: "
         "*present* in k of n such segments when the trace rises into a peak and falls ≥ 0.1 "
         "decade after it; the peak step of those segments (mean ± std, – where none); the "
-        "largest Tr(F) after learning starts (§5.1.2), mean ± std over seeds.",
+        "largest Tr(F) after learning starts (§5.1.2) and the median over the run's last "
+        "quarter (late: where it settles), mean ± std over seeds.",
         "",
     ]
     out += _table(
-        [*lead, "network", "present", "peak step", "peak Tr(F)"],
+        [*lead, "network", "present", "peak step", "peak Tr(F)", "late Tr(F)"],
         [
             key(r)
-            + [net, f"{p['present']}/{p['of']}", _steps(p["peak_step"]), _sci(p["peak_trace"])]
+            + [net, f"{p['present']}/{p['of']}", _steps(p["peak_step"])]
+            + [_sci(p["peak_trace"]), _sci(p["late_trace"])]
             for r in rows
             for net, p in r["primacy"].items()
         ],
