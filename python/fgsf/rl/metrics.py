@@ -117,7 +117,8 @@ COLUMN_HELP: dict[str, str] = {
     "time_env": "cumulative wall seconds: environment steps and action selection",
     "time_update": "cumulative wall seconds: SAC updates",
     "time_fisher": "cumulative wall seconds: the Fisher's extra backward",
-    "time_scrub": "cumulative wall seconds: the method (scrub, noise, reset, recycling)",
+    "time_scrub": "cumulative wall seconds: the method (scrub, noise, reset, recycling) with "
+    "the dose meter's copy of the weights around it, which every method pays (SAC too)",
     "time_eval": "cumulative wall seconds: evaluation",
     "time_diagnostics": "cumulative wall seconds: these diagnostics",
     "time_total": "cumulative wall seconds: the sum of the time_ columns",
