@@ -1,4 +1,5 @@
-"""Where fgsf plot marks resets, and which points of the dose figure share a line."""
+"""Where fgsf plot marks resets, which points of the dose figure share a line, and what the
+legend says of seeds."""
 
 from __future__ import annotations
 
@@ -9,7 +10,14 @@ import matplotlib.image
 import numpy as np
 
 from fgsf.rl.config import TrainConfig
-from fgsf.study.plots import FIGURES, _by_arm_figure, _line_of, _markers
+from fgsf.study.plots import (
+    FIGURES,
+    _by_arm_figure,
+    _legend_and_title,
+    _line_of,
+    _markers,
+    _with_seeds,
+)
 from fgsf.study.results import Group, RunRecord
 
 
@@ -78,3 +86,18 @@ def test_a_crowded_figure_is_also_drawn_arm_by_arm_beside_sac(tmp_path: Path) ->
     assert [p.name for p in paths] == ["learning_curves_by_arm.png", "learning_curves_by_arm.pdf"]
     image = matplotlib.image.imread(paths[0])
     assert image.shape[1] > 4 * image.shape[0] / 2  # four panels side by side: default and 3 arms
+
+
+def test_a_legend_entry_names_the_seed_counts_of_every_panel() -> None:
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axes = plt.subplots(1, 2, squeeze=False)
+    for ax, seeds in zip(axes.flat, (1, 3)):  # a task with one SAC run so far, one with three
+        ax.plot([0, 1], [0, 1], label=_with_seeds("sac", {seeds}))
+        ax.plot([0, 1], [1, 0], label="random policy")
+    axes.flat[1].plot([0, 1], [0, 0], label=_with_seeds("fgsf", {1}))
+    _legend_and_title(figure, axes, 2, "t")
+    labels = [t.get_text() for t in figure.legends[0].get_texts()]
+    assert labels == ["sac (1–3 seeds)", "random policy", "fgsf (1 seed)"]
+    plt.close(figure)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -205,16 +206,34 @@ def _markers(ax: Axes, runs: list[RunRecord]) -> None:
         ax.axvline(x, color=colour_of("reset"), ls=":", lw=1.0, zorder=0)
 
 
+def _with_seeds(name: str, seeds: set[int]) -> str:
+    """A curve's label: its name and how many seeds its mean is over (a range over panels)."""
+    if not seeds:
+        return name
+    low, high = min(seeds), max(seeds)
+    count = str(low) if low == high else f"{low}–{high}"
+    return f"{name} ({count} seed{'' if high == 1 else 's'})"
+
+
+def _split_seeds(label: str) -> tuple[str, set[int]]:
+    """``_with_seeds``'s inverse for one panel's label."""
+    match = re.fullmatch(r"(.*) \((\d+) seeds?\)", label)
+    return (match[1], {int(match[2])}) if match else (label, set())
+
+
 def _legend_and_title(figure: MplFigure, axes: np.ndarray, n_tasks: int, title: str) -> None:
     """A one-line title, and one legend for all panels beside them on the right: the figure
     grows by about the legend's width, so the panels keep theirs (constrained layout places
     the legend exactly)."""
-    handles, labels = axes.flat[0].get_legend_handles_labels()
-    for ax in axes.flat[1:n_tasks]:
+    # One entry per curve name over all panels, with the seed counts the panels have for it
+    # ("sac (1–3 seeds)" where a task has fewer runs so far).
+    entries: dict[str, tuple[Any, set[int]]] = {}
+    for ax in axes.flat[:n_tasks]:
         for h, lab in zip(*ax.get_legend_handles_labels()):
-            if lab not in labels:
-                handles.append(h)
-                labels.append(lab)
+            name, seeds = _split_seeds(lab)
+            entries.setdefault(name, (h, set()))[1].update(seeds)
+    handles = [h for h, _ in entries.values()]
+    labels = [_with_seeds(name, seeds) for name, (_, seeds) in entries.items()]
     # At 8 pt about 19 characters an inch, plus the line sample before each label; a second
     # column once one would run past the panels' height.
     longest = max((len(lab) for lab in labels), default=0)
@@ -457,7 +476,7 @@ def _draw(
 ) -> None:
     """A group's mean over seeds with its min–max band."""
     steps, mean, low, high = _aggregate(runs, fig)
-    ax.plot(steps, mean, label=f"{label} ({len(runs)} seeds)", lw=width_of(g.method), **style)
+    ax.plot(steps, mean, label=_with_seeds(label, {len(runs)}), lw=width_of(g.method), **style)
     ax.fill_between(steps, low, high, color=style["color"], alpha=0.15, lw=0)
 
 
