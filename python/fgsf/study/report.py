@@ -57,6 +57,7 @@ from fgsf.study.results import (
     curve_area,
     dose_per_application,
     final_return,
+    finite_after,
     group_runs,
     last_value,
     load_study_dir,
@@ -106,18 +107,14 @@ def _dormant_at(r: RunRecord, column: str, fraction: float) -> float:
 
 def _peak_trace(r: RunRecord, net: str) -> float:
     """The largest Tr(F) of a network after learning starts (§5.1.2's peak)."""
-    m = r.metrics
-    after = np.asarray(m[f"trace_{net}"])[m["step"] > r.config.learning_starts]
-    after = after[np.isfinite(after)]
+    after = finite_after(r, r.metrics[f"trace_{net}"], r.config.learning_starts)
     return float(after.max()) if after.size else math.nan
 
 
 def _late_trace(r: RunRecord, net: str) -> float:
     """The median Tr(F) of a network over the last quarter of the run (§5.1.2: where FGSF's
     trace is said to stay lower than SAC's)."""
-    m = r.metrics
-    late = np.asarray(m[f"trace_{net}"])[m["step"] > 0.75 * r.config.steps]
-    late = late[np.isfinite(late)]
+    late = finite_after(r, r.metrics[f"trace_{net}"], 0.75 * r.config.steps)
     return float(np.median(late)) if late.size else math.nan
 
 
@@ -152,6 +149,7 @@ def build_report(root: Path) -> dict[str, Any]:
                 "late_trace": _stats([_late_trace(r, net) for r in runs]),
             }
         ratio = [_peak_trace(r, "critic") / _peak_trace(r, "actor") for r in runs]
+        update_kls = {net: [update_kl(r, net) for r in runs] for net in NETWORKS}
         update_time = [
             float(
                 r.metrics["time_update"][-1]
@@ -177,10 +175,10 @@ def build_report(root: Path) -> dict[str, Any]:
                 "peak_trace_ratio": _stats(ratio),
                 "update_kl": {
                     net: {
-                        k: _stats([update_kl(r, net)[i] for r in runs])
-                        for i, k in enumerate(("median", "spikes"))
+                        "median": _stats([median for median, _ in kls]),
+                        "spikes": _stats([spikes for _, spikes in kls]),
                     }
-                    for net in NETWORKS
+                    for net, kls in update_kls.items()
                 },
                 "dormant": {
                     net: {

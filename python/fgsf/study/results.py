@@ -195,14 +195,19 @@ def last_value(r: RunRecord, column: str) -> float:
     return float(values[-1]) if values.size else math.nan
 
 
+def finite_after(r: RunRecord, values: np.ndarray, step: float) -> np.ndarray:
+    """The finite values of one of the run's metrics columns at the rows after ``step``."""
+    values = np.asarray(values)[r.metrics["step"] > step]
+    return values[np.isfinite(values)]
+
+
 def update_kl(r: RunRecord, net: str) -> tuple[float, float]:
     """The run's update KL of network ``net`` after learning starts (§5.1.3's local delta): its
     median over the rows, and its 95th percentile over that median, how far its spikes rise
     above its level (1 for a flat trace); NaN for both without any (or before the column)."""
-    kl = r.metrics.get(f"kl_{net}")
-    if kl is not None:
-        kl = kl[(r.metrics["step"] > r.config.learning_starts) & np.isfinite(kl)]
-    if kl is None or not kl.size:
+    column = r.metrics.get(f"kl_{net}")
+    kl = np.zeros(0) if column is None else finite_after(r, column, r.config.learning_starts)
+    if not kl.size:
         return math.nan, math.nan
     median = float(np.median(kl))
     return median, float(np.percentile(kl, 95)) / median if median > 0 else math.nan
