@@ -80,3 +80,11 @@ def test_the_report_lists_what_made_a_study_and_says_when_it_mixes(tiny_config, 
     assert made["unrecorded"] == 1 and "unrecorded" in made["mixed"]
     other.unlink()
     assert "provenance" not in build_report(study)  # a study of old runs reads as it did
+
+
+def test_the_build_script_watches_the_code_provenance_calls_the_code() -> None:
+    """build.rs's dirty flag for a wheel and provenance's for a checkout read the same files."""
+    text = (Path(__file__).parents[1] / "build.rs").read_text()
+    listed = re.search(r"const CODE: \[&str; \d+\] = \[(.*?)\];", text, re.S)
+    assert listed is not None, "build.rs has no CODE list"
+    assert tuple(re.findall(r'"([^"]+)"', listed[1])) == provenance.CODE
