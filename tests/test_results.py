@@ -1,4 +1,5 @@
-"""What the report reads off a run's metrics: resets, drops at them, update KL, late Tr(F)."""
+"""What the report reads off a run's metrics: resets, drops at them, update KL, late Tr(F),
+steps to SAC's level."""
 
 from __future__ import annotations
 
@@ -8,8 +9,17 @@ import numpy as np
 import pytest
 
 from fgsf.rl.config import TrainConfig
-from fgsf.study.report import _late_trace, _mean
-from fgsf.study.results import RunRecord, reset_drops, reset_steps, update_kl
+from fgsf.study.intervals import bootstrap_interval
+from fgsf.study.report import _late_trace, _mean, _reached, _sac_level
+from fgsf.study.results import (
+    Group,
+    RunRecord,
+    final_return,
+    reset_drops,
+    reset_steps,
+    steps_to_fraction,
+    update_kl,
+)
 
 
 def _reset_run(returns: list[float]) -> RunRecord:
@@ -63,3 +73,43 @@ def test_the_late_trace_is_the_median_over_the_last_quarter_of_the_run() -> None
     run = RunRecord("default", cfg, {**metrics, "trace_critic": trace}, True)
     # The rows after step 600 (the last quarter of 800): NaN, 1e4 and 2e4; 3e4 at 600 is out.
     assert _late_trace(run, "critic") == 1.5e4
+
+
+def _eval_run(variant: str, method: str, returns: list[float]) -> RunRecord:
+    cfg = TrainConfig(method=method, task="cheetah-run", eval_every=100)
+    metrics = {"step": np.arange(100, 100 * (len(returns) + 1), 100)}
+    return RunRecord(variant, cfg, {**metrics, "eval_return": np.array(returns, float)}, True)
+
+
+def test_steps_to_sac_level_measures_every_arm_against_the_default_sacs_final_return() -> None:
+    sac = [_eval_run("default", "sac", r) for r in ([0, 90, 150, 200], [0, 50, 120, 180])]
+    sac.append(_eval_run("default", "sac", [0, 60, 190, 220]))
+    fgsf = [_eval_run("default", "fgsf", r) for r in ([0, 180, 170, 175], [0, 10, 20, 30])]
+    # An arm of another variant without a SAC of its own is measured against the default's.
+    noise = [_eval_run("noise_match=fgsf", "gaussian", [0, 0, 0, 181])]
+    groups = {
+        Group("default", "cheetah-run", "sac"): sac,
+        Group("default", "cheetah-run", "fgsf"): fgsf,
+        Group("noise_match=fgsf", "cheetah-run", "gaussian"): noise,
+    }
+    rows = [
+        {"variant": g.variant, "task": g.task, "method": g.method}
+        | {"final_return_iqm": bootstrap_interval([final_return(r) for r in runs])}
+        for g, runs in groups.items()
+    ]
+    _sac_level(groups, rows)
+    # SAC's finals 200, 180, 220: their IQM (the mean, below 4 seeds) 200, the target 180.
+    assert [row["sac_level"]["target"] for row in rows] == pytest.approx([180.0] * 3)
+    sac_level, fgsf_level, noise_level = (row["sac_level"] for row in rows)
+    assert sac_level["steps"]["mean"] == pytest.approx((400 + 400 + 300) / 3)
+    # fgsf's first run reaches it at step 200; its second never does and is not averaged.
+    assert fgsf_level["steps"]["n"] == 1 and fgsf_level["steps"]["mean"] == 200.0
+    assert _reached(fgsf_level) == "200 ± 0 (1 of 2 reach 180)"
+    assert noise_level["steps"]["mean"] == 400.0
+    # Its own final return is reached only at the end of a rising curve, as the table says.
+    assert steps_to_fraction(noise[0]) == steps_to_fraction(fgsf[1]) == 400.0
+    # A task without a SAC has no target.
+    alone = {Group("default", "walker-run", "fgsf"): fgsf}
+    row = {"variant": "default", "task": "walker-run", "method": "fgsf"}
+    _sac_level(alone, [row])
+    assert _reached(row["sac_level"]) == "–" and row["sac_level"]["steps"]["n"] == 0

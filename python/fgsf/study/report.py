@@ -9,7 +9,11 @@ Written as ``report.md`` (for reading) and ``report.json`` (the same numbers, fo
   with its 95% percentile bootstrap interval over seeds (:mod:`fgsf.study.intervals`, rliable's
   recipe);
 - steps to 90% of final return: per run, the first evaluation reaching 0.9 × that run's final
-  return, then mean ± std over seeds (runs whose final return is ≤ 0 have none);
+  return, then mean ± std over seeds (runs whose final return is ≤ 0 have none); and steps to
+  SAC's level, the first evaluation reaching 0.9 × the IQM final return of the task's SAC (of
+  the same variant, else the default one), with how many runs reach it: a speed every method is
+  measured against alike, where a curve still rising at the horizon reaches 90% of its own
+  final return only at its end;
 - the drops at resets (methods that reset after learning starts): per run, the mean over its
   resets of the return at the reset minus the first evaluation after it;
 - the primacy-bias characterisation per task × method × network: the Savitzky–Golay phase
@@ -52,6 +56,7 @@ from fgsf.rl import provenance
 from fgsf.rl.metrics import NETWORKS, scrub_summary, segment_phases
 from fgsf.study.intervals import CONFIDENCE, REPS, bootstrap_interval
 from fgsf.study.results import (
+    Group,
     RunRecord,
     as_float,
     curve_area,
@@ -63,6 +68,7 @@ from fgsf.study.results import (
     load_study_dir,
     reset_drops,
     steps_to_fraction,
+    steps_to_return,
     update_kl,
 )
 
@@ -79,6 +85,7 @@ PLASTICITY = {
     "grad_norm": "‖∇θ‖",
 }
 MAX_RETURN = 1000.0  # every DMC task's episode return is at most 1000 (1000 steps, reward ≤ 1)
+SAC_LEVEL = 0.9  # of SAC's IQM final return: the target of "steps to SAC's level"
 
 
 def _stats(values: list[float]) -> dict[str, float]:
@@ -116,6 +123,22 @@ def _late_trace(r: RunRecord, net: str) -> float:
     trace is said to stay lower than SAC's)."""
     late = finite_after(r, r.metrics[f"trace_{net}"], 0.75 * r.config.steps)
     return float(np.median(late)) if late.size else math.nan
+
+
+def _sac_level(groups: dict[Group, list[RunRecord]], rows: list[dict[str, Any]]) -> None:
+    """Each row's ``sac_level``: the target (:data:`SAC_LEVEL` × the IQM final return of SAC on
+    the row's task, in its variant where it has one, else in the default variant), the steps
+    at which its runs first reach it (over the runs that do) and how many runs there are."""
+    sac = {
+        (r["variant"], r["task"]): r["final_return_iqm"]["iqm"]
+        for r in rows
+        if r["method"] == "sac"
+    }
+    for runs, row in zip(groups.values(), rows):
+        key = (row["variant"], row["task"])
+        target = SAC_LEVEL * sac.get(key, sac.get(("default", row["task"]), math.nan))
+        steps = [steps_to_return(r, target) for r in runs] if target > 0 else []
+        row["sac_level"] = {"target": target, "steps": _stats(steps), "of": len(runs)}
 
 
 def _dimensions(tasks: list[str]) -> dict[str, dict[str, int]]:
@@ -224,6 +247,7 @@ def build_report(root: Path) -> dict[str, Any]:
                 ),
             }
         )
+    _sac_level(groups, rows)
     for measure, ratio_name in (
         ("time_total", "time_vs_sac"),
         ("time_update", "update_time_vs_sac"),
@@ -303,6 +327,15 @@ def _steps(s: dict[str, float]) -> str:
     if not s["n"]:
         return "–"
     return f"{s['mean']:,.0f} ± {s['std']:,.0f} (n={s['n']})"
+
+
+def _reached(level: dict[str, Any]) -> str:
+    s, target = level["steps"], level["target"]
+    if not target > 0:
+        return "–"
+    if not s["n"]:
+        return f"none of {level['of']} reach {target:.0f}"
+    return f"{s['mean']:,.0f} ± {s['std']:,.0f} ({s['n']} of {level['of']} reach {target:.0f})"
 
 
 def _sci(s: dict[str, float]) -> str:
@@ -406,13 +439,19 @@ def render(report: dict[str, Any]) -> str:
         [key(r) + [_interval(r["final_return_iqm"]), _interval(r["curve_area_iqm"])] for r in rows],
     )
     out += [
-        "## Steps to 90% of final return",
+        "## Steps to 90% of final return, and to SAC's level",
         "",
         "First evaluation step at which a run reached 90% of its own final return; mean ± std "
-        "over seeds with a positive final return (n).",
+        "over seeds with a positive final return (n). A curve still rising at the horizon "
+        "reaches it only at its end, so the second column measures every method alike: the "
+        f"first evaluation reaching {SAC_LEVEL:.0%} of SAC's IQM final return on the task (the "
+        "target), mean ± std over the runs that reach it, and how many do.",
         "",
     ]
-    out += _table([*lead, "steps"], [key(r) + [_steps(r["steps_to_90"])] for r in rows])
+    out += _table(
+        [*lead, "steps to 90% of final", "steps to SAC's level"],
+        [key(r) + [_steps(r["steps_to_90"]), _reached(r["sac_level"])] for r in rows],
+    )
     dropped = [r for r in rows if r["reset_drop"]["n"]]
     if dropped:
         out += [

@@ -34,6 +34,7 @@ __all__ = [
     "reset_drops",
     "reset_steps",
     "steps_to_fraction",
+    "steps_to_return",
     "variant_key",
 ]
 
@@ -147,13 +148,18 @@ def area_per_step(steps: np.ndarray, returns: np.ndarray) -> float:
     return float(area / (steps[-1] - steps[0]))
 
 
+def steps_to_return(r: RunRecord, target: float) -> float:
+    """First evaluation step whose return reaches ``target``; infinite when none does (the
+    run is censored at its horizon)."""
+    steps, returns = eval_curve(r)
+    reached = returns >= target
+    return float(steps[np.argmax(reached)]) if reached.any() else math.inf
+
+
 def steps_to_fraction(r: RunRecord, fraction: float = 0.9) -> float:
     """First evaluation step whose return reaches ``fraction`` of the run's final return."""
-    steps, returns = eval_curve(r)
     final = final_return(r)
-    if not final > 0:
-        return math.nan
-    return float(steps[np.argmax(returns >= fraction * final)])
+    return steps_to_return(r, fraction * final) if final > 0 else math.nan
 
 
 def reset_steps(r: RunRecord) -> list[int]:
