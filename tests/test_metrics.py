@@ -15,6 +15,7 @@ from fgsf.rl.metrics import (
     dormant_fraction,
     layer_gaussians,
     phase_analysis,
+    phase_window,
     policy_kl,
     read_metrics,
     relu_outputs,
@@ -90,10 +91,33 @@ def test_phase_analysis_finds_the_primacy_bias_peak():
     result = phase_analysis(steps, trace)
     assert result["present"] is True
     assert abs(result["peak_step"] - 0.3 * 200_000) < 10_000
-    assert result["window"] == 51 and result["order"] == 2
+    assert result["window"] == phase_window(200) == 21 and result["order"] == 2
     assert result["max_slope_per_step"] > 0 > result["min_slope_per_step"]
     for kind in ("rising", "flat"):
         assert phase_analysis(*synthetic(kind))["present"] is False, kind
+
+
+def test_a_rapid_rise_early_in_the_run_is_found():
+    """SAC's critic on cheetah-run at 10^5 steps: up two decades in the first 7 of 95 rows,
+    down 0.4 by 40,000 steps, back up 0.15 by the end. A window of half the run fits one
+    parabola through the rise: it puts the peak at 31,000 and misses the pattern; the
+    default window, a tenth of the points, finds both."""
+    steps = np.arange(6, 101) * 1000.0
+    rise = np.minimum(steps - 5000.0, 7000.0) / 7000.0
+    fall = np.clip((steps - 12000.0) / 28000.0, 0.0, 1.0)
+    back = np.clip((steps - 40000.0) / 60000.0, 0.0, 1.0)
+    noise = np.random.default_rng(0).normal(0, 0.04, len(steps))
+    trace = 10 ** (2.2 + 2.0 * rise - 0.4 * fall + 0.15 * back + noise)
+    result = phase_analysis(steps, trace)
+    assert result["present"] is True and result["window"] == 11
+    assert 9_000 <= result["peak_step"] <= 16_000 and result["rise_decades"] > 1.5
+    wide = phase_analysis(steps, trace, window=51)
+    assert wide["present"] is False and wide["peak_step"] > 25_000
+
+
+def test_the_default_window_is_a_tenth_of_the_points_odd_and_bounded():
+    assert [phase_window(n) for n in (10, 95, 200, 1000)] == [5, 11, 21, 51]
+    assert all(phase_window(n) % 2 == 1 for n in range(1, 600))
 
 
 def test_training_segments_skip_the_warm_up_and_split_at_resets():

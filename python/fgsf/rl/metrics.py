@@ -42,6 +42,7 @@ __all__ = [
     "gaussian_kl",
     "layer_gaussians",
     "phase_analysis",
+    "phase_window",
     "policy_kl",
     "read_metrics",
     "relu_outputs",
@@ -241,23 +242,43 @@ def policy_kl(
     )
 
 
+# The Savitzky–Golay window as a share of a trace's points (the thesis gives none). It must be
+# short beside the memorisation phase, "an initial rapid increase" (§4.1): at 10^5 steps on
+# cheetah-run and quadruped-walk the rise takes 6–13 of 95 rows, and the 51-point window used
+# before fitted one parabola through it and found no rise in 5 of 6 SAC runs.
+WINDOW_SHARE = 0.1
+MAX_WINDOW = 51
+
+
+def phase_window(points: int, order: int = 2) -> int:
+    """The default filter window for a trace of ``points`` points: the odd number nearest
+    :data:`WINDOW_SHARE` of them, at least ``order + 3`` and at most :data:`MAX_WINDOW`."""
+    return min(MAX_WINDOW, max(order + 3, 2 * round(WINDOW_SHARE * points / 2) + 1))
+
+
 def phase_analysis(
-    steps: np.ndarray, trace: np.ndarray, *, window: int = 51, order: int = 2, margin: float = 0.1
+    steps: np.ndarray,
+    trace: np.ndarray,
+    *,
+    window: int | None = None,
+    order: int = 2,
+    margin: float = 0.1,
 ) -> dict[str, object]:
     """The primacy-bias signature of one Tr(F) curve (thesis §4.1).
 
-    ``log10 Tr(F)`` is smoothed by a Savitzky–Golay filter (``window`` log points, or the
-    largest odd number of points available, polynomial ``order``), which also gives ΔTr(F), its
-    derivative per step. The peak is the maximum of the smoothed curve; the phase boundary is
-    where the derivative turns from positive to negative at the peak. The primacy bias is
-    *present* when the curve rises into the peak and then falls by at least ``margin`` decades
-    (0.1: a 21% drop) by the end, with the peak not within the last half window.
+    ``log10 Tr(F)`` is smoothed by a Savitzky–Golay filter (``window`` log points, by default
+    :func:`phase_window`'s, or the largest odd number of points available; polynomial
+    ``order``), which also gives ΔTr(F), its derivative per step. The peak is the maximum of
+    the smoothed curve; the phase boundary is where the derivative turns from positive to
+    negative at the peak. The primacy bias is *present* when the curve rises into the peak and
+    then falls by at least ``margin`` decades (0.1: a 21% drop) by the end, with the peak not
+    within the last half window.
     """
     result: dict[str, object] = {"order": order, "margin_decades": margin}
     fit = savgol_fit(steps, trace, window=window, order=order)
     if fit is None:
         points = int(np.sum(np.isfinite(trace) & (np.asarray(trace) > 0)))
-        w = min(window, points if points % 2 else points - 1)
+        w = _odd_window(window, points, order)
         return {
             **result,
             "window": w,
@@ -289,17 +310,24 @@ def phase_analysis(
     }
 
 
+def _odd_window(window: int | None, points: int, order: int) -> int:
+    """``window`` (or :func:`phase_window`'s), cut to the largest odd number of ``points``."""
+    w = phase_window(points, order) if window is None else window
+    return min(w, points if points % 2 else points - 1)
+
+
 def savgol_fit(
-    steps: np.ndarray, trace: np.ndarray, *, window: int = 51, order: int = 2
+    steps: np.ndarray, trace: np.ndarray, *, window: int | None = None, order: int = 2
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int] | None:
     """The finite positive points of a trace as ``(steps, log10 trace, smoothed, slope per
-    step, window)`` from a Savitzky–Golay filter of ``window`` points (or the largest odd
-    number available) and ``order``; None when there are too few points for the filter."""
+    step, window)`` from a Savitzky–Golay filter of ``window`` points (by default
+    :func:`phase_window`'s; at most the largest odd number available) and ``order``; None when
+    there are too few points for the filter."""
     from scipy.signal import savgol_filter
 
     ok = np.isfinite(trace) & (np.asarray(trace) > 0)
     steps, log_trace = np.asarray(steps, float)[ok], np.log10(np.asarray(trace, float)[ok])
-    w = min(window, len(log_trace) if len(log_trace) % 2 else len(log_trace) - 1)
+    w = _odd_window(window, len(log_trace), order)
     if w <= order + 1:
         return None
     spacing = float(np.median(np.diff(steps))) if len(steps) > 1 else 1.0

@@ -592,9 +592,10 @@ def render(report: dict[str, Any]) -> str:
             "## Scrub diagnostics",
             "",
             "Over the metrics rows after learning starts, per network: the fraction of weights "
-            "whose noise std is the largest the law allows (the cap or the floor), the p90/p10 "
-            "spread of the per-weight std (1: isotropic), and the noise energy Σ‖noise‖² over "
-            "the optimiser's Σ‖Δθ‖²; mean ± std over seeds.",
+            "whose noise std is the largest the law allows (the cap or the floor; 1 for "
+            "isotropic noise, whose one std is its bound), the p90/p10 spread of the per-weight "
+            "std (1: isotropic), and the noise energy Σ‖noise‖² over the optimiser's Σ‖Δθ‖²; "
+            "mean ± std over seeds.",
             "",
         ]
         out += _table(
