@@ -150,7 +150,7 @@ def _beside() -> list[str]:
     for study in sorted((ROOT / "results").glob("*/README.md")):
         d = study.parent
         paths += [str(p.relative_to(ROOT)) for p in (study, d / "report.md") if p.exists()]
-        paths += [str(p.relative_to(ROOT)) for p in sorted(d.glob("figures/*.png"))]
+        paths += [str(p.relative_to(ROOT)) for p in sorted(d.rglob("*.png"))]  # sb3/ too
     return paths
 
 
