@@ -245,14 +245,15 @@ def policy_kl(
 # The Savitzky–Golay window as a share of a trace's points (the thesis gives none). It must be
 # short beside the memorisation phase, "an initial rapid increase" (§4.1): at 10^5 steps on
 # cheetah-run and quadruped-walk the rise takes 6–13 of 95 rows, and the 51-point window used
-# before fitted one parabola through it and found no rise in 5 of 6 SAC runs.
+# before fitted one parabola through it and missed the pattern in 4 of 6 SAC runs.
 WINDOW_SHARE = 0.1
 MAX_WINDOW = 51
 
 
 def phase_window(points: int, order: int = 2) -> int:
-    """The default filter window for a trace of ``points`` points: the odd number nearest
-    :data:`WINDOW_SHARE` of them, at least ``order + 3`` and at most :data:`MAX_WINDOW`."""
+    """The default filter window for a trace of ``points`` points: an odd number just above
+    :data:`WINDOW_SHARE` of them (``2 round(share · points / 2) + 1``: 11 for 95 points), at
+    least ``order + 3`` and at most :data:`MAX_WINDOW`."""
     return min(MAX_WINDOW, max(order + 3, 2 * round(WINDOW_SHARE * points / 2) + 1))
 
 
