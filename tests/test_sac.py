@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import io
 
+import pytest
 import torch
 
 from conftest import random_batch
 from fgsf.rl.config import TrainConfig
+from fgsf.rl.networks import Actor
 from fgsf.rl.replay import Batch
 from fgsf.rl.sac import SAC, FisherRequest
 
@@ -128,3 +130,30 @@ def test_update_reports_its_own_step_norm_and_weight_kl():
         step = agent.networks[net].flat.vector().double() - flat_old.double()  # are not views
         assert math.isclose(result.networks[net].step_sq, float(step.square().sum()), rel_tol=1e-6)
     assert math.isnan(agent.update(batch(1), update_target=True).critic.update_kl)
+
+
+def test_log_std_heads_keep_their_ranges_and_the_batched_update_uses_the_runs_head():
+    raw = torch.tensor([[0.0, 0.0, -30.0, 5.0]])  # (mean, raw log σ) for two action dims
+    _, tanh = Actor.head(raw, "tanh")
+    _, clip = Actor.head(raw, "clip")
+    torch.testing.assert_close(tanh, torch.tensor([[-5.0, 2.0]]), rtol=0, atol=1e-3)  # saturated
+    assert clip.tolist() == [[-20.0, 2.0]]
+    _, inside = Actor.head(torch.tensor([[0.0, -7.0]]), "clip")
+    assert inside.tolist() == [[-7.0]]  # clip passes the raw value inside its range
+    # A fresh actor's raw log σ is near 0: σ ≈ 1 with SB3's clip, e^-1.5 ≈ 0.22 with tanh.
+    obs = torch.randn(256, 6, generator=torch.Generator().manual_seed(0))
+    for head, low, high in (("tanh", 0.15, 0.35), ("clip", 0.7, 1.4)):
+        torch.manual_seed(0)
+        agent = SAC(6, 2, TrainConfig(hidden=(32, 32), log_std=head).agent_config(), CPU)
+        with torch.no_grad():
+            mean, log_std = agent.actor.module(obs)
+        sigma = float(log_std.exp().median())
+        assert low < sigma < high, (head, sigma)
+        learner = agent.learner
+        batched = learner._actor(learner.actor.params.detach(), obs.unsqueeze(0))
+        assert torch.equal(batched[1][0], log_std) and torch.equal(batched[0][0], mean)
+
+
+def test_actor_names_an_unknown_log_std_head():
+    with pytest.raises(ValueError, match="log_std must be one of tanh, clip, got 'wide'"):
+        Actor(6, 2, (32,), "wide")

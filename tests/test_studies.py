@@ -101,9 +101,11 @@ def test_the_thesis_study_keeps_the_thesis_settings_scaled_to_its_horizon(tmp_pa
     q = study.tasks[0]
     thesis_noise = next(r.config for r in runs if r.variant == "thesis-noise")
     assert (thesis_noise.noise_std, thesis_noise.noise_match) == (None, "none")  # N(0, 0.001 μ)
-    assert {v for v, _, t in variants if t != q} == {"default", "noise_match=fgsf"}
+    assert {v for v, _, t in variants if t != q} == {"default", "noise_match=fgsf", "log_std=clip"}
+    clip = [r.config for r in runs if r.variant == "log_std=clip"]
+    assert {(c.method, c.log_std) for c in clip} == {("sac", "clip")}
     parts = [[r for r in runs if study.part_of(r) == n] for n in range(1, len(study.parts) + 2)]
-    assert [len(p) for p in parts] == [3, 6, 6, 6, 6, 6, 6]
+    assert [len(p) for p in parts] == [3, 6, 6, 6, 3, 6, 6, 6]
     assert {(r.config.method, r.config.task) for r in parts[0]} == {("sac", q)}
     # The pilot's run of the chosen task is the study's SAC seed 0: copied in, it counts as done.
     pilot = {r.config.task: r for r in BUILTIN["thesis-pilot"].runs(tmp_path)}
@@ -127,8 +129,9 @@ def test_builtin_studies_expand_to_the_thesis_grids(tmp_path: Path) -> None:
         # (2 SAC, reset, 2 × (S&P, fisher-sp), inverse, shuffled, 3 dose-matched S&P) × 3
         "selective": 36,
         "thesis-pilot": 2,  # SAC on quadruped-walk and quadruped-run, one seed
-        # 2 tasks × (SAC, reset, FGSF, matched Gaussian) + 5 quadruped arms, × 3 seeds
-        "thesis": 39,
+        # (2 tasks × (SAC, reset, FGSF, matched Gaussian) + 5 quadruped arms + SB3's log σ
+        # head on cheetah-run) × 3 seeds
+        "thesis": 42,
     }
     assert len(set(ELEVEN_TASKS)) == 11 and len({t.split("-")[0] for t in ELEVEN_TASKS}) == 11
     lam = BUILTIN["lambda"].runs(tmp_path)

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from fgsf.rl import layout, methods
+from fgsf.rl.networks import LOG_STD_RANGES
 from fgsf.rl.options import coerce
 from fgsf.rl.sac import CRITIC_FISHERS, SACConfig
 
@@ -106,6 +107,12 @@ class TrainConfig:
         "empirical (replay TD targets)",
         choices=FISHER_KINDS,
     )
+    log_std: str = _f(
+        "tanh",
+        "the actor's log σ head: tanh (squashed smoothly into [-5, 2], pytorch_sac's; a fresh "
+        "actor's σ ≈ 0.22) or clip (clamped to [-20, 2], Stable-Baselines3's; σ ≈ 1)",
+        choices=tuple(LOG_STD_RANGES),
+    )
     eval_every: int = _f(10_000, "environment steps between evaluations")
     eval_episodes: int = _f(10, "episodes per evaluation, with the mean action")
     log_every: int = _f(1000, "environment steps between two metrics.csv rows")
@@ -154,6 +161,7 @@ class TrainConfig:
             gamma=self.gamma,
             tau=self.tau,
             critic_fisher=self.fisher,
+            log_std=self.log_std,
         )
 
     def run_dir(self) -> Path:
@@ -189,6 +197,11 @@ class TrainConfig:
             for m in parts:
                 problems += m.options.parse(self.options).problems()
         need(self.fisher in FISHER_KINDS, "fisher", f"must be one of {', '.join(FISHER_KINDS)}")
+        need(
+            self.log_std in LOG_STD_RANGES,
+            "log_std",
+            f"must be one of {', '.join(LOG_STD_RANGES)}",
+        )
         for name in POSITIVE:
             need(getattr(self, name) >= 1, name, "must be >= 1")
         need(self.learning_starts >= 0, "learning_starts", "must be >= 0")

@@ -28,7 +28,10 @@ from fgsf.rl.adam import RowAdam
 
 __all__ = ["ALIGN", "Actor", "Network", "NetworkRows", "RowLayout", "TwinCritic", "mlp"]
 
-LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+# The actor's log σ heads and their ranges: ``tanh`` squashes smoothly into its range
+# (pytorch_sac's head, fgsf's default), ``clip`` clamps (Stable-Baselines3's). A fresh actor's raw
+# output is near 0, so σ starts near e^-1.5 ≈ 0.22 with tanh and near 1 with clip.
+LOG_STD_RANGES = {"tanh": (-5.0, 2.0), "clip": (-20.0, 2.0)}
 # Elements (float32) in 64 bytes, the alignment of torch's CPU allocations and of a cache line.
 ALIGN = 16
 
@@ -43,21 +46,30 @@ def mlp(inputs: int, hidden: tuple[int, ...], outputs: int) -> nn.Sequential:
 
 
 class Actor(nn.Module):
-    """π(a|s) = tanh(N(μ(s), σ(s)²)), log σ squashed into [LOG_STD_MIN, LOG_STD_MAX]."""
+    """π(a|s) = tanh(N(μ(s), σ(s)²)), log σ brought into its range by the ``log_std`` head
+    (a key of :data:`LOG_STD_RANGES`)."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...]) -> None:
+    def __init__(
+        self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], log_std: str = "tanh"
+    ) -> None:
         super().__init__()
+        if log_std not in LOG_STD_RANGES:
+            raise ValueError(f"log_std must be one of {', '.join(LOG_STD_RANGES)}, got {log_std!r}")
         self.net = mlp(obs_dim, hidden, 2 * act_dim)
+        self.log_std_head = log_std
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.head(self.net(obs))
+        return self.head(self.net(obs), self.log_std_head)
 
     @staticmethod
-    def head(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The MLP's output split into ``(mean, log_std)``, log σ squashed into its range."""
+    def head(out: torch.Tensor, log_std: str = "tanh") -> tuple[torch.Tensor, torch.Tensor]:
+        """The MLP's output split into ``(mean, log_std)``, log σ brought into its range by
+        the ``log_std`` head."""
         mean, raw = out.chunk(2, dim=-1)
-        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(raw) + 1.0)
-        return mean, log_std
+        low, high = LOG_STD_RANGES[log_std]
+        if log_std == "clip":
+            return mean, raw.clamp(low, high)
+        return mean, low + 0.5 * (high - low) * (torch.tanh(raw) + 1.0)
 
     @staticmethod
     def gaussian_log_prob(

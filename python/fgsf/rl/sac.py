@@ -56,6 +56,8 @@ class SACConfig:
     tau: float = 0.005
     # The critic's Fisher: mc (sampled Gaussian targets), exact (Gauss-Newton), empirical.
     critic_fisher: str = "mc"
+    # The actor's log σ head (a key of fgsf.rl.networks.LOG_STD_RANGES).
+    log_std: str = "tanh"
 
 
 def critic_output_grads(
@@ -135,7 +137,7 @@ class Agent:
         target is drawn, then overwritten with the critic's weights)."""
         learner, k = self.learner, self.k
         dims = (self.obs_dim, self.act_dim, self.cfg.hidden)
-        actor = Actor(*dims).to(self.device)
+        actor = Actor(*dims, self.cfg.log_std).to(self.device)
         critic = TwinCritic(*dims).to(self.device)
         target = TwinCritic(*dims).to(self.device)
         self.actor = Network(actor, learner.actor, k)
@@ -252,7 +254,7 @@ class Learner:
         dims = (obs_dim, act_dim, cfg.hidden)
         with torch.random.fork_rng(devices=[]):  # the templates only give the layout
             self.actor = NetworkRows(
-                Actor(*dims), size, cfg.lr, target=False, heads=1, device=device
+                Actor(*dims, cfg.log_std), size, cfg.lr, target=False, heads=1, device=device
             )
             self.critic = NetworkRows(
                 TwinCritic(*dims), size, cfg.lr, target=True, heads=TwinCritic.HEADS, device=device
@@ -279,7 +281,7 @@ class Learner:
     def _actor(
         self, flat: torch.Tensor, obs: torch.Tensor, tape: BatchTape | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        return Actor.head(self.actor.mlp(flat, obs, tape))
+        return Actor.head(self.actor.mlp(flat, obs, tape), self.cfg.log_std)
 
     def _noise(self, shape: tuple[int, ...], asked: Sequence[bool] | None = None) -> torch.Tensor:
         """``[K, *shape]`` standard normal draws, row k from member k's generator (zeros for

@@ -410,11 +410,14 @@ THESIS_TASKS = (THESIS_QUADRUPED, "cheetah-run")
 
 def _thesis_arms() -> tuple[Arm, ...]:
     """The controls beside the grid's SAC, reset and FGSF: isotropic noise of FGSF's energy on
-    both tasks; on the quadruped only, the thesis's own Gaussian N(0, 0.001 μ) (§5.4), FGSF on
-    the critic only (§5.2), at λ 5e-6 and 5e-8 (§5.3.1), and with the thesis's absolute law."""
+    both tasks; on cheetah-run, SAC with Stable-Baselines3's log σ head (the one difference of
+    the actor's found between fgsf's SAC and SB3's, whose SAC is ahead there); on the quadruped
+    only, the thesis's own Gaussian N(0, 0.001 μ) (§5.4), FGSF on the critic only (§5.2), at
+    λ 5e-6 and 5e-8 (§5.3.1), and with the thesis's absolute law."""
     q = (THESIS_QUADRUPED,)
     return (
         Arm("noise_match=fgsf", ("gaussian",), {"noise_match": "fgsf"}),
+        Arm("log_std=clip", ("sac",), {"log_std": "clip"}, tasks=(THESIS_TASKS[1],)),
         Arm("thesis-noise", ("gaussian",), tasks=q),
         Arm("scrub=critic", ("fgsf",), {"scrub": "critic"}, tasks=q),
         Arm("law=absolute", ("fgsf",), {"law": "absolute"}, tasks=q),
@@ -425,13 +428,16 @@ def _thesis_arms() -> tuple[Arm, ...]:
 def _thesis_parts() -> tuple[tuple[str, ...], ...]:
     """Parts of about 150 minutes on two workers of an AMD EPYC (6 runs), in the issue's
     order: SAC on the quadruped (SB3's runs beside it), §5.1.1 with the matched control on
-    both tasks, then the rest of §5 on the quadruped; the λ arms are the last part."""
+    both tasks, then the rest of §5 on the quadruped; the λ arms are the last part. Part 5
+    (3 runs) was put in after part 4 ran: SB3's log σ head, the check of SB3's lead on
+    cheetah-run, read before the parts after it."""
     q, c = THESIS_TASKS
     return (
         (f"default/{q}/sac/*",),
         (f"default/{q}/reset/*", f"default/{q}/fgsf/*"),
         (f"noise_match=fgsf/{q}/*", f"default/{c}/sac/*"),
         (f"default/{c}/reset/*", f"default/{c}/fgsf/*"),
+        (f"log_std=clip/{c}/*",),
         (f"noise_match=fgsf/{c}/*", f"thesis-noise/{q}/*"),
         (f"scrub=critic/{q}/*", f"law=absolute/{q}/*"),
     )
@@ -534,8 +540,9 @@ BUILTIN: dict[str, Study] = {
         parts=_thesis_parts(),
         description="§5 on the thesis's own tasks at 10^5 steps (a reset every 2×10^4): "
         "SAC, reset and FGSF with the energy-matched Gaussian on a quadruped task and "
-        "cheetah-run; on the quadruped the thesis's Gaussian, FGSF on the critic only, "
-        "at λ 5e-6 and 5e-8 and with the absolute law; in seven parts",
+        "cheetah-run; SAC with SB3's log σ head on cheetah-run; on the quadruped the thesis's "
+        "Gaussian, FGSF on the critic only, at λ 5e-6 and 5e-8 and with the absolute law; "
+        "in eight parts",
     ),
     "high-rr": Study(
         "high-rr",
