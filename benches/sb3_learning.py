@@ -13,13 +13,14 @@ the comparison is printed once both are done, after checking that both were trai
 Prints, per task, the evaluation returns step by step and the IQM [95% bootstrap interval] over
 seeds of the final return and the curve area (mean return over training), and writes
 ``OUT/learning_curves.png``: a panel per task, each implementation's mean over seeds with its
-min–max band.
+min–max band. ``--fgsf-variants`` sets more of the study's SAC variants beside them (the
+thesis study's ``log_std=clip``: fgsf's SAC with SB3's log σ head).
 
     python benches/sb3_learning.py --out /tmp/sb3-walker [--task walker-stand ...]
                                    [--seeds 0 1 2] [--steps 16000] [--jobs 2]
     python benches/sb3_learning.py --out results/thesis/sb3 --fgsf-study results/thesis \\
         --task quadruped-run --steps 100000 --learning-starts 5000 --eval-every 5000 \\
-        --eval-episodes 10
+        --eval-episodes 10 [--fgsf-variants default log_std=clip]
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ if TYPE_CHECKING:
     from fgsf.study.results import RunRecord
 
 IMPLS = ("fgsf", "sb3")
+LABELS = {"fgsf": "fgsf SAC", "sb3": "Stable-Baselines3 SAC"}
 Curve = list[tuple[int, float]]
 
 
@@ -120,38 +122,54 @@ SHARED = ("steps", "learning_starts", "eval_every", "eval_episodes", "replay_rat
           "gamma", "tau", "batch_size", "hidden", "buffer_size")  # fmt: skip
 
 
-def _from_study(args: argparse.Namespace) -> dict[str, list[Curve]]:
-    """fgsf's curves from the study's finished SAC runs, each checked to have been trained
-    as SB3's were (:data:`SHARED`: this script's protocol, fgsf's defaults otherwise)."""
+def _impl(variant: str) -> str:
+    """The column of a study's SAC variant: ``fgsf`` for its own (``default``)."""
+    return "fgsf" if variant == "default" else f"fgsf {variant}"
+
+
+def _from_study(args: argparse.Namespace) -> dict[str, dict[str, list[Curve]]]:
+    """fgsf's curves, task by task and variant by variant (:func:`_impl`), from the study's
+    finished SAC runs, each checked to have been trained as SB3's were (:data:`SHARED`: this
+    script's protocol, fgsf's defaults otherwise). A variant other than ``default`` with no run
+    on a task is left out of that task."""
     from fgsf.rl.config import TrainConfig
     from fgsf.study.results import load_study_dir
 
-    records = {
-        (r.config.task, r.config.seed): r
-        for r in load_study_dir(args.fgsf_study)
-        if r.variant == "default" and r.config.method == "sac" and r.finished
-    }
-    missing = [f"{t}/sac/seed{s}" for t in args.task for s in args.seeds if (t, s) not in records]
-    if missing:
-        sys.exit(
-            f"--fgsf-study {args.fgsf_study}: not finished yet: default/{', '.join(missing)}; "
-            "rerun once they are (SB3's finished runs are kept)"
-        )
+    runs = [r for r in load_study_dir(args.fgsf_study) if r.config.method == "sac"]
+    finished = {(r.variant, r.config.task, r.config.seed): r for r in runs if r.finished}
+    present = {(r.variant, r.config.task) for r in runs}
     sb3 = TrainConfig(
         steps=args.steps,
         learning_starts=args.learning_starts,
         eval_every=args.eval_every,
         eval_episodes=args.eval_episodes,
     )
-    for task in args.task:
-        for seed in args.seeds:
-            c = records[(task, seed)].config
-            differ = [f"{k} {getattr(c, k)} (SB3: {getattr(sb3, k)})" for k in SHARED
-                      if getattr(c, k) != getattr(sb3, k)]  # fmt: skip
-            if differ:
-                sys.exit(f"--fgsf-study: {task}/sac/seed{seed} differs from SB3's: "
-                         + "; ".join(differ))  # fmt: skip
-    return {t: [_record_curve(records[(t, s)]) for s in args.seeds] for t in args.task}
+    curves: dict[str, dict[str, list[Curve]]] = {t: {} for t in args.task}
+    missing = []
+    for variant in args.fgsf_variants:
+        for task in args.task:
+            if variant != "default" and (variant, task) not in present:
+                continue
+            lacking = [f"{variant}/{task}/sac/seed{s}" for s in args.seeds
+                       if (variant, task, s) not in finished]  # fmt: skip
+            missing += lacking
+            if lacking:
+                continue
+            for seed in args.seeds:
+                c = finished[(variant, task, seed)].config
+                differ = [f"{k} {getattr(c, k)} (SB3: {getattr(sb3, k)})" for k in SHARED
+                          if getattr(c, k) != getattr(sb3, k)]  # fmt: skip
+                if differ:
+                    sys.exit(f"--fgsf-study: {variant}/{task}/sac/seed{seed} differs from "
+                             "SB3's: " + "; ".join(differ))  # fmt: skip
+            runs_of = [finished[(variant, task, s)] for s in args.seeds]
+            curves[task][_impl(variant)] = [_record_curve(r) for r in runs_of]
+    if missing:
+        sys.exit(
+            f"--fgsf-study {args.fgsf_study}: not finished yet: {', '.join(missing)}; "
+            "rerun once they are (SB3's finished runs are kept)"
+        )
+    return curves
 
 
 def _summary(task: str, curves: dict[str, list[Curve]], args: argparse.Namespace) -> None:
@@ -163,17 +181,17 @@ def _summary(task: str, curves: dict[str, list[Curve]], args: argparse.Namespace
         return f"{i['iqm']:.0f} [{i['low']:.0f}, {i['high']:.0f}]"
 
     print(f"\n# {task}, {args.steps} steps, seeds {args.seeds}: evaluation return per seed (mean)")
-    print("| step | " + " | ".join(IMPLS) + " |")
-    print("|---|" + "---|" * len(IMPLS))
-    for i, (step, _) in enumerate(curves["fgsf"][0]):
+    print("| step | " + " | ".join(curves) + " |")
+    print("|---|" + "---|" * len(curves))
+    for i, (step, _) in enumerate(next(iter(curves.values()))[0]):
         cells = []
-        for impl in IMPLS:
+        for impl in curves:
             values = [c[i][1] for c in curves[impl]]
             cells.append(" / ".join(f"{v:.0f}" for v in values) + f" ({np.mean(values):.0f})")
         print(f"| {step:,} | " + " | ".join(cells) + " |")
     print("\n| implementation | final return IQM [95% CI] | curve area IQM [95% CI] |")
     print("|---|---|---|")
-    for impl in IMPLS:
+    for impl in curves:
         arrays = [np.array(c, float).T for c in curves[impl]]
         final = interval([float(r[-1]) for _, r in arrays])
         print(f"| {impl} | {final} | {interval([area_per_step(s, r) for s, r in arrays])} |")
@@ -188,13 +206,16 @@ def _figure(curves: dict[str, dict[str, list[Curve]]], out: Path) -> Path:
     from fgsf.rl.methods import colour_of
 
     colours = {"fgsf": colour_of("sac"), "sb3": "#1f4e9e"}
+    others = iter(("#d9822b", "#7a3e9d", "#2a9d8f"))  # the study's other SAC variants, in order
     figure, axes = plt.subplots(1, len(curves), figsize=(5.0 * len(curves), 3.6), squeeze=False)
     for ax, (task, by_impl) in zip(axes.flat, curves.items()):
         for impl, runs in by_impl.items():
+            if impl not in colours:
+                colours[impl] = next(others)
             steps = np.array([s for s, _ in runs[0]])
             ys = np.array([[r for _, r in c] for c in runs])
             ax.fill_between(steps, ys.min(0), ys.max(0), color=colours[impl], alpha=0.2, lw=0)
-            label = f"{'fgsf SAC' if impl == 'fgsf' else 'Stable-Baselines3 SAC'} ({len(runs)})"
+            label = f"{LABELS.get(impl, 'fgsf SAC, ' + impl.removeprefix('fgsf '))} ({len(runs)})"
             ax.plot(steps, ys.mean(0), color=colours[impl], lw=1.6, label=label)
         ax.set_title(task, fontsize=10)
         ax.set_xlabel("environment steps")
@@ -225,6 +246,14 @@ def main() -> None:
         type=Path,
         help="take fgsf's side, and the protocol, from this study's finished SAC runs",
     )
+    parser.add_argument(
+        "--fgsf-variants",
+        nargs="+",
+        default=["default"],
+        help="with --fgsf-study: its SAC variants to set beside SB3's (default: fgsf's own SAC; "
+        "the thesis study's log_std=clip: with SB3's log σ head); one with no run on a task "
+        "is left out of it",
+    )
     parser.add_argument("--jobs", type=int, default=2)
     args = parser.parse_args()
     trained = ["sb3"] if args.fgsf_study else list(IMPLS)
@@ -241,10 +270,13 @@ def main() -> None:
     studied = _from_study(args) if args.fgsf_study else {}
     curves = {
         task: {
-            impl: studied[task]
-            if impl not in trained
-            else [json.loads(_path(args, task, impl, s).read_text())["curve"] for s in args.seeds]
-            for impl in IMPLS
+            **studied.get(task, {}),
+            **{
+                impl: [
+                    json.loads(_path(args, task, impl, s).read_text())["curve"] for s in args.seeds
+                ]  # fmt: skip
+                for impl in trained
+            },
         }
         for task in args.task
     }
