@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import json
 
 import pytest
 import torch
@@ -157,3 +158,11 @@ def test_log_std_heads_keep_their_ranges_and_the_batched_update_uses_the_runs_he
 def test_actor_names_an_unknown_log_std_head():
     with pytest.raises(ValueError, match="log_std must be one of tanh, clip, got 'wide'"):
         Actor(6, 2, (32,), "wide")
+
+
+def test_runs_take_sb3s_head_and_configs_from_before_the_field_the_tanh_head():
+    assert TrainConfig().log_std == "clip" and TrainConfig().agent_config().log_std == "clip"
+    old = json.loads(TrainConfig(log_std="clip").to_json())
+    del old["log_std"]  # as every config.json written before 2026-12-18
+    assert TrainConfig.from_json(json.dumps(old)).log_std == "tanh"
+    assert TrainConfig.from_json(TrainConfig(log_std="clip").to_json()).log_std == "clip"

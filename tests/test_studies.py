@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import re
 from pathlib import Path
 
@@ -10,6 +11,7 @@ import pytest
 
 from conftest import TINY
 from fgsf.study.estimate import busy, estimate, makespan
+from fgsf.study.runner import inspect
 from fgsf.study.spec import (
     BUILTIN,
     ELEVEN_TASKS,
@@ -377,3 +379,20 @@ def test_a_dry_run_on_busy_cores_says_its_times_read_high() -> None:
     warning = busy(2.1, cores=2, threads=1)  # a study on both cores
     assert warning is not None and "load 2.1 on 2 cores" in warning
     assert busy(1.0, cores=2, threads=2) is not None  # a two-thread timing needs both cores
+
+
+# The committed studies (results/), each as its study.json names it: their runs were trained
+# with the tanh head, before clip became the default.
+COMMITTED = ("dose", "high-rr", "priming", "selective", "thesis", "thesis/pilot")
+
+
+@pytest.mark.parametrize("where", COMMITTED)
+def test_a_committed_study_still_holds_its_own_runs(where: str) -> None:
+    root = Path(__file__).resolve().parents[1] / "results" / where
+    name = json.loads((root / "study.json").read_text())["name"]
+    runs = [r for r in BUILTIN[name].runs(root) if (r.dir / "config.json").exists()]
+    assert len(runs) == len(list((root / "runs").rglob("config.json"))) >= 2  # each one the study's
+    for run in runs:
+        assert inspect(run).status == "done", run.name  # the same run, finished: no ValueError
+    heads = {r.config.log_std for r in runs}
+    assert heads == ({"tanh", "clip"} if name == "thesis" else {"tanh"})

@@ -108,9 +108,10 @@ class TrainConfig:
         choices=FISHER_KINDS,
     )
     log_std: str = _f(
-        "tanh",
-        "the actor's log σ head: tanh (squashed smoothly into [-5, 2], pytorch_sac's; a fresh "
-        "actor's σ ≈ 0.22) or clip (clamped to [-20, 2], Stable-Baselines3's; σ ≈ 1)",
+        "clip",
+        "the actor's log σ head: clip (clamped to [-20, 2], Stable-Baselines3's; a fresh "
+        "actor's σ ≈ 1) or tanh (squashed smoothly into [-5, 2], pytorch_sac's; σ ≈ 0.22; "
+        "the default until 2026-12-18, and every committed result's)",
         choices=tuple(LOG_STD_RANGES),
     )
     eval_every: int = _f(10_000, "environment steps between evaluations")
@@ -256,9 +257,11 @@ class TrainConfig:
     def from_json(cls, text: str) -> TrainConfig:
         """A ``config.json``, of this version or an earlier one, whose settings were all flat
         fields (each method's among them, for every run): those of other methods are dropped,
-        and a run from before the relative law ran the absolute one. Without ``out`` (as
-        runs write them now) it is the default: the caller knows where the file lies."""
+        and a run from before the relative law ran the absolute one; one from before
+        ``log_std`` had the tanh head, then the only one. Without ``out`` (as runs write them
+        now) it is the default: the caller knows where the file lies."""
         data = json.loads(text)
+        data.setdefault("log_std", "tanh")
         flat = "options" not in data
         options = dict(data.pop("options", {}))
         known = set(field_names()) | set(methods.all_options())

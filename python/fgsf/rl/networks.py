@@ -28,9 +28,10 @@ from fgsf.rl.adam import RowAdam
 
 __all__ = ["ALIGN", "Actor", "Network", "NetworkRows", "RowLayout", "TwinCritic", "mlp"]
 
-# The actor's log σ heads and their ranges: ``tanh`` squashes smoothly into its range
-# (pytorch_sac's head, fgsf's default), ``clip`` clamps (Stable-Baselines3's). A fresh actor's raw
-# output is near 0, so σ starts near e^-1.5 ≈ 0.22 with tanh and near 1 with clip.
+# The actor's log σ heads and their ranges: ``clip`` clamps (Stable-Baselines3's, fgsf's
+# default), ``tanh`` squashes smoothly into its range (pytorch_sac's; fgsf's default until
+# 2026-12-18, when SAC with it ended cheetah-run at two thirds of clip's return: results/thesis).
+# A fresh actor's raw output is near 0, so σ starts near 1 with clip and e^-1.5 ≈ 0.22 with tanh.
 LOG_STD_RANGES = {"tanh": (-5.0, 2.0), "clip": (-20.0, 2.0)}
 # Elements (float32) in 64 bytes, the alignment of torch's CPU allocations and of a cache line.
 ALIGN = 16
@@ -50,7 +51,7 @@ class Actor(nn.Module):
     (a key of :data:`LOG_STD_RANGES`)."""
 
     def __init__(
-        self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], log_std: str = "tanh"
+        self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], log_std: str = "clip"
     ) -> None:
         super().__init__()
         if log_std not in LOG_STD_RANGES:
@@ -62,7 +63,7 @@ class Actor(nn.Module):
         return self.head(self.net(obs), self.log_std_head)
 
     @staticmethod
-    def head(out: torch.Tensor, log_std: str = "tanh") -> tuple[torch.Tensor, torch.Tensor]:
+    def head(out: torch.Tensor, log_std: str = "clip") -> tuple[torch.Tensor, torch.Tensor]:
         """The MLP's output split into ``(mean, log_std)``, log σ brought into its range by
         the ``log_std`` head."""
         mean, raw = out.chunk(2, dim=-1)

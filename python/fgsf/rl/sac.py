@@ -57,7 +57,7 @@ class SACConfig:
     # The critic's Fisher: mc (sampled Gaussian targets), exact (Gauss-Newton), empirical.
     critic_fisher: str = "mc"
     # The actor's log σ head (a key of fgsf.rl.networks.LOG_STD_RANGES).
-    log_std: str = "tanh"
+    log_std: str = "clip"
 
 
 def critic_output_grads(

@@ -60,8 +60,12 @@ ELEVEN_TASKS = (
 STRONG_PB_TASKS = ("humanoid-run", "quadruped-run")  # §4.3.2–4.3.4: "the strongest PB"
 
 PRIME_UPDATES = 10_000  # the priming study's: in a pilot, enough to put SAC below random play
+# The actor head of every study whose runs are committed (results/): fgsf's default until
+# 2026-12-18, kept so that those studies resume and rerun as they ran.
+COMMITTED_HEAD = {"log_std": "tanh"}
 # The priming protocol both priming studies share (beside each one's steps and arms).
-PRIMING = {
+PRIMING: dict[str, Any] = {
+    **COMMITTED_HEAD,
     "learning_starts": 1000,
     "prime_transitions": 100,
     "eval_every": 1000,
@@ -402,7 +406,7 @@ def _primed_study(name: str, arms: tuple[Arm, ...], description: str) -> Study:
 # Walker-or-Cheetah task that has a number (830 ± 20, §5.1.1).
 THESIS_STEPS = 100_000
 THESIS_PROTOCOL = {"reset_every": 20_000, "eval_every": 5000, "eval_episodes": 10,
-                   "checkpoint_every": 10_000}  # fmt: skip
+                   "checkpoint_every": 10_000, **COMMITTED_HEAD}  # fmt: skip
 THESIS_PILOT_TASKS = ("quadruped-walk", "quadruped-run")
 THESIS_QUADRUPED = "quadruped-walk"  # by the pilot's rule: results/thesis/README.md
 THESIS_TASKS = (THESIS_QUADRUPED, "cheetah-run")
@@ -552,6 +556,7 @@ BUILTIN: dict[str, Study] = {
         steps=HIGH_RR_STEPS,
         grid={"replay_ratio": (HIGH_RR,)},
         overrides={
+            **COMMITTED_HEAD,
             "learning_starts": PRIMING["learning_starts"],
             "eval_every": 500,
             "eval_episodes": PRIMING["eval_episodes"],
