@@ -414,8 +414,8 @@ THESIS_TASKS = (THESIS_QUADRUPED, "cheetah-run")
 
 def _thesis_arms() -> tuple[Arm, ...]:
     """The controls beside the grid's SAC, reset and FGSF: isotropic noise of FGSF's energy on
-    both tasks; on cheetah-run, SAC with Stable-Baselines3's log σ head (the one difference of
-    the actor's found between fgsf's SAC and SB3's, whose SAC is ahead there); on the quadruped
+    both tasks; on cheetah-run, SAC with Stable-Baselines3's log σ head (part 5 found it the
+    cause of SB3's SAC's lead there; every other arm has the tanh head); on the quadruped
     only, the thesis's own Gaussian N(0, 0.001 μ) (§5.4), FGSF on the critic only (§5.2), at
     λ 5e-6 and 5e-8 (§5.3.1), and with the thesis's absolute law."""
     q = (THESIS_QUADRUPED,)
