@@ -134,11 +134,14 @@ class KroneckerFisher:
                     continue
                 if self.layers[i].bias is not None:
                     a = torch.cat([a, torch.ones_like(a[:, :1])], 1)
-                # The batch's Gram matrices in the activations' float32 (the fast matmul); only
-                # the running factors are float64. Rounding of ~1e-7·‖A‖ sits far below the
-                # damping that the roots add to the small eigenvalues.
-                self.A[i].lerp_((a.T @ a).double() / a.shape[0], w)
-                self.G[i].lerp_((d.T @ d).double() / d.shape[0], w)
+                # The batch's Gram matrices in float64, as the running factors: a float32 Gram
+                # has eigenvalues down to about -n·1e-7·λ_max, which the root's PSD check (at
+                # -1e-9·n·λ_max, float64's rounding) refuses; an actor with SB3's log σ head
+                # gave one of -3e-3 on cartpole-balance. A factor is one k × k product every
+                # kfac_every updates, small beside the update.
+                a, d = a.double(), d.double()
+                self.A[i].lerp_((a.T @ a) / a.shape[0], w)
+                self.G[i].lerp_((d.T @ d) / d.shape[0], w)
         self.count += 1
 
     def trace(self) -> float:
