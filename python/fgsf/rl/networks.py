@@ -63,7 +63,7 @@ class Actor(nn.Module):
         return self.head(self.net(obs), self.log_std_head)
 
     @staticmethod
-    def head(out: torch.Tensor, log_std: str = "clip") -> tuple[torch.Tensor, torch.Tensor]:
+    def head(out: torch.Tensor, log_std: str) -> tuple[torch.Tensor, torch.Tensor]:
         """The MLP's output split into ``(mean, log_std)``, log σ brought into its range by
         the ``log_std`` head."""
         mean, raw = out.chunk(2, dim=-1)
