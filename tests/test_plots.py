@@ -16,6 +16,7 @@ from fgsf.study.plots import (
     _legend_and_title,
     _line_of,
     _markers,
+    _panel_groups,
     _with_seeds,
 )
 from fgsf.study.results import Group, RunRecord
@@ -86,6 +87,25 @@ def test_a_crowded_figure_is_also_drawn_arm_by_arm_beside_sac(tmp_path: Path) ->
     assert [p.name for p in paths] == ["learning_curves_by_arm.png", "learning_curves_by_arm.pdf"]
     image = matplotlib.image.imread(paths[0])
     assert image.shape[1] > 4 * image.shape[0] / 2  # four panels side by side: default and 3 arms
+
+
+def test_an_arms_panel_holds_the_arm_beside_every_sac_and_the_base_variants_fgsf() -> None:
+    """A control is read against SAC (under each of its variants: here another head) and
+    against FGSF, so its panel holds them; FGSF at another setting is an arm, not a reference.
+    The base variant's panel keeps its reset."""
+    cells = [("default", m) for m in ("sac", "reset", "fgsf")]
+    cells += [("log_std=clip", "sac"), ("noise_match=fgsf", "gaussian"), ("lam=5e-06", "fgsf")]
+    groups = {g: [r] for g, r in (_record(variant, method, 0) for variant, method in cells)}
+
+    def panel(variant: str) -> set[tuple[str, str]]:
+        here = _panel_groups(groups, "cartpole-balance", variant, "default")
+        return {(g.variant, g.method) for g in here}
+
+    references = {("default", "sac"), ("log_std=clip", "sac"), ("default", "fgsf")}
+    assert panel("noise_match=fgsf") == references | {("noise_match=fgsf", "gaussian")}
+    assert panel("lam=5e-06") == references | {("lam=5e-06", "fgsf")}
+    assert panel("default") == set(cells[:4])
+    assert _panel_groups(groups, "cheetah-run", "default", "default") == {}
 
 
 def test_a_legend_entry_names_the_seed_counts_of_every_panel() -> None:

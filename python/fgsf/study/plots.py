@@ -10,7 +10,7 @@ Traces are averaged in log space (a geometric mean), as they span orders of magn
 panel marks learning start (dotted grey) and every reset of its runs (dotted teal);
 returns are on the tasks' 0–1000 scale with the random policy's return dashed. A figure whose
 task panels would hold more than four groups comes again as small multiples, ``NAME_by_arm``:
-a panel per task and variant beside SAC. One more figure,
+a panel per task and variant beside SAC and the base variant's FGSF. One more figure,
 ``phase_analysis``, is the thesis's Fig. 4.1 per task: a run's log Tr(F) with its
 Savitzky–Golay fit, ΔTr(F), and the detected peak.
 """
@@ -500,6 +500,33 @@ def _decorate(ax: Axes, here: dict[Group, list[RunRecord]], fig: Figure, title: 
 MAX_LINES = 4
 
 
+# What every arm's panel of a ``NAME_by_arm`` figure is read against: each of SAC's variants
+# (primed, unprimed, another head: every claim's reference) and the base variant's FGSF (the
+# method whose controls and settings the other arms are).
+REFERENCE = "fgsf"
+
+
+def _base_variant(variants: list[str]) -> str:
+    return "default" if "default" in variants else variants[0]
+
+
+def _panel_groups(
+    groups: dict[Group, list[RunRecord]], task: str, variant: str, base: str
+) -> dict[Group, list[RunRecord]]:
+    """One panel of a ``NAME_by_arm`` figure: the arm's own groups on ``task``, each SAC
+    group there, and the base variant's FGSF there."""
+    return {
+        g: runs
+        for g, runs in groups.items()
+        if g.task == task
+        and (
+            g.variant == variant
+            or g.method == "sac"
+            or (g.variant == base and g.method == REFERENCE)
+        )
+    }
+
+
 def _by_arm_figure(
     groups: dict[Group, list[RunRecord]],
     tasks: list[str],
@@ -509,13 +536,14 @@ def _by_arm_figure(
     out: Path,
 ) -> list[Path]:
     """``fig`` as small multiples, ``NAME_by_arm``: a panel per task and variant, its groups
-    beside the task's SAC groups (the reference every claim is made against, dotted), so that
-    each panel holds one arm's lines. Nothing when every task's panel of the main figure holds
-    at most :data:`MAX_LINES` groups."""
+    beside the task's SAC groups and the base variant's FGSF (dotted), so that each panel holds
+    one arm's lines and what its claim is read against. Nothing when every task's panel of the
+    main figure holds at most :data:`MAX_LINES` groups."""
     import matplotlib.pyplot as plt
 
     if max(sum(g.task == t for g in groups) for t in tasks) <= MAX_LINES:
         return []
+    base = _base_variant(variants)
     panels = [  # SAC's own variants are in every panel already
         (task, variant)
         for task in tasks
@@ -528,21 +556,21 @@ def _by_arm_figure(
         rows, cols, figsize=(4.2 * cols, 3.0 * rows + 0.4), squeeze=False, sharey=True
     )
     for ax, (task, variant) in zip(axes.flat, panels):
-        here = {
-            g: runs
-            for g, runs in groups.items()
-            if g.task == task and (g.variant == variant or g.method == "sac")
-        }
+        here = _panel_groups(groups, task, variant, base)
         for g, runs in sorted(here.items(), key=lambda kv: -width_of(kv[0].method)):
             style = _style(g, variants)
-            if g.variant != variant:  # the reference: dotted, so the arm's lines stand out
-                style = {**style, "linestyle": ":"}
+            # The references dotted, an arm's own lines solid (whatever dash its variant has
+            # in the main figure), so that the arm stands out.
+            if g.variant != variant:
+                style["linestyle"] = ":"
+            elif variant != base:
+                style["linestyle"] = "-"
             _draw(ax, g, runs, fig, style, g.label(len(variants)))
         _decorate(ax, here, fig, f"{task}: {variant}")
         ax.legend(fontsize=7, frameon=False)
     for ax in axes.flat[len(panels) :]:
         ax.set_visible(False)
-    figure.suptitle(f"{title}, arm by arm beside SAC", fontsize=10)
+    figure.suptitle(f"{title}, arm by arm beside SAC and FGSF", fontsize=10)
     figure.set_layout_engine("constrained")
     return _save(figure, out, f"{fig.name}_by_arm")
 
