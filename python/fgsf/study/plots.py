@@ -570,7 +570,8 @@ def _by_arm_figure(
         ax.legend(fontsize=7, frameon=False)
     for ax in axes.flat[len(panels) :]:
         ax.set_visible(False)
-    figure.suptitle(f"{title}, arm by arm beside SAC and FGSF", fontsize=10)
+    fgsf = any(g.variant == base and g.method == REFERENCE for g in groups)
+    figure.suptitle(f"{title}, arm by arm beside SAC" + (" and FGSF" if fgsf else ""), fontsize=10)
     figure.set_layout_engine("constrained")
     return _save(figure, out, f"{fig.name}_by_arm")
 
