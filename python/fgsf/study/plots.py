@@ -510,6 +510,11 @@ def _base_variant(variants: list[str]) -> str:
     return "default" if "default" in variants else variants[0]
 
 
+def _is_base_fgsf(g: Group, base: str) -> bool:
+    """Whether ``g`` is the base variant's FGSF, the reference beside every arm."""
+    return g.variant == base and g.method == REFERENCE
+
+
 def _panel_groups(
     groups: dict[Group, list[RunRecord]], task: str, variant: str, base: str
 ) -> dict[Group, list[RunRecord]]:
@@ -518,12 +523,7 @@ def _panel_groups(
     return {
         g: runs
         for g, runs in groups.items()
-        if g.task == task
-        and (
-            g.variant == variant
-            or g.method == "sac"
-            or (g.variant == base and g.method == REFERENCE)
-        )
+        if g.task == task and (g.variant == variant or g.method == "sac" or _is_base_fgsf(g, base))
     }
 
 
@@ -570,7 +570,7 @@ def _by_arm_figure(
         ax.legend(fontsize=7, frameon=False)
     for ax in axes.flat[len(panels) :]:
         ax.set_visible(False)
-    fgsf = any(g.variant == base and g.method == REFERENCE for g in groups)
+    fgsf = any(_is_base_fgsf(g, base) for g in groups)
     figure.suptitle(f"{title}, arm by arm beside SAC" + (" and FGSF" if fgsf else ""), fontsize=10)
     figure.set_layout_engine("constrained")
     return _save(figure, out, f"{fig.name}_by_arm")
