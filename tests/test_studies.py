@@ -396,3 +396,50 @@ def test_a_committed_study_still_holds_its_own_runs(where: str) -> None:
         assert inspect(run).status == "done", run.name  # the same run, finished: no ValueError
     heads = {r.config.log_std for r in runs}
     assert heads == ({"tanh", "clip"} if name == "thesis" else {"tanh"})
+
+
+def test_a_failure_raised_in_the_study_names_its_paths_relative_to_the_study(
+    tmp_path: Path,
+) -> None:
+    from fgsf.study.runner import Outcome, _record_failure
+
+    root = tmp_path / "study"
+    root.mkdir()
+    error = f"ValueError: {root}/runs/default/t/sac/seed0 holds a different run; not {tmp_path}/x"
+    _record_failure(root, Outcome("default/t/sac/seed0", -1, False, error, 1.0), 1)
+    (record,) = [json.loads(ln) for ln in (root / "failures.jsonl").read_text().splitlines()]
+    assert record["error"] == (
+        f"ValueError: runs/default/t/sac/seed0 holds a different run; not {tmp_path}/x"
+    )
+
+
+def test_a_run_of_a_study_is_given_paths_relative_to_the_study(tmp_path: Path) -> None:
+    """Its process works in the study directory: nothing it writes names the machine's path."""
+    from fgsf.study.runner import Pack, _command
+
+    root = tmp_path / "study"
+    study = Study(name="s", methods=("sac", "reset"), tasks=("cartpole-balance",), seeds=(0,))
+    runs = study.runs(root)
+    argv = _command(runs[0], root, root / "logs" / "a.log")
+    assert str(root) not in " ".join(argv[1:])
+    assert argv[argv.index("--out") + 1] == "runs/default"
+    (root / "logs").mkdir(parents=True)
+    argv = _command(Pack(tuple(runs)), root, root / "logs" / "b.log")
+    assert argv[-2:] == ["--members", "logs/b.members.json"]
+    listed = json.loads((root / "logs" / "b.members.json").read_text())
+    assert {m["out"] for m in listed} == {"runs/default"}
+
+
+def test_no_committed_result_holds_a_path_of_the_machine() -> None:
+    import subprocess
+
+    repo = Path(__file__).resolve().parents[1]
+    listed = subprocess.run(
+        ["git", "-C", str(repo), "ls-files", "-z", "results"], capture_output=True, text=True
+    )
+    if listed.returncode != 0 or not listed.stdout:
+        pytest.skip("not a git checkout")
+    for name in listed.stdout.split("\0"):
+        if name:
+            data = (repo / name).read_bytes()
+            assert str(repo).encode() not in data and b"--resume /" not in data, name

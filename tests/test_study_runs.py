@@ -74,6 +74,24 @@ def _attempts(root: Path) -> dict[str, int]:
     }
 
 
+def _working_in(out: Path) -> list[int]:
+    """The processes working in ``out``: a study's runs, which work in its directory."""
+    pids = []
+    for proc in Path("/proc").iterdir():
+        try:
+            if proc.name.isdigit() and Path(os.readlink(proc / "cwd")) == out.resolve():
+                pids.append(int(proc.name))
+        except OSError:
+            pass  # gone, or not ours to read
+    return pids
+
+
+def _holding_path(out: Path) -> list[Path]:
+    """The files under ``out`` that hold its path, read as bytes (checkpoints, events too)."""
+    paths = {str(out).encode(), str(out.resolve()).encode()}
+    return [p for p in out.rglob("*") if p.is_file() and any(s in p.read_bytes() for s in paths)]
+
+
 def _rows(path: Path) -> list[dict[str, str]]:
     with path.open(newline="") as f:
         return list(csv.DictReader(f))
@@ -250,6 +268,7 @@ def test_a_study_packs_its_runs_into_ensembles(
     assert len(logs) == 4 and all(" ensemble --members " in p.read_text() for p in logs)
     listed = [json.loads(p.read_text()) for p in (out / "logs").glob("*.members.json")]
     assert sorted(len(m) for m in listed) == [3, 3, 3, 3]
+    assert _holding_path(out) == []
     again = _study(*args)
     assert again.returncode == 0 and "12/12 runs done" in again.stdout
     report = _cli("report", str(out))
@@ -328,8 +347,7 @@ def test_interrupted_and_killed_study_completes_without_redoing_finished_runs(
     _wait_for(lambda: len(_summaries(out)) >= len(finished) + 1 and logging_unfinished())
     proc.kill()
     proc.wait()
-    children = lambda: subprocess.run(["pgrep", "-f", f"{out}/runs"], capture_output=True).stdout  # noqa: E731
-    _wait_for(lambda: not children(), timeout=60)
+    _wait_for(lambda: not _working_in(out), timeout=60)
 
     done = _study(str(toml), "--out", str(out), "--workers", "2")
     assert done.returncode == 0, done.stderr
@@ -371,6 +389,50 @@ def test_a_failing_run_is_retried_reported_and_does_not_stop_the_others(tmp_path
         and "holds a different run (gamma: on disk 0.99, study 0.9)" in clash.stderr
     )
     assert _attempts(out) == attempts
+
+
+def test_a_failure_says_how_to_resume_from_the_study_and_no_file_holds_its_path(
+    tmp_path: Path,
+) -> None:
+    """A run stopped from outside the study (SIGTERM, as at a machine's shutdown) is a failure
+    whose message names its directory relative to the study's; neither it nor any other file
+    the study and its report write, checkpoints and TensorBoard events included, holds the
+    study's path on this machine."""
+    toml = _toml(
+        tmp_path / "t.toml", tasks=("cartpole-balance",), methods=("sac",), seeds=1, steps=1500
+    )
+    toml.write_text(toml.read_text().replace("tensorboard = false", "tensorboard = true"))
+    out = tmp_path / "out"
+    argv = [sys.executable, "-m", "fgsf.cli", "study", str(toml), "--out", str(out)]
+    proc = subprocess.Popen(
+        [*argv, "--workers", "1", "--retries", "0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "RAYON_NUM_THREADS": "1"},
+    )
+    metrics = out / "runs/default/cartpole-balance/sac/seed0/metrics.csv"
+    _wait_for(lambda: metrics.exists() and len(metrics.read_text().splitlines()) > 1)
+    (run,) = _working_in(out)
+    os.kill(run, signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1, err
+    (failure,) = [json.loads(ln) for ln in (out / "failures.jsonl").read_text().splitlines()]
+    assert failure["returncode"] == 128 + signal.SIGTERM and not failure["interrupted"]
+    assert failure["error"].endswith(
+        "; resume with: fgsf train --resume runs/default/cartpole-balance/sac/seed0"
+    )
+    assert _working_in(out) == []
+    done = _study(str(toml), "--out", str(out), "--workers", "1")
+    assert done.returncode == 0, done.stderr
+    assert (
+        "--resume runs/default/cartpole-balance/sac/seed0 "
+        in next((out / "logs").glob("*.log")).read_text()
+    )
+    assert _cli("report", str(out)).returncode == 0
+    written = [p.name for p in out.rglob("*") if p.is_file()]
+    assert any(n.endswith(".pt") for n in written) and any("tfevents" in n for n in written)
+    assert _holding_path(out) == []
 
 
 def test_dry_run_lists_every_run_with_its_state(finished_study: Path) -> None:

@@ -33,8 +33,12 @@ def run_dir(out: str | Path, task: str, method: str, seed: int) -> Path:
 
 
 def out_of(directory: Path) -> Path:
-    """The ``OUT`` a run directory lives under (wherever it has been moved to)."""
-    return directory.resolve().parents[2]
+    """The ``OUT`` a run directory lives under (wherever it has been moved to), relative where
+    ``directory`` is and names it: a study's runs, resumed as ``runs/...`` from the study
+    directory, then write no path of the machine in their messages."""
+    if len(directory.parts) < 3 or ".." in directory.parts:
+        directory = directory.resolve()
+    return directory.parents[2]
 
 
 def find_runs(out: Path) -> list[Path]:

@@ -1,7 +1,8 @@
 """What made a run: the code, the libraries and the machine, in the run's ``provenance.json``.
 
-A run records one entry when it starts and one more each time it is resumed (``from_step``
-says where that part began), so a run resumed by other code, or on another CPU, says so.
+A run records one entry when it starts and one more each time a resume has restored it and has
+steps to train (``from_step`` says where that part began), so a run resumed by other code, or on
+another CPU, says so; a resume that fails, or trains nothing, leaves no entry of a part not made.
 The git commit is that of the checkout the ``fgsf`` package is imported from (an editable
 install), with ``dirty`` when its code differs from the commit; for an installed wheel it is
 the commit the wheel was built from (``build.rs``), and ``null`` for one built outside a
@@ -25,7 +26,7 @@ import torch
 from fgsf import _native
 from fgsf.rl import layout
 
-__all__ = ["collect", "read", "record", "signature"]
+__all__ = ["collect", "dirty", "read", "record", "signature"]
 
 # The files of a checkout that make the code (results/ and docs/ do not).
 CODE = ("python", "rust", "build.rs", "Cargo.toml", "Cargo.lock", "pyproject.toml")
@@ -109,14 +110,35 @@ def record(run_dir: Path, from_step: int) -> None:
     tmp.replace(path)
 
 
-def signature(entry: dict[str, Any]) -> tuple[str, str]:
-    """``(code, machine)`` of an entry, as a report lists them: the fgsf version with its
-    commit (``+dirty`` where changed), and the CPU with torch's capability on it."""
-    commit = entry.get("commit")
+def signature(entry: dict[str, Any]) -> dict[str, str]:
+    """What of an entry can make two runs' numbers differ, by kind, as a report lists them: the
+    fgsf version with its commit (``+dirty`` where changed), the extension's build, the Python,
+    the libraries, torch's thread count (it orders the float sums) and the CPU with torch's
+    capability on it."""
+    commit, built = entry.get("commit"), entry.get("built_from")
     code = f"fgsf {entry.get('fgsf')}"
     if commit:
         code += f" @ {commit[:10]}{'+dirty' if entry.get('dirty') else ''}"
+    build = "outside a checkout"
+    if built:
+        head, _, tail = built.partition("+")
+        build = f"from {head[:10]}" + (f"+{tail}" if tail else "")
     machine = f"{entry.get('cpu')} ({entry.get('cpu_capability')})"
     if entry.get("cuda"):
         machine += f", {entry['cuda']}"
-    return code, machine
+    return {
+        "code": code,
+        "build": build,
+        "python": str(entry.get("python")),
+        "libraries": ", ".join(
+            f"{lib} {entry.get(lib)}" for lib in ("torch", "numpy", "mujoco", "dm_control")
+        ),
+        "threads": str(entry.get("torch_threads")),
+        "machine": machine,
+    }
+
+
+def dirty(entry: dict[str, Any]) -> bool:
+    """Whether the entry's code, or its extension's, differed from the commit it names: then
+    the commit alone does not give back the code that made the part."""
+    return bool(entry.get("dirty")) or str(entry.get("built_from") or "").endswith("+dirty")

@@ -187,7 +187,6 @@ class Run:
         }
 
     def _restore(self, saved: dict[str, Any]) -> None:
-        provenance.record(self.run_dir, int(saved["step"]))
         self.agent.load_state_dict(saved["agent"])
         self.intervention.load_state_dict(saved.get("intervention", {}))
         self.dose.load_state_dict(saved.get("dose", {}))
@@ -205,6 +204,10 @@ class Run:
             rows=int(saved["metrics_rows"]),
             tensorboard=self.cfg.tensorboard,
         )
+        # Only once restored, and with steps (or priming) left: a resume that fails or trains
+        # nothing made no part of the run.
+        if self.state.step < self.cfg.steps or self.priming_due():
+            provenance.record(self.run_dir, self.state.step)
 
     def _payload(self) -> dict[str, Any]:
         return {

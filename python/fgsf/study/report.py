@@ -276,34 +276,35 @@ def build_report(root: Path) -> dict[str, Any]:
 
 
 def _provenance(records: list[RunRecord]) -> dict[str, Any]:
-    """How many runs each code version, library set and machine made a part of, and whether
-    the study mixes them (a run resumed elsewhere counts under both)."""
-    counts: dict[str, dict[str, int]] = {"code": {}, "libraries": {}, "machine": {}}
+    """How many runs each code version, build, library set, thread count and machine made a
+    part of, and whether the study mixes them (a run resumed elsewhere counts under both); the
+    runs that record nothing, and those made by code that differs from its commit."""
+    counts: dict[str, dict[str, int]] = {kind: {} for kind in PROVENANCE_WORDS}
     for r in records:
-        seen: dict[str, set[str]] = {k: set() for k in counts}
+        seen: dict[str, set[str]] = {kind: set() for kind in counts}
         for entry in r.provenance:
-            code, machine = provenance.signature(entry)
-            libraries = ", ".join(
-                f"{lib} {entry.get(lib)}" for lib in ("torch", "numpy", "mujoco", "dm_control")
-            )
-            seen["code"].add(code)
-            seen["libraries"].add(libraries)
-            seen["machine"].add(machine)
+            for kind, value in provenance.signature(entry).items():
+                seen[kind].add(value)
         for kind, values in seen.items():
             for v in values:
                 counts[kind][v] = counts[kind].get(v, 0) + 1
-    unrecorded = sum(not r.provenance for r in records)
+    unrecorded = [_name(r) for r in records if not r.provenance]
     mixed = [kind for kind, c in counts.items() if len(c) > 1]
     return {
         **{kind: dict(sorted(c.items())) for kind, c in counts.items()},
+        "runs": len(records),
         "unrecorded": unrecorded,
+        "dirty": [_name(r) for r in records if any(map(provenance.dirty, r.provenance))],
         "mixed": mixed + (["unrecorded"] if unrecorded else []),
     }
 
 
 PROVENANCE_WORDS = {
     "code": "version of the code",
+    "build": "build of the Rust extension",
+    "python": "Python",
     "libraries": "set of libraries",
+    "threads": "torch thread count",
     "machine": "machine",
 }
 
@@ -398,10 +399,24 @@ def render(report: dict[str, Any]) -> str:
     ]
     made = report.get("provenance")
     if made and made["mixed"]:
-        words = [f"more than one {PROVENANCE_WORDS[k]}" for k in made["mixed"] if k in made]
+        words = [f"more than one {PROVENANCE_WORDS[k]}" for k in made["mixed"] if k != "unrecorded"]
         if made["unrecorded"]:
-            words.append(f"{made['unrecorded']} runs that record nothing of what made them")
+            words.append(
+                f"{len(made['unrecorded'])} runs that record nothing of what made them "
+                f"({', '.join(made['unrecorded'])})"
+            )
         out += [f"**Mixed provenance:** {'; '.join(words)} (see Provenance below).", ""]
+    if made and made["dirty"]:
+        which = (
+            f"all {len(made['dirty'])} runs"
+            if len(made["dirty"]) == made["runs"]
+            else f"{len(made['dirty'])} runs ({', '.join(made['dirty'])})"
+        )
+        out += [
+            f"**Uncommitted code:** {which} were made by code with changes not committed, "
+            "which the commit they record does not give back (see Provenance below).",
+            "",
+        ]
     fewest_seeds = min((len(r["seeds"]) for r in rows), default=0)
     fewest_steps = min((r["steps"] for r in rows), default=0)
     if rows and (fewest_seeds < 5 or fewest_steps < 100_000):
@@ -661,10 +676,14 @@ def render(report: dict[str, Any]) -> str:
             ["", "runs"],
             [
                 [f"{PROVENANCE_WORDS[kind]}: {value}", str(n)]
-                for kind in ("code", "libraries", "machine")
+                for kind in PROVENANCE_WORDS
                 for value, n in made[kind].items()
             ]
-            + ([["no provenance recorded", str(made["unrecorded"])]] if made["unrecorded"] else []),
+            + (
+                [[f"no provenance recorded: {', '.join(none)}", str(len(none))]]
+                if (none := made["unrecorded"])
+                else []
+            ),
         )
     if report["in_progress"]:
         out += ["## In progress", ""]

@@ -10,8 +10,11 @@ directory whose configuration differs from the study's is an error before any ru
 
 Each attempt appends its output to ``STUDY/logs/RUN.log``; a failed attempt is recorded in
 ``STUDY/failures.jsonl`` and retried (resuming where it can) up to ``retries`` times while
-the other runs go on. Ctrl-C (or SIGTERM) sends SIGINT to every running ``fgsf train``, which
-checkpoints its current step and exits; rerunning the study command continues from there.
+the other runs go on. Every run's process works in the study directory and is given paths
+relative to it, so its log and the failures name paths relative to the study directory (a
+``resume with: fgsf train --resume runs/...`` is run from there), never the machine's.
+Ctrl-C (or SIGTERM) sends SIGINT to every running ``fgsf train``, which checkpoints its
+current step and exits; rerunning the study command continues from there.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import concurrent.futures as cf
 import dataclasses
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -178,20 +182,27 @@ def latest_step(run: Job) -> int:
         return 0
 
 
-def _command(job: Job, log: Path) -> list[str]:
+def _relative(config: TrainConfig, root: Path) -> TrainConfig:
+    """``config`` with its ``out`` relative to the study directory, where its process works."""
+    return dataclasses.replace(config, out=os.path.relpath(config.out, root))
+
+
+def _command(job: Job, root: Path, log: Path) -> list[str]:
+    """The job's command line, to run in ``root``: its paths are relative to it."""
     if isinstance(job, Pack):
-        return _ensemble_command(job, log)
+        return _ensemble_command(job, root, log)
     run = job
     state = inspect(run)
     base = [sys.executable, "-m", "fgsf.cli", "train"]
     if state.status == "resumable":
-        return [*base, "--resume", str(run.dir), "--steps", str(run.config.steps)]
+        where = os.path.relpath(run.dir, root)
+        return [*base, "--resume", where, "--steps", str(run.config.steps)]
     if run.dir.exists():
         shutil.rmtree(run.dir)  # no checkpoint: nothing a fresh start would not rewrite
-    return [*base, *to_flags(run.config)]
+    return [*base, *to_flags(_relative(run.config, root))]
 
 
-def _ensemble_command(job: Pack, log: Path) -> list[str]:
+def _ensemble_command(job: Pack, root: Path, log: Path) -> list[str]:
     """``fgsf ensemble`` for the pack's unfinished members, listed in a file beside its log;
     it resumes them when they all hold checkpoints (a pack's members are at one state)."""
     states = {r.name: inspect(r).status for r in job.members}
@@ -201,9 +212,10 @@ def _ensemble_command(job: Pack, log: Path) -> list[str]:
             shutil.rmtree(run.dir)  # no checkpoint: nothing a fresh start would not rewrite
     listing = log.with_suffix(".members.json")
     # Whole configs, ``out`` too: a run's config.json leaves it out, a listing says where to train.
-    configs = [dataclasses.asdict(r.config) for r in members]
+    configs = [dataclasses.asdict(_relative(r.config, root)) for r in members]
     listing.write_text(json.dumps(configs, indent=1))
-    return [sys.executable, "-m", "fgsf.cli", "ensemble", "--members", str(listing)]
+    where = os.path.relpath(listing, root)
+    return [sys.executable, "-m", "fgsf.cli", "ensemble", "--members", where]
 
 
 def _error_of(log: Path, start: int) -> str:
@@ -215,8 +227,9 @@ def _error_of(log: Path, start: int) -> str:
     return (errors or lines or ["(no output)"])[-1][:500]
 
 
-def execute(run: Job, log: Path, threads: int, stop: threading.Event | None = None) -> Outcome:
-    """Runs (or resumes) ``run`` to its steps in a child process; blocks until it exits.
+def execute(run: Job, root: Path, threads: int, stop: threading.Event | None = None) -> Outcome:
+    """Runs (or resumes) ``run`` of the study in ``root`` to its steps in a child process working
+    in ``root``; blocks until it exits.
 
     The child gets its own session so that a terminal's Ctrl-C reaches it only through us,
     once: on ``stop`` (local workers) or ``KeyboardInterrupt`` (``ray.cancel``) it is sent
@@ -225,12 +238,15 @@ def execute(run: Job, log: Path, threads: int, stop: threading.Event | None = No
     """
     t0 = time.monotonic()
     try:
-        return _execute(run, log, threads, stop, t0)
+        return _execute(run, root, threads, stop, t0)
     except Exception as e:
         return Outcome(run.name, -1, False, f"{type(e).__name__}: {e}", time.monotonic() - t0)
 
 
-def _execute(run: Job, log: Path, threads: int, stop: threading.Event | None, t0: float) -> Outcome:
+def _execute(
+    run: Job, root: Path, threads: int, stop: threading.Event | None, t0: float
+) -> Outcome:
+    log = _log_path(root, run)
     log.parent.mkdir(parents=True, exist_ok=True)
     env = {
         **os.environ,
@@ -241,11 +257,11 @@ def _execute(run: Job, log: Path, threads: int, stop: threading.Event | None, t0
     }
     with log.open("ab") as out:
         start = out.tell()
-        argv = _command(run, log)
+        argv = _command(run, root, log)
         out.write(f"== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(argv)}\n".encode())
         out.flush()
         proc = subprocess.Popen(
-            argv, stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True
+            argv, stdout=out, stderr=subprocess.STDOUT, env=env, cwd=root, start_new_session=True
         )
     interrupted = False
     while True:
@@ -267,7 +283,7 @@ def _execute(run: Job, log: Path, threads: int, stop: threading.Event | None, t0
 class Backend(Protocol):
     slots: int
 
-    def submit(self, run: Job, log: Path) -> Any: ...
+    def submit(self, run: Job, root: Path) -> Any: ...
 
     def wait(self, timeout: float) -> list[tuple[Any, Outcome]]: ...
 
@@ -285,8 +301,8 @@ class LocalBackend:
         self.stop = threading.Event()
         self.pending: set[cf.Future[Outcome]] = set()
 
-    def submit(self, run: Job, log: Path) -> cf.Future[Outcome]:
-        future = self.pool.submit(execute, run, log, self.threads, self.stop)
+    def submit(self, run: Job, root: Path) -> cf.Future[Outcome]:
+        future = self.pool.submit(execute, run, root, self.threads, self.stop)
         self.pending.add(future)
         return future
 
@@ -355,8 +371,8 @@ class RayBackend:
         self.threads = threads
         self.pending: list[Any] = []
 
-    def submit(self, run: Job, log: Path) -> Any:
-        ref = self.task.remote(run, log, self.threads)
+    def submit(self, run: Job, root: Path) -> Any:
+        ref = self.task.remote(run, root, self.threads)
         self.pending.append(ref)
         return ref
 
@@ -476,7 +492,7 @@ def run_study(
             while todo and len(running) < backend.slots:
                 run = todo.popleft()
                 attempts[run.name] += 1
-                running[backend.submit(run, _log_path(root, run))] = run
+                running[backend.submit(run, root)] = run
                 tally.queued -= size[run.name]
                 tally.running += size[run.name]
             finished(backend.wait(1.0))
@@ -498,12 +514,23 @@ def _log_path(root: Path, run: Job) -> Path:
     return root / "logs" / (run.name.replace("/", "__") + ".log")
 
 
+def _within(text: str, root: Path) -> str:
+    """``text`` with the paths under ``root`` relative to it: an error raised here, not in the
+    run's process, names them as this process was given them."""
+    for prefix in sorted({str(root.resolve()), str(root)}, key=len, reverse=True):
+        if prefix != ".":
+            text = re.sub(rf"(?<![\w./-]){re.escape(prefix + os.sep)}", "", text)
+    return text
+
+
 def _record_failure(root: Path, outcome: Outcome, attempt: int) -> None:
+    """Appends the failed attempt to ``failures.jsonl``, its paths relative to ``root``."""
     with (root / "failures.jsonl").open("a") as f:
         f.write(
             json.dumps(
                 {
                     **dataclasses.asdict(outcome),
+                    "error": _within(outcome.error, root),
                     "attempt": attempt,
                     "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
                 }
