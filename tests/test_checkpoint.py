@@ -3,11 +3,16 @@
 from __future__ import annotations
 
 import pickle
+import shutil
+from pathlib import Path
 
 import pytest
 import torch
 
+from conftest import run_cli
 from fgsf.rl import checkpoint
+
+FIXTURES = Path(__file__).parent / "fixtures"
 
 
 def payload(step: int) -> dict[str, object]:
@@ -82,3 +87,22 @@ def test_missing_and_foreign_checkpoints(tmp_path):
     (tmp_path / "checkpoints" / "LATEST.json").write_text("{nonsense")
     with pytest.raises(checkpoint.CheckpointError, match="not a valid checkpoint index"):
         checkpoint.load(tmp_path)
+
+
+def test_a_format_4_run_is_refused_by_name_and_left_as_it_was(tmp_path):
+    """A run written by fgsf 0.1.0 (tests/fixtures/format4: its diagnostics' critic weights in
+    the padded [2, P/2] shape, its method on the run's streams) is refused before anything is
+    touched, naming its format, not resumed into a crash or a mix of two versions' streams."""
+    run = tmp_path / "cartpole-balance" / "fgsf" / "seed0"
+    shutil.copytree(FIXTURES / "format4" / "cartpole-balance" / "fgsf" / "seed0", run)
+
+    def files() -> dict[Path, bytes]:
+        return {p: p.read_bytes() for p in run.rglob("*") if p.is_file() and p.name != ".lock"}
+
+    before = files()
+    result = run_cli("train", "--resume", str(run), "--steps", "500")
+    assert result.returncode != 0
+    assert "checkpoint format 'fgsf-train-4'" in result.stderr
+    assert f"reads {checkpoint.FORMAT!r}" in result.stderr
+    assert "Traceback" not in result.stderr
+    assert files() == before

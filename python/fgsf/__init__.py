@@ -23,7 +23,7 @@ from fgsf.kernels import (
 )
 from fgsf.kronecker import KroneckerFisher
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "DiagonalFisher",

@@ -41,9 +41,12 @@ KEEP = 2
 # The payload's "format" field. 2: scrub diagnostics and squared step norms in the loop state,
 # a fresh probe per metrics row; 3: the priming count in the loop state and the ``priming``
 # metrics column; 4: one learner for one run and for K (the critic one twin-critic row, one Adam
-# with per-element ages, the agent's own update generator). A checkpoint of another format is
+# with per-element ages, the agent's own update generator); 5: the method's own torch and
+# scrub-kernel streams and the agent's Fisher generator (fgsf 0.2.0: a method no longer draws
+# from the run's streams), and the diagnostics' weights as parameter vectors (format 4 saved
+# them in the rows' padded shape, which changed within it). A checkpoint of another format is
 # refused, not misread.
-FORMAT = "fgsf-train-4"
+FORMAT = "fgsf-train-5"
 _INDEX = "LATEST.json"
 
 
@@ -200,7 +203,7 @@ def load(
     if payload["format"] != FORMAT:
         raise CheckpointError(
             f"{path} was written by another version of fgsf (checkpoint format "
-            f"{payload['format']!r}, this one reads {FORMAT!r}); resume it with "
-            "that version"
+            f"{payload['format']!r}; fgsf {fgsf.__version__} reads {FORMAT!r}); resume it "
+            "with that version"
         )
     return payload

@@ -57,7 +57,7 @@ class Diagnostics:
     def built(self, agent: Agent) -> None:
         """The agent was (re)built: its weights now are those distances are measured from."""
         self.initial = {
-            name: net.flat.params.detach().clone() for name, net in agent.networks.items()
+            name: net.flat.vector().detach().clone() for name, net in agent.networks.items()
         }
 
     def row(self, agent: Agent, buffer: ReplayBuffer) -> dict[str, float]:
@@ -89,7 +89,7 @@ class Diagnostics:
             previous, flat = self._scratch
             flat.params.copy_(self.previous_actor)
             kl = policy_kl(previous(obs), now)
-        self.previous_actor = agent.actor.flat.params.detach().clone()
+        self.previous_actor = agent.actor.flat.vector().detach().clone()
         row = {"policy_kl": kl, **self._logged}
         self._logged = self._unlogged()
         for name, h in hidden.items():
@@ -99,7 +99,7 @@ class Diagnostics:
             ranks = [feature_ranks(f) for f in last_hidden(net.module, h)]
             row[f"erank_{name}"] = float(np.mean([e for e, _ in ranks]))
             row[f"srank_{name}"] = float(np.mean([s for _, s in ranks]))
-            params = net.flat.params
+            params = net.flat.vector()
             row[f"weight_norm_{name}"] = float(params.norm(dtype=torch.float64))
             start = self.initial.get(name)
             row[f"init_distance_{name}"] = (
@@ -108,9 +108,9 @@ class Diagnostics:
         return row
 
     def state_dict(self) -> dict[str, Any]:
+        """Parameter vectors (no padding), so a checkpoint does not depend on the row layout."""
         return {"previous_actor": self.previous_actor, "initial_weights": self.initial}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.previous_actor = state["previous_actor"]
-        # A checkpoint of before the distance diagnostic has no initial weights: NaN distances.
-        self.initial = dict(state.get("initial_weights", {}))
+        self.initial = dict(state["initial_weights"])

@@ -221,7 +221,10 @@ class Intervention(Generic[P]):
 
     Around each update the trainer asks :meth:`wants_fisher`, passes the update's layer tapes
     to :meth:`fisher` (timed as Fisher time) and its result to :meth:`after_update` (timed as
-    scrub time). :meth:`sample` draws from the run's replay buffer (to read activations, say);
+    scrub time). Every hook runs with the method's own torch and scrub-kernel streams in place
+    (seeded from the run's seed, saved in checkpoints), so what a method draws, through torch's
+    or the kernel's generator, moves none of the run's streams; :meth:`sample` draws from the
+    run's replay buffer (to read activations, say);
     the hooks that re-initialise weights are the networks' own
     (:meth:`fgsf.rl.networks.Network.reinit_layer`, :meth:`~fgsf.rl.networks.Network.reinit_units`).
     """

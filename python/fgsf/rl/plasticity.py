@@ -2,7 +2,7 @@
 
 - ``shrink-perturb`` (Ash & Adams 2020): every ``sp_every`` updates, each chosen network's
   weights become θ ← α·θ + p·θ_fresh, θ_fresh a freshly initialised network of the same
-  architecture drawn from the run's torch generator (each ``nn.Linear`` as its constructor
+  architecture drawn from the method's torch stream (each ``nn.Linear`` as its constructor
   draws it). Chosen here: the Adam moments are kept (the paper shrinks under SGD; the moments
   describe gradients, which the shrink does not change), and the target critic is shrunk and
   perturbed with the same θ_fresh, so α = 0, p = 1 is a reset of the weights. (Left to follow
@@ -52,7 +52,8 @@ __all__ = [
 
 def fresh_weights(net: Network[Any]) -> torch.Tensor:
     """A freshly initialised twin of ``net``'s module as one vector in parameter order, drawn
-    from torch's generator (each ``nn.Linear`` in order, as its constructor draws it)."""
+    from torch's generator, the method's stream while it acts (each ``nn.Linear`` in order, as
+    its constructor draws it)."""
     fresh = copy.deepcopy(net.module)
     for layer in (m for m in fresh.modules() if isinstance(m, nn.Linear)):
         layer.reset_parameters()

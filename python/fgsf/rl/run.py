@@ -80,12 +80,19 @@ class RngState(NamedTuple):
 
 
 class Generators:
-    """Torch's and the scrub kernel's generator states of one run: in place for the length of
-    a ``with`` block, kept when it ends, and the states outside the block put back."""
+    """Torch's and the scrub kernel's generator states of one run (or of its method): in place
+    for the length of a ``with`` block, kept when it ends, and the states outside the block put
+    back. Made with the states current then, or, given ``seed``, with both seeded from it."""
 
-    def __init__(self, device: torch.device) -> None:
+    def __init__(self, device: torch.device, seed: int | None = None) -> None:
         self.cuda = device.type == "cuda"
+        outside = self._current()
+        if seed is not None:
+            torch.manual_seed(seed)
+            fgsf.manual_seed(seed)
         self.state = self._current()
+        if seed is not None:
+            self._put(outside)
         self._outside: list[RngState] = []
 
     def _current(self) -> RngState:
@@ -107,6 +114,12 @@ class Generators:
     def __exit__(self, *exc: object) -> None:
         self.state = self._current()
         self._put(self._outside.pop())
+
+
+def method_seed(seed: int) -> int:
+    """The seed of a run's method streams (:attr:`Run.method_generators`), from its ``seed``."""
+    words = np.random.SeedSequence([seed, 3]).generate_state(2)
+    return (int(words[0]) << 31) ^ int(words[1])  # below 2^63, as torch.manual_seed takes
 
 
 class Run:
@@ -141,8 +154,11 @@ class Run:
         self.buffer = ReplayBuffer(cfg.buffer_size, self.env.obs_dim, self.env.act_dim)
         self.agent = make_agent(self.env.obs_dim, self.env.act_dim)
         self.intervention = methods.make_intervention(cfg)
-        # The intervention's own replay draws (ReDo's probe, say), apart from training's.
+        # The intervention's own replay draws (ReDo's probe, say), apart from training's, and
+        # its own torch and scrub-kernel streams (fresh weights, shuffles, a Fisher's samples,
+        # noise), so that every method leaves SAC's exploration and updates as SAC's.
         self.intervention_rng = np.random.default_rng([cfg.seed, 2])
+        self.method_generators = Generators(self.device, method_seed(cfg.seed))
         self.intervention.bind(
             lambda size: self.buffer.sample(size, self.intervention_rng, self.device)
         )
@@ -194,6 +210,10 @@ class Run:
         self.state = LoopState(**{f.name: saved[f.name] for f in dataclasses.fields(LoopState)})
         self.diagnostics.load_state_dict(saved)
         checkpoint.restore_rng(saved["rng"], self._generators())
+        method = saved["method_rng"]
+        self.method_generators.state = RngState(
+            method["torch"], tuple(method["fgsf"]), method.get("cuda")
+        )
         self.episode = Episode(self.env)
         try:
             self.episode.load_state_dict(saved)
@@ -222,6 +242,7 @@ class Run:
             "metrics_rows": self.metrics.rows,
             **self.episode.state_dict(),
             "rng": checkpoint.capture_rng(self._generators()),
+            "method_rng": self.method_generators.state._asdict(),
         }
 
     def checkpoint(self, *, primed: int | None = None) -> None:
@@ -303,12 +324,15 @@ class Run:
             st.timers["fisher"] += result.fisher_seconds
             for name, update in result.networks.items():
                 self._check_finite("loss", update.loss, name)
-            with self._timed("fisher"):
-                fishers = self.intervention.fisher(self.agent, result)
-            with self._timed("scrub"):
-                self.dose.snapshot(self.agent)
-                changed = self.intervention.after_update(self.agent, result, fishers, st.updates)
-                self.dose.measure(self.agent, changed)
+            with self.method_generators:
+                with self._timed("fisher"):
+                    fishers = self.intervention.fisher(self.agent, result)
+                with self._timed("scrub"):
+                    self.dose.snapshot(self.agent)
+                    changed = self.intervention.after_update(
+                        self.agent, result, fishers, st.updates
+                    )
+                    self.dose.measure(self.agent, changed)
             for name in changed:
                 self._check_finite("a parameter", self.agent.networks[name].flat.params, name)
             for name, update in result.networks.items():
@@ -373,7 +397,9 @@ class Run:
         """Calls an intervention's hook that may rebuild the agent, and books a rebuild: its
         dose, the count of resets, the weights the diagnostics measure distances from."""
         self.dose.snapshot(self.agent)
-        if hook(self.agent, *args):
+        with self.method_generators:
+            rebuilt = hook(self.agent, *args)
+        if rebuilt:
             self.dose.measure(self.agent, self.agent.networks)
             self.diagnostics.built(self.agent)
             self.state.resets += 1

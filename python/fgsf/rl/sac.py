@@ -9,7 +9,7 @@ backward; a single run is a learner of one member (:class:`SAC`). Member k's :cl
 what a run sees: modules whose parameters are views of row k, so acting, the Fisher, the
 diagnostics and every intervention are one run's code. Every draw the update makes for member k
 (the reparameterisation noise of the target and the actor, the sampled critic targets of the
-Monte-Carlo Fisher) comes from member k's own generator, and the members' losses are summed, so
+Monte-Carlo Fisher) comes from member k's own generators, and the members' losses are summed, so
 a member's numbers are the same whichever members share its learner.
 
 The agent knows nothing of interventions: it has its own small :class:`SACConfig` and returns
@@ -112,7 +112,9 @@ class Agent:
     """Member ``k`` of a :class:`Learner`, as one run's agent: its networks and temperature
     (views of row k), acting, the diagonal Fisher of a batch, and :meth:`build`, which a reset
     calls. Its update noise comes from :attr:`noise`, a generator of its own seeded from
-    torch's when the agent is made, and kept across resets."""
+    torch's when the agent is made, and kept across resets; the sampled targets of the critic's
+    Monte-Carlo Fisher from :attr:`fisher_noise`, seeded from :attr:`noise`'s seed without
+    drawing from it, so that taping a Fisher leaves the update's stream as it is."""
 
     actor: Network[Actor]
     critic: Network[TwinCritic]
@@ -128,6 +130,8 @@ class Agent:
         self.build()
         self.noise = torch.Generator(device=self.device)
         self.noise.manual_seed(int(torch.randint(0, 2**62, (1,))))
+        self.fisher_noise = torch.Generator(device=self.device)
+        self.fisher_noise.manual_seed(self.noise.initial_seed() ^ 0x5DEECE66D)
         learner.members.append(self)
 
     @torch.no_grad()
@@ -202,6 +206,7 @@ class Agent:
             "critic_adam": learner.critic.adam_state(k),
             "alpha_adam": learner.alpha_adam.state_dict(k),
             "noise": self.noise.get_state(),
+            "fisher_noise": self.fisher_noise.get_state(),
         }
 
     @torch.no_grad()
@@ -220,6 +225,7 @@ class Agent:
         learner.critic.load_adam_state(k, state["critic_adam"])
         learner.alpha_adam.load_state_dict(k, state["alpha_adam"])
         self.noise.set_state(state["noise"])
+        self.fisher_noise.set_state(state["fisher_noise"])
 
 
 def td_target(
@@ -284,10 +290,12 @@ class Learner:
         return Actor.head(self.actor.mlp(flat, obs, tape), self.cfg.log_std)
 
     def _noise(self, shape: tuple[int, ...], asked: Sequence[bool] | None = None) -> torch.Tensor:
-        """``[K, *shape]`` standard normal draws, row k from member k's generator (zeros for
-        members not ``asked``)."""
+        """``[K, *shape]`` standard normal draws, row k from member k's update generator; with
+        ``asked``, from its Fisher generator instead (zeros for members not asked)."""
         rows = [
-            torch.randn(shape, generator=m.noise, device=self.device)
+            torch.randn(
+                shape, generator=m.noise if asked is None else m.fisher_noise, device=self.device
+            )
             if asked is None or asked[m.k]
             else torch.zeros(shape, device=self.device)
             for m in self.members
