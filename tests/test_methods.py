@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import json
 import os
 import subprocess
 import sys
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,7 +20,7 @@ from fgsf.rl import methods
 from fgsf.rl.config import TrainConfig, to_flags
 from fgsf.rl.metrics import COLUMNS, read_metrics
 from fgsf.rl.networks import Network, TwinCritic
-from fgsf.rl.options import Options, setting
+from fgsf.rl.options import Options, Setting, setting, settings_of
 from fgsf.rl.replay import Batch
 from fgsf.rl.sac import SAC, SACConfig
 from fgsf.rl.train import Trainer
@@ -122,6 +124,54 @@ def test_reset_and_fgsf_compose_in_one_run(tiny_config) -> None:
 def test_bad_compositions_are_refused(method, message) -> None:
     with pytest.raises(ValueError, match=message):
         TrainConfig(method=method).validate()
+
+
+def _is_float(hint: object) -> bool:
+    return hint is float or hint == float | None
+
+
+def _float_settings() -> list[tuple[str, str, list[Setting]]]:
+    """(method, name, the method's settings) for every float setting of every registered
+    method, and ("sac", name, []) for every float field of TrainConfig."""
+    hints = typing.get_type_hints(TrainConfig)
+    out = [("sac", f.name, []) for f in dataclasses.fields(TrainConfig) if _is_float(hints[f.name])]
+    for name in methods.names():
+        own = list(settings_of(methods.get(name).options))
+        out += [(name, s.name, own) for s in own if _is_float(s.hint)]
+    return out
+
+
+@pytest.mark.slow
+def test_no_float_setting_lets_nan_inf_or_a_negative_into_the_weights(tiny_config, tmp_path):
+    """Each float setting at nan, inf and -0.5, the rest at their defaults: refused by a
+    message naming it, or a run whose weights stay finite (every method acting every 10)."""
+    assert {"lr", "sp_power", "lam"} <= {name for _, name, _ in _float_settings()}
+    failures = []
+    for i, (method, name, own) in enumerate(_float_settings()):
+        flag = "--" + name.replace("_", "-")
+        often = {s.name: 10 for s in own if s.hint is int and s.name.endswith("_every")}
+        for value in ("nan", "inf", "-0.5"):
+            cfg = tiny_config(
+                method=method,
+                steps=400,
+                learning_starts=200,
+                eval_every=400,
+                out=str(tmp_path / f"{i}{value}"),
+                **{**often, name: value},
+            )
+            try:
+                cfg.validate()
+            except ValueError as e:
+                if not any(name in line or flag in line for line in str(e).splitlines()[1:]):
+                    failures.append(f"{method} {flag} {value}: refused without naming it: {e}")
+                continue
+            trainer = Trainer(cfg, progress=False)
+            trainer.run()
+            nets = trainer.runs[0].agent.networks.values()
+            weights = [f.params for n in nets for f in (n.flat, n.target_flat) if f is not None]
+            if trainer.diverged or not all(bool(torch.isfinite(w).all()) for w in weights):
+                failures.append(f"{method} {flag} {value}: accepted, and the weights went NaN")
+    assert not failures, "\n".join(failures)
 
 
 @dataclass(frozen=True)

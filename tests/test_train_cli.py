@@ -16,6 +16,7 @@ import pytest
 import torch
 
 from conftest import run_cli, start_training, wait_for_checkpoint
+from fgsf.cli import main
 from fgsf.rl.config import to_flags
 from fgsf.rl.metrics import COLUMNS, SCRUB_COLUMNS, TIME_COLUMNS, read_metrics
 from fgsf.rl.train import Trainer
@@ -115,10 +116,22 @@ def test_help_lists_every_flag():
         assert flag in out
 
 
+@pytest.mark.parametrize("command", ["train", "ensemble", "study", "report", "plot", None])
+def test_help_prints_each_percent_sign_as_one(command, capsys):
+    """argparse %-formats help strings but not descriptions: neither may show a ``%%``."""
+    with pytest.raises(SystemExit) as stop:
+        main([command, "--help"] if command else ["--help"])
+    out = capsys.readouterr().out
+    assert stop.value.code == 0 and "%%" not in out
+    if command == "report":
+        assert "steps to 90%," in out
+
+
 @pytest.mark.parametrize(
     "flags,message",
     [
         (["--task", "cheetah-fly"], "--task must be a dm-control suite task"),
+        (["--method", "fgsf", "--law", "absolute", "--floor", "inf"], "--floor must be finite"),
         (["--steps", "0"], "--steps must be >= 1"),
         (["--replay-ratio", "-1"], "--replay-ratio must be > 0"),
         (["--method", "fgsf", "--lam", "-1"], "lam must be finite and >= 0"),

@@ -394,7 +394,7 @@ def _results_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     p = sub.add_parser(
         "report",
         help="write a study's tables (report.md, report.json)",
-        description="Tables of final return, steps to 90%%, the primacy-bias "
+        description="Tables of final return, steps to 90%, the primacy-bias "
         "characterisation and the time overhead, from the study's run directories.",
     )
     p.add_argument("study_dir", type=Path, metavar="STUDY_DIR")

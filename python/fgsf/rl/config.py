@@ -308,13 +308,12 @@ def add_arguments(parser: argparse._ActionsContainer, *, skip: tuple[str, ...] =
         help_text = f"{f.metadata['help']} (default: {f.default})"
         if f.name == "method":  # the registry's methods, plugins included, as registered now
             listed = "; ".join(f"{m}: {methods.get(m).description}" for m in methods.names())
-            listed = listed.replace("%", "%%")  # argparse formats help with %
             help_text = f"{listed}; or several joined by + (reset+fgsf) (default: {f.default})"
         parser.add_argument(
             "--" + f.name.replace("_", "-"),
             default=argparse.SUPPRESS,
             choices=f.metadata.get("choices"),
-            help=help_text,
+            help=help_text.replace("%", "%%"),  # argparse formats help with %
             **_flag_type(hints[f.name]),
         )
     for s in methods.all_options().values():

@@ -122,7 +122,9 @@ R = TypeVar("R", bound="Options")
 @dataclasses.dataclass(frozen=True)
 class Options:
     """The base of every method's settings record (a frozen dataclass of :func:`setting`
-    fields); :meth:`problems` checks each field and then the record's own :meth:`check`."""
+    fields); :meth:`problems` checks each field and then the record's own :meth:`check`. A
+    float field must be finite whatever its own check says (none, where the field allows it,
+    stands for no value), so a setting declared without a bound still lets no NaN in."""
 
     _settings: ClassVar[dict[type, tuple[Setting, ...]]] = {}
 
@@ -139,6 +141,8 @@ class Options:
                 out.append(f"{flag} must be one of {', '.join(s.choices)}, got {value!r}")
             elif s.check is not None and (problem := s.check(value)) is not None:
                 out.append(f"{flag} {problem}, got {value!r}")
+            elif isinstance(value, float) and not math.isfinite(value):
+                out.append(f"{flag} must be finite, got {value!r}")
         return out + self.check()
 
     @classmethod
