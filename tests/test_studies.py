@@ -114,6 +114,53 @@ def test_the_thesis_study_keeps_the_thesis_settings_scaled_to_its_horizon(tmp_pa
     assert identity(pilot[q].config) == identity(parts[0][0].config)
 
 
+def test_the_headline_studies_keep_the_thesis_protocol_at_its_own_scale(tmp_path: Path) -> None:
+    """thesis-1m: the thesis's 10^6 steps, in parts of two runs, the critic-only arm on seed 0
+    alone; thesis-clip: the thesis study's cheetah-run protocol on the clip head, whose SAC
+    seeds 0-2 are that study's log_std=clip runs (the same configuration, so they count as
+    done when copied in)."""
+    study = BUILTIN["thesis-1m"]
+    runs = study.runs(tmp_path)
+    for r in runs:
+        c = r.config
+        assert (c.steps, c.buffer_size, c.batch_size, c.learning_starts) == (
+            10**6,
+            10**6,
+            256,
+            5000,
+        )
+        assert (c.eval_every, c.eval_episodes, c.log_std) == (10**4, 10, "clip")
+        if c.method == "reset":  # the thesis's: five segments
+            assert c.reset_every == 2 * 10**5
+    parts = [sorted(r.name for r in runs if study.part_of(r) == n) for n in (1, 2, 3, 4, 5)]
+    assert [len(p) for p in parts] == [2, 2, 2, 4, 0]
+    assert parts[0] == ["default/quadruped-walk/fgsf/seed0", "default/quadruped-walk/sac/seed0"]
+    assert [r.config.seed for r in runs if r.variant == "scrub=critic"] == [0]
+    clip = BUILTIN["thesis-clip"].runs(tmp_path)
+    assert {(r.config.method, r.config.log_std) for r in clip} == {
+        ("sac", "clip"),
+        ("fgsf", "clip"),
+        ("gaussian", "clip"),
+    }
+    assert len(clip) == 15
+    thesis = {
+        r.config.seed: r.config
+        for r in BUILTIN["thesis"].runs(tmp_path)
+        if r.variant == "log_std=clip"
+    }
+    for r in clip:
+        if r.config.method == "sac" and r.config.seed < 3:
+            assert identity(r.config) == identity(thesis[r.config.seed])
+
+
+def test_an_arm_outside_the_studys_seeds_is_refused() -> None:
+    study = Study(
+        "s", ("sac",), ("cartpole-balance",), seeds=(0, 1), arms=(Arm("a", ("sac",), seeds=(2,)),)
+    )
+    with pytest.raises(ValueError, match=r"arm 'a': seeds \[2\] are not the study's"):
+        study.validate()
+
+
 def test_builtin_studies_expand_to_the_thesis_grids(tmp_path: Path) -> None:
     sizes = {name: len(study.runs(tmp_path)) for name, study in BUILTIN.items()}
     # 11 tasks × 3 methods × 5 seeds; 2 tasks × 2 targets × 5; 2 × 4 λ × 5; 2 × 2 RR × 3 × 5;
@@ -134,6 +181,8 @@ def test_builtin_studies_expand_to_the_thesis_grids(tmp_path: Path) -> None:
         # (2 tasks × (SAC, reset, FGSF, matched Gaussian) + 5 quadruped arms + SB3's log σ
         # head on cheetah-run) × 3 seeds
         "thesis": 42,
+        "thesis-clip": 15,  # (SAC, FGSF, matched Gaussian) × 5 seeds on cheetah-run
+        "thesis-1m": 10,  # (SAC, FGSF, reset) × 3 seeds + FGSF on the critic only, seed 0
     }
     assert len(set(ELEVEN_TASKS)) == 11 and len({t.split("-")[0] for t in ELEVEN_TASKS}) == 11
     lam = BUILTIN["lambda"].runs(tmp_path)

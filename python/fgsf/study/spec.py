@@ -19,6 +19,7 @@ structure; a custom one is a TOML file with the same axes::
     label = "matched"
     methods = ["gaussian"]
     settings = { noise_match = "fgsf" }
+    seeds = [0, 1]            # optional: some of the study's tasks and seeds only
 
 Runs of one variant live under ``STUDY/runs/VARIANT/TASK/METHOD/seedN`` (the ``fgsf train``
 layout below ``runs/VARIANT``); VARIANT is ``default`` without a grid, else ``lam=5e-07`` and
@@ -224,13 +225,14 @@ class Run:
 @dataclass(frozen=True)
 class Arm:
     """A variant outside the grid: ``methods`` with ``settings`` on top of the overrides, on
-    every seed and every task of the study, or those of ``tasks`` (e.g. the noise study's
-    Gaussian noise matched to FGSF's energy)."""
+    every seed and every task of the study, or those of ``tasks`` and ``seeds`` (e.g. the noise
+    study's Gaussian noise matched to FGSF's energy)."""
 
     label: str
     methods: tuple[str, ...]
     settings: dict[str, Any] = field(default_factory=dict)
     tasks: tuple[str, ...] = ()
+    seeds: tuple[int, ...] = ()
 
 
 @dataclass
@@ -275,11 +277,12 @@ class Study:
                     f"methods ({', '.join(registry.names())}), got {list(arm.methods)}"
                 )
         for arm in self.arms:
-            if set(arm.tasks) - set(self.tasks):
-                problems.append(
-                    f"arm {arm.label!r}: tasks {sorted(set(arm.tasks) - set(self.tasks))} "
-                    "are not the study's"
-                )
+            for axis in ("tasks", "seeds"):
+                foreign = set(getattr(arm, axis)) - set(getattr(self, axis))
+                if foreign:
+                    problems.append(
+                        f"arm {arm.label!r}: {axis} {sorted(foreign)} are not the study's"
+                    )
         labels = [a.label for a in self.arms]
         if len(set(labels)) != len(labels) or set(labels) & {v for v, _ in self.variants()}:
             problems.append(f"arm labels must be distinct and differ from the grid's, got {labels}")
@@ -317,11 +320,15 @@ class Study:
         self.validate()
         runs, problems = [], []
         variants = [
-            (label, settings, self.methods, self.tasks) for label, settings in self.variants()
+            (label, settings, self.methods, self.tasks, self.seeds)
+            for label, settings in self.variants()
         ]
-        variants += [(a.label, a.settings, a.methods, a.tasks or self.tasks) for a in self.arms]
-        for label, settings, methods, tasks in variants:
-            for task, method, seed in itertools.product(tasks, methods, self.seeds):
+        variants += [
+            (a.label, a.settings, a.methods, a.tasks or self.tasks, a.seeds or self.seeds)
+            for a in self.arms
+        ]
+        for label, settings, methods, tasks, seeds in variants:
+            for task, method, seed in itertools.product(tasks, methods, seeds):
                 values = {
                     **self.overrides,
                     **settings,
@@ -447,6 +454,27 @@ def _thesis_parts() -> tuple[tuple[str, ...], ...]:
     )
 
 
+# The headline at its own scale (issue 39). thesis-clip: cheetah-run at the thesis study's
+# protocol on the default SAC (SB3's clip head, which learns it as SB3's does), 5 seeds; its
+# SAC seeds 0-2 are the thesis study's log_std=clip runs, copied (SAC's streams are the same
+# in fgsf 0.1.0 and 0.2.0, tested). thesis-1m: quadruped-walk at the thesis's 10^6 steps with
+# its protocol exactly (a reset every 2×10^5, an evaluation of 10 episodes every 10^4), a
+# checkpoint every 2×10^4 steps (at most about 10 minutes of a run on an AMD EPYC), in parts
+# of two runs side by side: SAC and FGSF seed by seed, then the resets with FGSF on the critic
+# only, seed 0, in the spare worker. results/thesis-1m/README.md says what each part decides.
+CLIP_HEAD = {"log_std": "clip"}
+THESIS_CLIP_TASK = THESIS_TASKS[1]
+THESIS_1M_STEPS = 1_000_000
+THESIS_1M_PROTOCOL = {**CLIP_HEAD, "reset_every": 200_000, "eval_every": 10_000,
+                      "eval_episodes": 10, "checkpoint_every": 20_000}  # fmt: skip
+
+
+def _thesis_1m_parts() -> tuple[tuple[str, ...], ...]:
+    q = THESIS_QUADRUPED
+    seeds = tuple((f"default/{q}/sac/seed{s}", f"default/{q}/fgsf/seed{s}") for s in range(3))
+    return (*seeds, (f"default/{q}/reset/*", f"scrub=critic/{q}/*"))
+
+
 BUILTIN: dict[str, Study] = {
     "baseline": Study(
         "baseline",
@@ -548,6 +576,30 @@ BUILTIN: dict[str, Study] = {
         "Gaussian, FGSF on the critic only, at λ 5e-6 and 5e-8 and with the absolute law; "
         "in eight parts",
     ),
+    "thesis-clip": Study(
+        "thesis-clip",
+        ("sac", "fgsf"),
+        (THESIS_CLIP_TASK,),
+        steps=THESIS_STEPS,
+        overrides={**THESIS_PROTOCOL, **CLIP_HEAD},
+        arms=(Arm("noise_match=fgsf", ("gaussian",), {"noise_match": "fgsf"}),),
+        description="§5.1.1 and §5.4 on cheetah-run at the thesis study's protocol (10^5 "
+        "steps) on the default SAC (SB3's log σ head): SAC, FGSF and isotropic noise of FGSF's "
+        "energy, 5 seeds; SAC's seeds 0-2 are the thesis study's log_std=clip runs",
+    ),
+    "thesis-1m": Study(
+        "thesis-1m",
+        ("sac", "fgsf", "reset"),
+        (THESIS_QUADRUPED,),
+        seeds=(0, 1, 2),
+        steps=THESIS_1M_STEPS,
+        overrides=THESIS_1M_PROTOCOL,
+        arms=(Arm("scrub=critic", ("fgsf",), {"scrub": "critic"}, seeds=(0,)),),
+        parts=_thesis_1m_parts(),
+        description="§5.1 at the thesis's scale: SAC, FGSF and a reset every 2×10^5 steps "
+        "on quadruped-walk for 10^6 steps, 3 seeds, the default SAC; FGSF on the critic only "
+        "(seed 0) fills the last part's spare worker; in four parts",
+    ),
     "high-rr": Study(
         "high-rr",
         ("sac", "reset"),
@@ -619,11 +671,11 @@ def load_study(name_or_path: str) -> Study:
     if not isinstance(arms, list) or not all(
         isinstance(a, dict)
         and {"label", "methods"} <= set(a)
-        and set(a) <= {"label", "methods", "settings", "tasks"}
+        and set(a) <= {"label", "methods", "settings", "tasks", "seeds"}
         for a in arms
     ):
         raise ValueError(
-            f"{path}: each [[arms]] has a label, methods and optional settings and tasks"
+            f"{path}: each [[arms]] has a label, methods and optional settings, tasks and seeds"
         )
     parts = data.get("parts", [])
     if not isinstance(parts, list) or not all(
@@ -644,6 +696,7 @@ def load_study(name_or_path: str) -> Study:
                 tuple(a["methods"]),
                 dict(a.get("settings", {})),
                 tuple(a.get("tasks", ())),
+                tuple(a.get("seeds", ())),
             )
             for a in arms
         ),
