@@ -199,3 +199,41 @@ def test_the_metrics_schema_is_what_was_recorded_and_survives_a_change(tmp_path)
     events = EventAccumulator(str(tmp_path / "tensorboard"))
     events.Reload()
     assert {"train/shrinks", "fisher/trace_critic", "time/env"} <= set(events.Tags()["scalars"])
+
+
+def test_metrics_csv_ends_every_line_with_lf_and_still_reads_crlf(tmp_path):
+    """One line ending (csv's default ends rows with CRLF, the header LF), after a new column
+    and a resume too; a file of CRLF rows (the committed results') reads the same, and a
+    resume from it writes LF throughout."""
+    path = tmp_path / "metrics.csv"
+    log = MetricsLog(tmp_path, tensorboard=False)
+    for r in (row(1), {**row(2), "shrinks": 1.0}, row(3)):
+        log.write(r)
+    log.close()
+    assert b"\r" not in path.read_bytes()
+    resumed = MetricsLog(tmp_path, rows=2, tensorboard=False)
+    resumed.write(row(30))
+    resumed.close()
+    assert b"\r" not in path.read_bytes()
+    lf = read_metrics(path)
+    path.write_bytes(path.read_bytes().replace(b"\n", b"\r\n"))
+    crlf = read_metrics(path)
+    assert list(crlf) == list(lf)
+    assert all(np.array_equal(lf[c], crlf[c], equal_nan=True) for c in lf)
+    resumed = MetricsLog(tmp_path, rows=3, tensorboard=False)
+    resumed.write(row(40))
+    resumed.close()
+    assert b"\r" not in path.read_bytes()
+    assert read_metrics(path)["step"].tolist() == [1, 2, 30, 40]
+
+
+@pytest.mark.slow
+def test_a_run_and_its_resume_write_metrics_csv_without_cr(tiny_config):
+    from fgsf.rl.train import Trainer
+
+    cfg = tiny_config(steps=300)
+    Trainer(cfg, progress=False).run()
+    path = cfg.run_dir() / "metrics.csv"
+    assert b"\r" not in path.read_bytes()
+    Trainer(tiny_config(steps=450), resume=True, progress=False).run()
+    assert b"\r" not in path.read_bytes() and read_metrics(path)["step"].tolist() == [150, 300, 450]

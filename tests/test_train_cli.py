@@ -131,6 +131,9 @@ def test_help_prints_each_percent_sign_as_one(command, capsys):
     "flags,message",
     [
         (["--task", "cheetah-fly"], "--task must be a dm-control suite task"),
+        (["--method", "fisher-sp", "--sp-power", "nan"], "--sp-power must be in [-1.0, 1.0]"),
+        (["--method", "fisher-sp", "--sp-power", "400"], "--sp-power must be in [-1.0, 1.0]"),
+        (["--method", "fisher-sp", "--sp-floor", "0"], "--sp-floor must be in [1e-12, 1.0]"),
         (["--method", "fgsf", "--law", "absolute", "--floor", "inf"], "--floor must be finite"),
         (["--steps", "0"], "--steps must be >= 1"),
         (["--replay-ratio", "-1"], "--replay-ratio must be > 0"),

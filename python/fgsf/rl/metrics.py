@@ -393,7 +393,8 @@ def scrub_summary(data: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
         if f"scrub_capped_{net}" not in data:
             out[net] = dict.fromkeys(("capped", "spread", "energy"), math.nan)
             continue
-        spread = data[f"scrub_std_p90_{net}"] / data[f"scrub_std_p10_{net}"]
+        with np.errstate(divide="ignore", invalid="ignore"):  # noise of std 0 has no spread
+            spread = data[f"scrub_std_p90_{net}"] / data[f"scrub_std_p10_{net}"]
         out[net] = {
             "capped": over_rows(data[f"scrub_capped_{net}"], np.mean),
             "spread": over_rows(spread, np.median),
@@ -453,7 +454,7 @@ class MetricsLog:
             f.writelines(line.rstrip("\n") + pad + "\n" for line in lines)
         os.replace(tmp, self.path)
         self._file = self.path.open("a", newline="")
-        self._csv = csv.writer(self._file)
+        self._csv = csv.writer(self._file, lineterminator="\n")  # LF, as the header: not csv's CRLF
 
     def write(self, row: dict[str, float]) -> None:
         missing = [c for c in COLUMNS if c not in row]

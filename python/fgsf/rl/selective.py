@@ -22,8 +22,8 @@ updates, so an accumulated Fisher would need a taped backward pass at every upda
 15–20% overhead) for one use, and would mix the Fisher of weights long since changed.
 
 Controls, as ``--sp-select``: ``inverse`` (power negated: forget the pinned weights) and
-``shuffled`` (the ``fisher`` strengths permuted within each tensor by torch's generator: the same
-distribution of s, no relation to the Fisher).
+``shuffled`` (the ``fisher`` strengths permuted within each tensor by the method's torch
+stream: the same distribution of s, no relation to the Fisher).
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from fgsf.rl.networks import Network
-from fgsf.rl.options import at_least, positive, setting
+from fgsf.rl.options import at_least, in_range, setting
 from fgsf.rl.plasticity import ShrinkPerturb, ShrinkPerturbOptions, fresh_weights, shrink_perturb
 from fgsf.rl.sac import Agent
 
@@ -54,9 +54,17 @@ class FisherSPOptions(ShrinkPerturbOptions):
         "negated), shuffled (fisher's s permuted within each tensor)",
         choices=SELECTIONS,
     )
-    sp_power: float = setting(-0.25, "exponent of F_i / F̄ in each weight's strength s")
+    sp_power: float = setting(
+        -0.25,
+        "exponent of F_i / F̄ in each weight's strength s, in [-1, 1]: FGSF's law's exponents "
+        "and their negations (a larger |power| overflows s at the floor)",
+        check=in_range(-1.0, 1.0, closed="[]"),
+    )
     sp_floor: float = setting(
-        1e-3, "floor of F_i / F̄ (as FGSF's relative law): bounds dead weights' s", check=positive
+        1e-3,
+        "floor of F_i / F̄ (as FGSF's relative law), in [1e-12, 1] (F / F̄ averages 1): bounds "
+        "the s of dead weights, whose F is 0 (no floor would make it infinite)",
+        check=in_range(1e-12, 1.0, closed="[]"),
     )
     sp_fisher_batch: int = setting(
         256, "replay transitions the Fisher is measured on, each time the method acts",
