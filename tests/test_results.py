@@ -3,14 +3,15 @@ steps to SAC's level."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
 from fgsf.rl.config import TrainConfig
-from fgsf.study.intervals import bootstrap_interval
-from fgsf.study.report import _late_trace, _mean, _reached, _sac_level
+from fgsf.study.intervals import seed_interval
+from fgsf.study.report import _late_trace, _mean, _reached, _sac_level, comparisons
 from fgsf.study.results import (
     Group,
     RunRecord,
@@ -94,11 +95,11 @@ def test_steps_to_sac_level_measures_every_arm_against_the_default_sacs_final_re
     }
     rows = [
         {"variant": g.variant, "task": g.task, "method": g.method}
-        | {"final_return_iqm": bootstrap_interval([final_return(r) for r in runs])}
+        | {"final_return_interval": seed_interval([final_return(r) for r in runs])}
         for g, runs in groups.items()
     ]
     _sac_level(groups, rows)
-    # SAC's finals 200, 180, 220: their IQM (the mean, below 4 seeds) 200, the target 180.
+    # SAC's finals 200, 180, 220: their mean (below 5 seeds) 200, the target 180.
     assert [row["sac_level"]["target"] for row in rows] == pytest.approx([180.0] * 3)
     sac_level, fgsf_level, noise_level = (row["sac_level"] for row in rows)
     assert sac_level["steps"]["mean"] == pytest.approx((400 + 400 + 300) / 3)
@@ -113,3 +114,36 @@ def test_steps_to_sac_level_measures_every_arm_against_the_default_sacs_final_re
     row = {"variant": "default", "task": "walker-run", "method": "fgsf"}
     _sac_level(alone, [row])
     assert _reached(row["sac_level"]) == "–" and row["sac_level"]["steps"]["n"] == 0
+
+
+def test_comparisons_read_every_arm_against_its_reference_by_one_rule() -> None:
+    sac = [_eval_run("default", "sac", [100, 150, f]) for f in (200.0, 180.0, 220.0)]
+    fgsf = [_eval_run("default", "fgsf", [100, 250, f]) for f in (300.0, 310.0, 305.0)]
+    clip = [_eval_run("log_std=clip", "sac", [100, 150, f]) for f in (190.0, 230.0, 210.0)]
+    groups = {
+        Group("default", "cheetah-run", "sac"): sac,
+        Group("default", "cheetah-run", "fgsf"): fgsf,
+        Group("log_std=clip", "cheetah-run", "sac"): clip,
+    }
+    rows = comparisons(groups, "sac", {"default/fgsf/final_return": 200.0})
+    by = {(c["arm"], c["metric"]): c for c in rows}
+    assert {c["reference"] for c in rows} == {"default/sac"}  # SAC of another variant too
+    assert len(rows) == 4  # two arms × two metrics; the reference is not read against itself
+    fgsf_final = by["default/fgsf", "final_return"]
+    assert (fgsf_final["verdict"], fgsf_final["p"], fgsf_final["n"]) == ("differs", 0.05, 3)
+    assert fgsf_final["difference"] == pytest.approx(105.0)
+    # +105 measured against the +200 claimed: all three seeds of SAC + 200 are above FGSF's.
+    assert fgsf_final["claim_p"] == pytest.approx(0.05) and "does not hold" in fgsf_final["text"]
+    assert by["log_std=clip/sac", "final_return"]["verdict"] == "cannot be told"
+    # A reference that ends below its first evaluation has not learned: no verdict at this scale.
+    fell = {
+        g: [_eval_run(g.variant, g.method, [400, 150, 100 + i]) for i in range(3)] for g in groups
+    }
+    assert {c["verdict"] for c in comparisons(fell, "sac", {})} == {"scale"}
+    # ... unless it was primed there on purpose.
+    for runs in fell.values():
+        for r in runs:
+            r.config = dataclasses.replace(r.config, prime_updates=100)
+    assert "scale" not in {c["verdict"] for c in comparisons(fell, "sac", {})}
+    named = comparisons(groups, "log_std=clip/sac", {})
+    assert {c["reference"] for c in named} == {"log_std=clip/sac"} and len(named) == 4

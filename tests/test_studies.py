@@ -492,3 +492,18 @@ def test_no_committed_result_holds_a_path_of_the_machine() -> None:
         if name:
             data = (repo / name).read_bytes()
             assert str(repo).encode() not in data and b"--resume /" not in data, name
+
+
+def test_the_documented_toml_study_loads_with_its_reference_claims_and_arm_seeds(
+    tmp_path: Path,
+) -> None:
+    import textwrap
+
+    from fgsf.study import spec
+
+    example = textwrap.dedent(spec.__doc__.split("::")[1].split("Runs of one variant")[0])
+    (tmp_path / "my.toml").write_text(example)
+    study = load_study(str(tmp_path / "my.toml"))
+    assert (study.reference, study.claims) == ("sac", {"default/fgsf/final_return": 200.0})
+    matched = [r for r in study.runs(tmp_path) if r.variant == "matched"]
+    assert sorted({r.config.seed for r in matched}) == [0, 1]

@@ -144,13 +144,13 @@ def test_report_numbers_match_the_csvs(finished_study: Path) -> None:
                 / (at[-1][0] - at[0][0])
             )
             totals.append(float(rows[-1]["time_total"]))
-        # The intervals: the IQM of 2 seeds is their mean; the bootstrap resamples the 2 seeds.
-        resampled = np.random.default_rng(0).integers(0, 2, size=(10_000, 2))
-        for name, values in (("final_return_iqm", finals), ("curve_area_iqm", areas)):
-            low, high = np.quantile(np.array(values)[resampled].mean(1), [0.025, 0.975])
-            assert (g[name]["iqm"], g[name]["low"], g[name]["high"]) == pytest.approx(
+        # The intervals: below 5 seeds, the mean and the seeds' range.
+        for name, values in (("final_return_interval", finals), ("curve_area_interval", areas)):
+            low, high = min(values), max(values)
+            assert (g[name]["centre"], g[name]["low"], g[name]["high"]) == pytest.approx(
                 (np.mean(values), low, high), rel=1e-12
             )
+            assert g[name]["interval"] == "range"
             assert f"{np.mean(values):.1f} [{low:.1f}, {high:.1f}]" in text
         assert g["final_return"]["mean"] == pytest.approx(np.mean(finals), rel=1e-12)
         assert g["final_return"]["std"] == pytest.approx(

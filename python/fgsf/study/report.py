@@ -4,10 +4,15 @@ Written as ``report.md`` (for reading) and ``report.json`` (the same numbers, fo
 
 - final return per task × method: mean ± sample std over seeds, and min–max (§5.1.1); the
   final return of a run is its last evaluation;
-- the interquartile mean over seeds of the final return and of the area under the learning
-  curve (:func:`fgsf.study.results.curve_area`, the mean evaluation return over training), each
-  with its 95% percentile bootstrap interval over seeds (:mod:`fgsf.study.intervals`, rliable's
-  recipe);
+- the final return and the area under the learning curve
+  (:func:`fgsf.study.results.curve_area`, the mean evaluation return over training) over seeds
+  (:func:`fgsf.study.intervals.seed_interval`): from 5 seeds the interquartile mean and its 95%
+  percentile bootstrap interval (rliable's recipe), below 5 the mean and the seeds' range;
+- comparisons: on each task, every arm against the study's reference arm (SAC of the same
+  variant, else of the default one, or the group the study names), in final return and curve
+  area: n, the difference of means, the exact one-sided permutation p, the probability of
+  improvement, and the verdict by the project's one rule (:func:`fgsf.study.intervals.verdict`),
+  a claim's own difference tested where the study names one;
 - steps to 90% of final return: per run, the first evaluation reaching 0.9 × that run's final
   return, then mean ± std over seeds (runs whose final return is ≤ 0 have none); and steps to
   SAC's level, the first evaluation reaching 0.9 × the IQM final return of the task's SAC (of
@@ -54,7 +59,15 @@ import numpy as np
 
 from fgsf.rl import provenance
 from fgsf.rl.metrics import NETWORKS, scrub_summary, segment_phases
-from fgsf.study.intervals import CONFIDENCE, REPS, bootstrap_interval
+from fgsf.study.intervals import (
+    ALPHA,
+    CONFIDENCE,
+    MIN_BOOTSTRAP,
+    REPS,
+    probability_of_improvement,
+    seed_interval,
+    verdict,
+)
 from fgsf.study.results import (
     Group,
     RunRecord,
@@ -63,6 +76,7 @@ from fgsf.study.results import (
     dose_per_application,
     final_return,
     finite_after,
+    first_return,
     group_runs,
     last_value,
     load_study_dir,
@@ -127,10 +141,11 @@ def _late_trace(r: RunRecord, net: str) -> float:
 
 def _sac_level(groups: dict[Group, list[RunRecord]], rows: list[dict[str, Any]]) -> None:
     """Each row's ``sac_level``: the target (:data:`SAC_LEVEL` × the IQM final return of SAC on
-    the row's task, in its variant where it has one, else in the default variant), the steps
+    the row's task, in its variant where it has one, else in the default variant; the IQM from
+    5 seeds, the mean below), the steps
     at which its runs first reach it (over the runs that do) and how many runs there are."""
     sac = {
-        (r["variant"], r["task"]): r["final_return_iqm"]["iqm"]
+        (r["variant"], r["task"]): r["final_return_interval"]["centre"]
         for r in rows
         if r["method"] == "sac"
     }
@@ -190,8 +205,8 @@ def build_report(root: Path) -> dict[str, Any]:
                 "steps": int(max(r.config.steps for r in runs)),
                 "final_return": _stats([final_return(r) for r in runs]),
                 "final_return_normalised": _stats([final_return(r) / MAX_RETURN for r in runs]),
-                "final_return_iqm": bootstrap_interval([final_return(r) for r in runs]),
-                "curve_area_iqm": bootstrap_interval([curve_area(r) for r in runs]),
+                "final_return_interval": seed_interval([final_return(r) for r in runs]),
+                "curve_area_interval": seed_interval([curve_area(r) for r in runs]),
                 "steps_to_90": _stats([steps_to_fraction(r) for r in runs]),
                 "reset_drop": _stats([_mean(reset_drops(r)) for r in runs]),
                 "primacy": primacy,
@@ -256,13 +271,15 @@ def build_report(root: Path) -> dict[str, Any]:
         for r in rows:
             base = sac.get((r["variant"], r["task"]), math.nan)
             r[ratio_name] = r[measure]["mean"] / base if base else math.nan
-    study = root / "study.json"
+    study_json = root / "study.json"
+    study = json.loads(study_json.read_text()) if study_json.exists() else {"name": root.name}
     tasks = sorted({g.task for g in groups} | {r.config.task for r in records})
     report = {
-        "study": json.loads(study.read_text()) if study.exists() else {"name": root.name},
+        "study": study,
         "tasks": tasks,
         "dimensions": _dimensions(tasks),
         "groups": rows,
+        "comparisons": comparisons(groups, *_reference_and_claims(study)),
         "in_progress": [
             {"run": _name(r), "step": r.last_step, "steps": r.config.steps}
             for r in records
@@ -273,6 +290,75 @@ def build_report(root: Path) -> dict[str, Any]:
     if any(r.provenance for r in records):  # a study of runs before provenance: as it was
         report["provenance"] = _provenance(records)
     return report
+
+
+METRICS = {"final_return": final_return, "curve_area": curve_area}
+
+
+def _reference_of(g: Group, groups: dict[Group, list[RunRecord]], reference: str) -> Group | None:
+    """The group ``g`` is read against: ``reference`` as VARIANT/METHOD, or a method of ``g``'s
+    variant where it has one (and it is not ``g``), else of the default variant; None where
+    there is none."""
+    variant, _, method = reference.rpartition("/")
+    candidates = [Group(variant, g.task, method)] if variant else [
+        Group(g.variant, g.task, method), Group("default", g.task, method)
+    ]  # fmt: skip
+    return next((c for c in candidates if c in groups and c != g), None)
+
+
+def _reference_and_claims(study: dict[str, Any]) -> tuple[str, dict[str, float]]:
+    """The study's reference and claims: its ``study.json``'s, or, for a built-in study
+    recorded before they were (committed results), the built-in's."""
+    from fgsf.study.spec import BUILTIN
+
+    builtin = BUILTIN.get(str(study.get("name")))
+    reference = study.get("reference") or (builtin.reference if builtin else "sac")
+    claims = study.get("claims") or (builtin.claims if builtin else {})
+    return str(reference), dict(claims)
+
+
+def comparisons(
+    groups: dict[Group, list[RunRecord]], reference: str, claims: dict[str, float]
+) -> list[dict[str, Any]]:
+    """Every group against its reference (:func:`_reference_of`), metric by metric, with the
+    verdict of :func:`fgsf.study.intervals.verdict`; ``claims`` maps VARIANT/METHOD/METRIC to the
+    difference over the reference a claim names. The reference has learned where its runs' mean
+    final return is at least their mean first evaluation; a primed reference is not asked to
+    (priming puts it below its start by design, and undoing that is what its arms are for)."""
+    out = []
+    for g, runs in groups.items():
+        ref = _reference_of(g, groups, reference)
+        if ref is None:
+            continue
+        base = groups[ref]
+        primed = any(r.config.prime_updates for r in base)
+        learned = primed or _mean([final_return(r) for r in base]) >= _mean(
+            [first_return(r) for r in base]
+        )
+        for metric, measure in METRICS.items():
+            a, b = [measure(r) for r in runs], [measure(r) for r in base]
+            claimed = claims.get(f"{g.variant}/{g.method}/{metric}")
+            v = verdict(a, b, learned=learned, claimed=claimed)
+            out.append(
+                {
+                    "task": g.task,
+                    "arm": f"{g.variant}/{g.method}",
+                    "reference": f"{ref.variant}/{ref.method}",
+                    "metric": metric,
+                    "n": v.n,
+                    "m": v.m,
+                    "difference": v.difference,
+                    "p": v.p,
+                    "smallest_p": v.smallest_p,
+                    "improvement": probability_of_improvement(a, b),
+                    "reference_learned": learned,
+                    "claimed": claimed,
+                    "claim_p": v.claim_p,
+                    "verdict": v.kind,
+                    "text": v.text,
+                }
+            )
+    return out
 
 
 def _provenance(records: list[RunRecord]) -> dict[str, Any]:
@@ -320,8 +406,12 @@ def _pm(s: dict[str, float], digits: int = 1, *, spread: bool = True) -> str:
     return text + (f" ({s['min']:.{digits}f}–{s['max']:.{digits}f})" if spread else "")
 
 
-def _interval(s: dict[str, float]) -> str:
-    return "–" if not s["n"] else f"{s['iqm']:.1f} [{s['low']:.1f}, {s['high']:.1f}]"
+def _interval(s: dict[str, Any]) -> str:
+    return "–" if not s["n"] else f"{s['centre']:.1f} [{s['low']:.1f}, {s['high']:.1f}]"
+
+
+def _improvement(s: dict[str, float]) -> str:
+    return "–" if math.isnan(s["p"]) else f"{s['p']:.2f} [{s['low']:.2f}, {s['high']:.2f}]"
 
 
 def _steps(s: dict[str, float]) -> str:
@@ -442,17 +532,70 @@ def render(report: dict[str, Any]) -> str:
     out += [
         "## Intervals over seeds",
         "",
-        "Interquartile mean over seeds (the mean below 4 seeds) of the final return and of "
-        "the area under the learning curve (the mean evaluation return over training), with "
-        f"{CONFIDENCE:.0%} percentile bootstrap intervals over seeds ({REPS:,} resamples; "
-        "Agarwal et al. 2021). Two groups differ beyond seed noise where their intervals "
-        "do not overlap; with 3 seeds an interval is no wider than the seeds' range.",
+        "The final return and the area under the learning curve (the mean evaluation return "
+        f"over training) over seeds: from {MIN_BOOTSTRAP} seeds the interquartile mean with its "
+        f"{CONFIDENCE:.0%} percentile bootstrap interval ({REPS:,} resamples; Agarwal et al. "
+        f"2021), marked *IQM*; below {MIN_BOOTSTRAP} the mean and the seeds' range, marked "
+        "*range* (there a bootstrap interval is the range). Whether two arms differ is read in "
+        "Comparisons below, not from these.",
         "",
     ]
     out += _table(
-        [*lead, "final return IQM [95% CI]", "curve area IQM [95% CI]"],
-        [key(r) + [_interval(r["final_return_iqm"]), _interval(r["curve_area_iqm"])] for r in rows],
+        [*lead, "final return", "curve area", "interval"],
+        [
+            key(r)
+            + [_interval(r["final_return_interval"]), _interval(r["curve_area_interval"])]
+            + [
+                "IQM [95% CI]"
+                if r["final_return_interval"]["interval"] == "bootstrap"
+                else "mean [range]"
+            ]  # fmt: skip
+            for r in rows
+        ],
     )
+    if report["comparisons"]:
+        out += [
+            "## Comparisons",
+            "",
+            "Each arm against its reference on the same task: the difference of means, the "
+            "one-sided p of an exact permutation test over the seeds (in the direction of the "
+            "difference), the smallest p those seeds allow, the probability of improvement "
+            "P(arm > reference) over pairs of runs with its 95% bootstrap interval, and the "
+            f"verdict by one rule (fgsf.study.intervals): *differs* only where p ≤ {ALPHA}; "
+            "*cannot be told* otherwise; *cannot be told at this scale* where the reference's "
+            "final return is below its first evaluation (unless it is primed, which puts it "
+            "there by design); a claim's own difference is tested where the study names one.",
+            "",
+        ]
+        out += _table(
+            [
+                "task",
+                "arm",
+                "reference",
+                "metric",
+                "n",
+                "difference",
+                "p",
+                "smallest p",
+                "P(arm > ref) [95% CI]",
+                "verdict",
+            ],  # fmt: skip
+            [
+                [
+                    c["task"],
+                    c["arm"],
+                    c["reference"],
+                    c["metric"].replace("_", " "),
+                    f"{c['n']} v {c['m']}",
+                    f"{c['difference']:+.1f}",
+                    f"{c['p']:.3g}",
+                    f"{c['smallest_p']:.3g}",
+                    _improvement(c["improvement"]),
+                    c["text"],
+                ]  # fmt: skip
+                for c in report["comparisons"]
+            ],
+        )
     out += [
         "## Steps to 90% of final return, and to SAC's level",
         "",
@@ -575,18 +718,18 @@ def render(report: dict[str, Any]) -> str:
             "",
             "How far the method moved the weights (fgsf.rl.dose): per network, each run's mean "
             "of Σ‖Δθ‖² / ‖θ‖² over its applications (scrubs, shrinks, recyclings, resets), and "
-            "their number; mean ± std over seeds, beside the curve area's IQM [95% CI].",
+            "their number; mean ± std over seeds, beside the curve area (as in Intervals).",
             "",
         ]
         out += _table(
-            [*lead, "critic dose", "actor dose", "applications", "curve area IQM [95% CI]"],
+            [*lead, "critic dose", "actor dose", "applications", "curve area"],
             [
                 key(r)
                 + [
                     _sci(r["dose"]["critic"]["per_application"]),
                     _sci(r["dose"]["actor"]["per_application"]),
                     f"{r['dose']['critic']['applications']['mean']:.0f}",
-                    _interval(r["curve_area_iqm"]),
+                    _interval(r["curve_area_interval"]),
                 ]
                 for r in dosed
             ],

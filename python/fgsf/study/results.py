@@ -134,6 +134,12 @@ def final_return(r: RunRecord) -> float:
     return float(returns[-1]) if len(returns) else math.nan
 
 
+def first_return(r: RunRecord) -> float:
+    """The run's first evaluation return: where a run that has not learned ends below."""
+    _, returns = eval_curve(r)
+    return float(returns[0]) if len(returns) else math.nan
+
+
 def curve_area(r: RunRecord) -> float:
     """The area under the evaluation curve over the steps it spans, divided by that span: the
     run's mean evaluation return over training (trapezoids between evaluations)."""

@@ -8,6 +8,7 @@ structure; a custom one is a TOML file with the same axes::
     tasks = ["cheetah-run", "walker-walk"]
     seeds = 3                 # or a list: [0, 1, 2]
     steps = 100000
+    reference = "sac"         # what fgsf report reads each arm against (or VARIANT/METHOD)
 
     [overrides]               # any `fgsf train` setting, for every run
     learning_starts = 2000
@@ -20,6 +21,9 @@ structure; a custom one is a TOML file with the same axes::
     methods = ["gaussian"]
     settings = { noise_match = "fgsf" }
     seeds = [0, 1]            # optional: some of the study's tasks and seeds only
+
+    [claims]                  # a difference over the reference that a claim names, tested
+    "default/fgsf/final_return" = 200.0   # VARIANT/METHOD/METRIC (final_return, curve_area)
 
 Runs of one variant live under ``STUDY/runs/VARIANT/TASK/METHOD/seedN`` (the ``fgsf train``
 layout below ``runs/VARIANT``); VARIANT is ``default`` without a grid, else ``lam=5e-07`` and
@@ -61,6 +65,7 @@ ELEVEN_TASKS = (
 STRONG_PB_TASKS = ("humanoid-run", "quadruped-run")  # §4.3.2–4.3.4: "the strongest PB"
 
 PRIME_UPDATES = 10_000  # the priming study's: in a pilot, enough to put SAC below random play
+PRIMED_SAC = f"prime_updates={PRIME_UPDATES}/sac"  # what a primed study's arms are read against
 # The actor head of every study whose runs are committed (results/): fgsf's default until
 # 2026-12-18, kept so that those studies resume and rerun as they ran.
 COMMITTED_HEAD = {"log_std": "tanh"}
@@ -252,6 +257,11 @@ class Study:
     # (VARIANT/TASK/METHOD/seedN) matches one of its fnmatch patterns and no earlier part's;
     # the runs no part names come last, as one more part.
     parts: tuple[tuple[str, ...], ...] = ()
+    # What fgsf report reads every arm against: a method (of the arm's variant, else of the
+    # default one) or one VARIANT/METHOD group; and the differences over it that claims name,
+    # by VARIANT/METHOD/METRIC (final_return, curve_area), each tested beside the comparison.
+    reference: str = "sac"
+    claims: dict[str, float] = field(default_factory=dict)
 
     def validate(self) -> None:
         """Raises ``ValueError`` naming every bad axis (values are checked per run later)."""
@@ -399,6 +409,7 @@ def _primed_study(name: str, arms: tuple[Arm, ...], description: str) -> Study:
         seeds=(0, 1, 2),
         steps=15_000,
         grid={"prime_updates": (PRIME_UPDATES,)},
+        reference=PRIMED_SAC,
         overrides=PRIMING,
         arms=arms,
         description=description,
@@ -520,6 +531,7 @@ BUILTIN: dict[str, Study] = {
         steps=20_000,
         grid={"prime_updates": (PRIME_UPDATES,)},
         overrides=PRIMING,
+        reference=PRIMED_SAC,
         arms=(
             Arm("prime_updates=0", ("sac",), {"prime_updates": 0}),
             Arm(
@@ -596,6 +608,8 @@ BUILTIN: dict[str, Study] = {
         overrides=THESIS_1M_PROTOCOL,
         arms=(Arm("scrub=critic", ("fgsf",), {"scrub": "critic"}, seeds=(0,)),),
         parts=_thesis_1m_parts(),
+        # §5.1.1: FGSF 850 ± 30, reset 780 ± 35, SAC 650 ± 25
+        claims={"default/fgsf/final_return": 200.0, "default/reset/final_return": 130.0},
         description="§5.1 at the thesis's scale: SAC, FGSF and a reset every 2×10^5 steps "
         "on quadruped-walk for 10^6 steps, 3 seeds, the default SAC; FGSF on the critic only "
         "(seed 0) fills the last part's spare worker; in four parts",
@@ -656,6 +670,8 @@ def load_study(name_or_path: str) -> Study:
         "arms",
         "description",
         "parts",
+        "reference",
+        "claims",
     }
     unknown = sorted(set(data) - allowed)
     if unknown:
@@ -702,4 +718,6 @@ def load_study(name_or_path: str) -> Study:
         ),
         description=str(data.get("description", "")),
         parts=tuple(tuple(p) for p in parts),
+        reference=str(data.get("reference", "sac")),
+        claims={str(k): float(v) for k, v in data.get("claims", {}).items()},
     )
