@@ -507,3 +507,17 @@ def test_the_documented_toml_study_loads_with_its_reference_claims_and_arm_seeds
     assert (study.reference, study.claims) == ("sac", {"default/fgsf/final_return": 200.0})
     matched = [r for r in study.runs(tmp_path) if r.variant == "matched"]
     assert sorted({r.config.seed for r in matched}) == [0, 1]
+
+
+def test_the_estimate_counts_each_checkpoint_write_by_its_filled_buffer(tmp_path: Path) -> None:
+    from fgsf.study.estimate import CHECKPOINT_BYTES_PER_S, _checkpoint_seconds
+
+    (run,) = [r for r in BUILTIN["thesis-1m"].runs(tmp_path) if r.name.endswith("sac/seed0")]
+    cfg, per = run.config, 680  # bytes a quadruped-walk transition holds, about
+    # Every 25,000 steps to 10^6: 39 checkpoints on the way and one at the end, the buffer
+    # holding 25k, 50k, …, 10^6 transitions: 25,000 · (1 + … + 40) of them written in all.
+    want = 25_000 * sum(range(1, 41)) * per / CHECKPOINT_BYTES_PER_S
+    assert _checkpoint_seconds(cfg, 0, per) == pytest.approx(want)
+    assert _checkpoint_seconds(cfg, 990_000, per) == pytest.approx(
+        10**6 * per / CHECKPOINT_BYTES_PER_S
+    )

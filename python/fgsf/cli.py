@@ -348,9 +348,11 @@ def _dry_run(study: Study, runs: list[Run], args: argparse.Namespace) -> None:
 
     load = os.getloadavg()[0]  # before the timing below adds its own
     states = {r.name: runner.inspect(r) for r in runs}
+    slots = args.workers or runner.usable_cpus() if args.backend == "local" else None
     costs = estimate(
         [r for r in runs if states[r.name].status != "done"],
         {name: s.step for name, s in states.items()},
+        workers=slots or 1,
     )
     width = max(len(r.name) for r in runs)
     print(f"{'run':<{width}}  {'state':<16}  {'time left':>9}  {'memory':>8}")
@@ -361,7 +363,6 @@ def _dry_run(study: Study, runs: list[Run], args: argparse.Namespace) -> None:
             f"{r.name:<{width}}  {state:<16}  {_hours(c.seconds) if c else '-':>9}  "
             f"{f'{c.bytes / 2**30:.2f} GB' if c else '-':>8}"
         )
-    slots = args.workers or runner.usable_cpus() if args.backend == "local" else None
 
     def total(what: str, chosen: list[Run]) -> str:
         left = [costs[r.name].seconds for r in chosen if r.name in costs]

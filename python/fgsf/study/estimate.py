@@ -9,10 +9,21 @@ cycle of 20 SAC updates with what the method adds to each (the Fisher tapes it a
         + evaluations · episodes · T · (t_env + t_act)
 
 with T the task's episode length (a run stopped at the priming step counts all its priming
-updates as left). The diagnostics of a metrics row add about 1% on top (benches/README.md,
-"What a run costs", where this is checked against trained runs). Memory is the replay buffer's
-filled part (numpy touches its pages only as it fills) plus the process's own footprint
-(PyTorch, MuJoCo, networks), measured at about 0.75 GB here.
+updates as left), plus its checkpoints' writes (each the replay buffer's filled part and the
+agent, at :data:`CHECKPOINT_BYTES_PER_S`). The diagnostics of a metrics row add about 1% on
+top (benches/README.md, "What a run costs", where this is checked against trained runs).
+
+**Calibration.** The parts are timed one process at a time, but a study's workers run side by
+side, and a one-thread run beside another on the other core is slower than alone (memory
+bandwidth, shared caches, the boost clock): against results/thesis's parts whose estimate was
+taken on idle cores (parts 6, 7 and 8: 1.2, 1.3 and 1.2 h estimated, 1.6, 2.0 and 1.7 h
+measured, AMD EPYC, two workers), the estimate read 25–35% low (part 7's 2.0 h had a session's
+checks on its cores). So with two or more workers every run's time is multiplied by
+:data:`SIDE_BY_SIDE`, which puts parts 6 and 8 within 6% and part 7 within 10%. Timed on busy
+cores the parts read high instead (parts 3 and 4: 20–57%), and ``--dry-run`` warns.
+
+Memory is the replay buffer's filled part (numpy touches its pages only as it fills) plus the
+process's own footprint (PyTorch, MuJoCo, networks), measured at about 0.75 GB here.
 """
 
 from __future__ import annotations
@@ -32,6 +43,10 @@ from fgsf.study.spec import Run
 __all__ = ["Cost", "busy", "estimate", "makespan"]
 
 PROCESS_BYTES = 750 * 2**20  # maxrss of a hidden-256 walker run less its buffer, measured here
+SIDE_BY_SIDE = 1.4  # a one-thread run beside another on the other core, over its time alone
+# benches/bench_checkpoint.py: a 10^6-transition quadruped-walk checkpoint (652 MiB) writes in
+# 9.3 s (atomic, fsynced, hashed) on the Intel Xeon, beside two training runs.
+CHECKPOINT_BYTES_PER_S = 70 * 2**20
 
 
 @dataclass(frozen=True)
@@ -95,13 +110,12 @@ def _update(cfg: TrainConfig, unit: _Unit, buffer: Any) -> float:
     tapes the method asks for, then the method's own work after it."""
     import torch
 
-    from fgsf.rl.methods import make_intervention
     from fgsf.rl.sac import SAC
 
     torch.set_num_threads(cfg.torch_threads)
     rng, device = np.random.default_rng(1), torch.device("cpu")
     agent = SAC(unit.obs_dim, unit.act_dim, cfg.agent_config(), device)
-    method = make_intervention(cfg)
+    method = cfg.intervention()
     method.bind(lambda size: buffer.sample(size, rng, device))
 
     def update(i: int) -> None:
@@ -117,8 +131,18 @@ def _update(cfg: TrainConfig, unit: _Unit, buffer: Any) -> float:
     return (time.perf_counter() - t0) / UPDATES
 
 
-def estimate(runs: list[Run], done_steps: dict[str, int]) -> dict[str, Cost]:
-    """Remaining time and peak memory of each run, from ``done_steps`` already trained."""
+def _checkpoint_seconds(cfg: TrainConfig, start: int, transition_bytes: int) -> float:
+    """The writes of the checkpoints a run takes from step ``start`` to its end (the last one at
+    its end), each its replay buffer's filled part."""
+    at = [s for s in range(cfg.checkpoint_every, cfg.steps, cfg.checkpoint_every) if s > start]
+    filled = sum(min(s, cfg.buffer_size) for s in [*at, cfg.steps])
+    return filled * transition_bytes / CHECKPOINT_BYTES_PER_S
+
+
+def estimate(runs: list[Run], done_steps: dict[str, int], workers: int = 1) -> dict[str, Cost]:
+    """Remaining time and peak memory of each run, from ``done_steps`` already trained, as it
+    runs among ``workers`` side by side (:data:`SIDE_BY_SIDE` from two on)."""
+    crowd = SIDE_BY_SIDE if workers > 1 else 1.0
     units: dict[tuple[object, ...], tuple[_Unit, Any]] = {}
     updates: dict[tuple[object, ...], float] = {}
     costs = {}
@@ -137,12 +161,12 @@ def estimate(runs: list[Run], done_steps: dict[str, int]) -> dict[str, Cost]:
         learning = max(0, cfg.steps - max(start, cfg.learning_starts))
         evals = cfg.steps // cfg.eval_every - start // cfg.eval_every
         priming = cfg.prime_updates if start <= cfg.learning_starts else 0
-        seconds = (
+        seconds = crowd * (
             steps * u.env
             + learning * (u.act + cfg.replay_ratio * t_update)
             + priming * t_update
             + evals * cfg.eval_episodes * u.episode_length * (u.env + u.act)
-        )
+        ) + _checkpoint_seconds(cfg, start, u.transition_bytes)
         costs[run.name] = Cost(
             seconds, PROCESS_BYTES + min(cfg.buffer_size, cfg.steps) * u.transition_bytes
         )

@@ -470,14 +470,15 @@ def _thesis_parts() -> tuple[tuple[str, ...], ...]:
 # SAC seeds 0-2 are the thesis study's log_std=clip runs, copied (SAC's streams are the same
 # in fgsf 0.1.0 and 0.2.0, tested). thesis-1m: quadruped-walk at the thesis's 10^6 steps with
 # its protocol exactly (a reset every 2×10^5, an evaluation of 10 episodes every 10^4), a
-# checkpoint every 2×10^4 steps (at most about 10 minutes of a run on an AMD EPYC), in parts
+# checkpoint every 2.5×10^4 steps (at most about 10 minutes of a run on an AMD EPYC, under 3%
+# of one on the Intel Xeon: benches/bench_checkpoint.py), in parts
 # of two runs side by side: SAC and FGSF seed by seed, then the resets with FGSF on the critic
 # only, seed 0, in the spare worker. results/thesis-1m/README.md says what each part decides.
 CLIP_HEAD = {"log_std": "clip"}
 THESIS_CLIP_TASK = THESIS_TASKS[1]
 THESIS_1M_STEPS = 1_000_000
 THESIS_1M_PROTOCOL = {**CLIP_HEAD, "reset_every": 200_000, "eval_every": 10_000,
-                      "eval_episodes": 10, "checkpoint_every": 20_000}  # fmt: skip
+                      "eval_episodes": 10, "checkpoint_every": 25_000}  # fmt: skip
 
 
 def _thesis_1m_parts() -> tuple[tuple[str, ...], ...]:
