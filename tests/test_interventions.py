@@ -9,8 +9,8 @@ import torch
 
 import fgsf
 from fgsf.rl.config import TrainConfig
-from fgsf.rl.interventions import FGSFOptions
 from fgsf.rl.methods import make_intervention
+from fgsf.rl.methods.base import FGSFOptions
 from fgsf.rl.replay import Batch
 from fgsf.rl.sac import SAC, FisherRequest
 

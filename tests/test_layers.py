@@ -117,7 +117,7 @@ def test_the_cycle_check_sees_a_cycle() -> None:
     task list through fgsf.rl.envs) is."""
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert find_cycle({"a": {"b"}, "b": set()}) is None
-    interventions = PACKAGE / "rl" / "interventions.py"
+    interventions = PACKAGE / "rl" / "methods" / "base.py"
     assert "fgsf.rl.config" in {m for _, m in imports(interventions)}
     assert "fgsf.rl.config" not in runtime_edges(interventions)
     assert "fgsf.rl.envs" in runtime_edges(PACKAGE / "rl" / "config.py")

@@ -18,6 +18,7 @@ import torch
 
 from fgsf.rl import methods
 from fgsf.rl.config import TrainConfig, to_flags
+from fgsf.rl.methods.registry import CYCLE
 from fgsf.rl.metrics import COLUMNS, read_metrics
 from fgsf.rl.networks import Network, TwinCritic
 from fgsf.rl.options import Options, Setting, setting, settings_of
@@ -196,7 +197,7 @@ def test_registering_a_taken_name_or_option_is_refused() -> None:
 
 def test_a_plugin_colour_is_fixed_and_builtins_keep_the_thesis_colours() -> None:
     assert methods.colour_of("fgsf") == "#d62728" and methods.colour_of("sac") == "#c9a227"
-    assert methods.colour_of("shrink") == methods.colour_of("shrink") in methods.CYCLE
+    assert methods.colour_of("shrink") == methods.colour_of("shrink") in CYCLE
 
 
 def _trained_critic() -> tuple[SAC, Network[TwinCritic]]:

@@ -13,7 +13,7 @@ from conftest import random_batch
 from fgsf.flat import flatten_parameters
 from fgsf.rl.config import TrainConfig
 from fgsf.rl.methods import make_intervention
-from fgsf.rl.plasticity import unit_scores
+from fgsf.rl.methods.shrink_perturb import unit_scores
 from fgsf.rl.sac import SAC
 
 CPU = torch.device("cpu")

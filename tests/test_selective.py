@@ -1,4 +1,4 @@
-"""fisher-sp (fgsf.rl.selective): each weight's strength from the Fisher, against a direct
+"""fisher-sp (fgsf.rl.methods.fisher_sp): each weight's strength from the Fisher, against a direct
 computation element by element; s ≡ 1 is shrink-perturb bit for bit."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from conftest import random_batch
 from fgsf.flat import flatten_parameters
 from fgsf.rl.config import TrainConfig
 from fgsf.rl.methods import make_intervention
-from fgsf.rl.selective import FisherSPOptions, s_max, strengths
+from fgsf.rl.methods.fisher_sp import FisherSPOptions, s_max, strengths
 from test_plasticity import _agent, _state
 
 

@@ -13,8 +13,7 @@ from typing import Any
 import torch
 
 from fgsf.rl.config import TrainConfig
-from fgsf.rl.interventions import Intervention
-from fgsf.rl.methods import Method, register
+from fgsf.rl.methods import Intervention, Method, register
 from fgsf.rl.metrics import relu_outputs
 from fgsf.rl.options import Options, at_least, in_range, setting
 from fgsf.rl.sac import Agent, UpdateResult

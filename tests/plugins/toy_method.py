@@ -14,8 +14,7 @@ from typing import Any
 import torch
 
 from fgsf.rl.config import TrainConfig
-from fgsf.rl.interventions import Intervention
-from fgsf.rl.methods import Method, register
+from fgsf.rl.methods import Intervention, Method, register
 from fgsf.rl.options import Options, at_least, setting
 from fgsf.rl.sac import Agent, UpdateResult
 

@@ -165,6 +165,10 @@ class TrainConfig:
             log_std=self.log_std,
         )
 
+    def intervention(self) -> methods.Intervention[typing.Any]:
+        """The run's method, each part given its own settings."""
+        return methods.make_intervention(self)
+
     def run_dir(self) -> Path:
         return layout.run_dir(self.out, self.task, self.method, self.seed)
 

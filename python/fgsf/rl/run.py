@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 import fgsf
-from fgsf.rl import checkpoint, layout, methods, provenance
+from fgsf.rl import checkpoint, layout, provenance
 from fgsf.rl.config import TrainConfig
 from fgsf.rl.diagnostics import Diagnostics
 from fgsf.rl.dose import DoseMeter
@@ -153,7 +153,7 @@ class Run:
         self.eval_env = DMCEnv(cfg.task, cfg.seed + 1)
         self.buffer = ReplayBuffer(cfg.buffer_size, self.env.obs_dim, self.env.act_dim)
         self.agent = make_agent(self.env.obs_dim, self.env.act_dim)
-        self.intervention = methods.make_intervention(cfg)
+        self.intervention = cfg.intervention()
         # The intervention's own replay draws (ReDo's probe, say), apart from training's, and
         # its own torch and scrub-kernel streams (fresh weights, shuffles, a Fisher's samples,
         # noise), so that every method leaves SAC's exploration and updates as SAC's.

@@ -1,6 +1,6 @@
 """The method registry: one record per method, and all that the rest of fgsf asks about one.
 
-A method is an :class:`~fgsf.rl.interventions.Intervention` subclass plus its :class:`Method`
+A method is an :class:`~fgsf.rl.methods.base.Intervention` subclass plus its :class:`Method`
 record: its name (``--method NAME``, the run directory's METHOD), its settings (a typed
 :class:`~fgsf.rl.options.Options` record: flags ``--NAME``, ``config.json``'s ``options``,
 defaults, help and checks), and its colour in ``fgsf plot`` (a colour cycle where it names
@@ -10,8 +10,7 @@ Registering the record is all it takes for ``fgsf train``, ``fgsf study``, ``fgs
 ``fgsf plot`` to run it::
 
     from dataclasses import dataclass
-    from fgsf.rl.interventions import Intervention
-    from fgsf.rl.methods import Method, register
+    from fgsf.rl.methods import Intervention, Method, register
     from fgsf.rl.options import Options, setting
 
     @dataclass(frozen=True)
@@ -36,7 +35,7 @@ from dataclasses import dataclass, field
 from importlib.metadata import entry_points
 from typing import TYPE_CHECKING, Any
 
-from fgsf.rl.interventions import (
+from fgsf.rl.methods.base import (
     Composite,
     FGSFOptions,
     FisherScrub,
@@ -47,10 +46,10 @@ from fgsf.rl.interventions import (
     Reset,
     ResetOptions,
 )
+from fgsf.rl.methods.fisher_sp import FisherShrinkPerturb, FisherSPOptions
+from fgsf.rl.methods.shrink_perturb import ReDo, ReDoOptions, ShrinkPerturb, ShrinkPerturbOptions
 from fgsf.rl.metrics import SCRUB_HELP
 from fgsf.rl.options import Options, Setting, settings_of
-from fgsf.rl.plasticity import ReDo, ReDoOptions, ShrinkPerturb, ShrinkPerturbOptions
-from fgsf.rl.selective import FisherShrinkPerturb, FisherSPOptions
 
 if TYPE_CHECKING:
     from fgsf.rl.config import TrainConfig

@@ -28,9 +28,9 @@ scrubs (results/dose). With ``scrub_shrink`` each scrub first scales the network
 of piling onto it: E‖θ‖² stays what it was, and the dose per scrub is about E/‖θ‖².
 
 Both noise methods record the statistics of their last scrub of each network and the noise
-energy since the previous metrics row (:meth:`Intervention.metrics`; FGSF its λ too). Each method is
-registered, with its settings and colour, in :mod:`fgsf.rl.methods`; :class:`Composite` runs
-several in one run (``--method reset+fgsf``).
+energy since the previous metrics row (:meth:`Intervention.metrics`; FGSF its λ too). Each method
+is registered, with its settings and colour, in :mod:`fgsf.rl.methods.registry`;
+:class:`Composite` runs several in one run (``--method reset+fgsf``).
 """
 
 from __future__ import annotations
@@ -514,7 +514,8 @@ class GaussianNoise(_Periodic[GaussianOptions]):
 
 class Composite(Intervention[NoOptions]):
     """Several methods in one run (``--method reset+fgsf``), each acting in turn; at most one
-    perturbs weights (:func:`fgsf.rl.methods.parts` checks), so its scrub figures are the row's."""
+    perturbs weights (:func:`~fgsf.rl.methods.registry.parts` checks), so its scrub figures are
+    the row's."""
 
     def __init__(self, cfg: TrainConfig, parts: list[Intervention[Any]]) -> None:
         super().__init__(cfg, NoOptions())

@@ -1,4 +1,4 @@
-"""The field's plasticity methods, beside the thesis's (:mod:`fgsf.rl.interventions`).
+"""The field's plasticity methods, beside the thesis's (:mod:`fgsf.rl.methods.base`).
 
 - ``shrink-perturb`` (Ash & Adams 2020): every ``sp_every`` updates, each chosen network's
   weights become θ ← α·θ + p·θ_fresh, θ_fresh a freshly initialised network of the same
@@ -30,7 +30,7 @@ import torch
 from torch import nn
 
 from fgsf.flat import flatten_parameters
-from fgsf.rl.interventions import SCRUB_TARGETS, Fishers, Intervention, targeted
+from fgsf.rl.methods.base import SCRUB_TARGETS, Fishers, Intervention, targeted
 from fgsf.rl.metrics import relu_outputs
 from fgsf.rl.networks import Network
 from fgsf.rl.options import Options, at_least, in_range, setting

@@ -2,7 +2,7 @@
 thesis's selective forgetting in the form the field shows to work (beyond both).
 
 Every ``sp_every`` updates each chosen network moves toward a fresh draw θ_fresh (the same
-draw :class:`~fgsf.rl.plasticity.ShrinkPerturb` makes) with a strength s_i of its own:
+draw :class:`~fgsf.rl.methods.shrink_perturb.ShrinkPerturb` makes) with a strength s_i of its own:
 
     θ_i ← (α + (1 − s_i)(1 − α)) θ_i + p s_i θ_fresh,i
 
@@ -33,9 +33,14 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
+from fgsf.rl.methods.shrink_perturb import (
+    ShrinkPerturb,
+    ShrinkPerturbOptions,
+    fresh_weights,
+    shrink_perturb,
+)
 from fgsf.rl.networks import Network
 from fgsf.rl.options import at_least, in_range, setting
-from fgsf.rl.plasticity import ShrinkPerturb, ShrinkPerturbOptions, fresh_weights, shrink_perturb
 from fgsf.rl.sac import Agent
 
 if TYPE_CHECKING:
