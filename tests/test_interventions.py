@@ -9,8 +9,7 @@ import torch
 
 import fgsf
 from fgsf.rl.config import TrainConfig
-from fgsf.rl.methods import make_intervention
-from fgsf.rl.methods.base import FGSFOptions
+from fgsf.rl.methods.fgsf import FGSFOptions
 from fgsf.rl.replay import Batch
 from fgsf.rl.sac import SAC, FisherRequest
 
@@ -20,7 +19,7 @@ CPU = torch.device("cpu")
 def setup(**cfg: object) -> tuple[SAC, object, TrainConfig]:
     torch.manual_seed(0)
     config = TrainConfig(hidden=(32, 32), **cfg)
-    return SAC(6, 2, config.agent_config(), CPU), make_intervention(config), config
+    return SAC(6, 2, config.agent_config(), CPU), config.intervention(), config
 
 
 def batch(seed: int) -> Batch:

@@ -19,7 +19,6 @@ import torch
 import fgsf
 from fgsf.kernels import scrub_torch_
 from fgsf.rl.config import TrainConfig
-from fgsf.rl.methods import make_intervention
 from fgsf.rl.sac import SAC, NetworkUpdate, UpdateResult
 
 BIN = 2 ** (1 / 16)
@@ -168,7 +167,7 @@ def _agent_and_result(cfg: TrainConfig) -> tuple[SAC, UpdateResult, dict[str, to
 def test_scrub_metrics_are_the_last_scrubs_figures_and_the_energy_ratio() -> None:
     cfg = TrainConfig(method="fgsf", hidden=(32, 32), scrub_every=1)
     agent, result, fishers = _agent_and_result(cfg)
-    fisherscrub = make_intervention(cfg)
+    fisherscrub = cfg.intervention()
     for update in (1, 2):
         fisherscrub.after_update(agent, result, fishers, update)
     row = fisherscrub.metrics({"critic": 4.0, "actor": 1.0})
@@ -185,18 +184,18 @@ def test_scrub_metrics_are_the_last_scrubs_figures_and_the_energy_ratio() -> Non
         # Two scrubs since the last row, over the optimiser's Σ‖Δθ‖² of the same updates.
         assert row[f"scrub_energy_{net}"] == pytest.approx(2 * np.sum(stds**2) / step_sq, rel=1e-5)
     # A method without noise records no scrub figures (an open metrics schema).
-    assert make_intervention(TrainConfig(method="sac")).metrics({"critic": 1.0, "actor": 1.0}) == {}
+    assert TrainConfig(method="sac").intervention().metrics({"critic": 1.0, "actor": 1.0}) == {}
 
 
 def test_matched_gaussian_adds_exactly_the_energy_fgsf_would() -> None:
     cfg = TrainConfig(method="gaussian", noise_match="fgsf", hidden=(32, 32), scrub_every=1)
     agent, result, fishers = _agent_and_result(cfg)
-    control = make_intervention(cfg)
+    control = cfg.intervention()
     assert control.wants_fisher(1) == (True, True) and control.wants_fisher(2) == (True, True)
     before = agent.critic.flat.params.clone()
     control.after_update(agent, result, fishers, 1)
     fgsf_cfg = TrainConfig(method="fgsf", hidden=(32, 32), scrub_every=1)
-    fisherscrub = make_intervention(fgsf_cfg)
+    fisherscrub = fgsf_cfg.intervention()
     agent2, _, _ = _agent_and_result(fgsf_cfg)
     fisherscrub.after_update(agent2, result, fishers, 1)
     for net in ("critic", "actor"):

@@ -1,9 +1,9 @@
-"""The package's layers import in one direction only: kernel ← rl ← study ← cli, and no
-modules import each other in a cycle, inside a layer either.
+"""The package's layers import in one direction only: kernel ← rl ← study ← cli, no modules
+import each other in a cycle, inside a layer either, and a method imports no run configuration.
 
-Every ``import`` in every module counts, those inside functions too (a lazy import is still a
-dependency), read from the source with ``ast`` rather than from what happens to be loaded; only
-``if TYPE_CHECKING:`` blocks, which never run, are left out of the cycle check.
+Every ``import`` in every module counts, read from the source with ``ast`` rather than from
+what happens to be loaded: those inside functions too (a lazy import is still a dependency),
+and those under ``if TYPE_CHECKING:`` (an annotation's import is still a loop to a reader).
 """
 
 from __future__ import annotations
@@ -51,36 +51,23 @@ def imports(path: Path) -> list[tuple[int, str]]:
 
 
 MODULES = sorted(PACKAGE.rglob("*.py"))
-NAMES = {module_name(p) for p in MODULES}
+# The compiled kernel counts as a module of its own (by its stub): `from fgsf import _native`
+# imports it, not the package that contains it.
+NAMES = {module_name(p) for p in [*MODULES, *PACKAGE.rglob("*.pyi")]}
 
 
-def _type_checking_only(tree: ast.AST) -> set[ast.AST]:
-    """The import nodes inside ``if TYPE_CHECKING:`` blocks."""
-    skipped: set[ast.AST] = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.If) and ast.unparse(node.test).endswith("TYPE_CHECKING"):
-            for child in node.body:
-                skipped |= set(ast.walk(child))
-    return skipped
-
-
-def runtime_edges(path: Path) -> set[str]:
-    """The package's modules that ``path`` imports when it runs (``from fgsf.rl import x``
-    names the module ``fgsf.rl.x`` where there is one), TYPE_CHECKING blocks aside."""
-    tree = ast.parse(path.read_text(), str(path))
-    skipped = _type_checking_only(tree)
+def edges(path: Path) -> set[str]:
+    """The package's modules that ``path`` imports (``from fgsf.rl import x`` names the module
+    ``fgsf.rl.x`` where there is one), ``if TYPE_CHECKING:`` blocks and functions included."""
     found: set[str] = set()
-    for node in ast.walk(tree):
-        if node in skipped:
-            continue
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
         if isinstance(node, ast.Import):
             found |= {a.name for a in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             for a in node.names:
                 sub = f"{node.module}.{a.name}"
                 found.add(sub if sub in NAMES else node.module)
-    me = module_name(path)
-    return {m for m in found if m in NAMES and m != me and not me.startswith(m + ".")}
+    return found & NAMES
 
 
 def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
@@ -107,20 +94,32 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
 
 
 def test_no_module_imports_another_in_a_cycle() -> None:
-    graph = {module_name(p): runtime_edges(p) for p in MODULES}
-    assert find_cycle(graph) is None, " → ".join(find_cycle(graph) or [])
+    graph = {module_name(p): edges(p) for p in MODULES}
+    cycle = find_cycle(graph)
+    assert cycle is None, "import cycle: " + " → ".join(cycle or [])
 
 
-def test_the_cycle_check_sees_a_cycle() -> None:
-    """Not vacuous: a → b → c → a is found; an import under TYPE_CHECKING (the interventions'
-    of the config, for annotations) is no edge, a lazy one (the config's of dm-control's
-    task list through fgsf.rl.envs) is."""
+def test_the_cycle_check_sees_a_cycle(tmp_path: Path) -> None:
+    """Not vacuous: a → b → c → a is found; an import under TYPE_CHECKING is an edge, and so
+    is a lazy one (the config's of dm-control's task list through fgsf.rl.envs)."""
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert find_cycle({"a": {"b"}, "b": set()}) is None
-    interventions = PACKAGE / "rl" / "methods" / "base.py"
-    assert "fgsf.rl.config" in {m for _, m in imports(interventions)}
-    assert "fgsf.rl.config" not in runtime_edges(interventions)
-    assert "fgsf.rl.envs" in runtime_edges(PACKAGE / "rl" / "config.py")
+    annotated = tmp_path / "annotated.py"
+    annotated.write_text(
+        "from typing import TYPE_CHECKING\n"
+        "if TYPE_CHECKING:\n    from fgsf.rl.config import TrainConfig\n"
+    )
+    assert edges(annotated) == {"fgsf.rl.config"}
+    assert "fgsf.rl.envs" in edges(PACKAGE / "rl" / "config.py")
+
+
+def test_no_method_imports_the_run_configuration() -> None:
+    """A method is read without the whole configuration: it gets its settings and the run's
+    seed and sizes (fgsf.rl.methods.RunContext), and the config composes the methods'."""
+    methods = sorted((PACKAGE / "rl" / "methods").glob("*.py"))
+    assert len(methods) >= 8, "the methods package was not found"
+    config = [module_name(p) for p in methods if "fgsf.rl.config" in edges(p)]
+    assert not config, f"{config} import fgsf.rl.config"
 
 
 def test_every_module_is_in_a_layer() -> None:

@@ -18,7 +18,9 @@ import torch
 
 from fgsf.rl import methods
 from fgsf.rl.config import TrainConfig, to_flags
+from fgsf.rl.methods.redo import ReDoOptions
 from fgsf.rl.methods.registry import CYCLE
+from fgsf.rl.methods.reset import ResetOptions
 from fgsf.rl.metrics import COLUMNS, read_metrics
 from fgsf.rl.networks import Network, TwinCritic
 from fgsf.rl.options import Options, Setting, setting, settings_of
@@ -198,6 +200,19 @@ def test_registering_a_taken_name_or_option_is_refused() -> None:
 def test_a_plugin_colour_is_fixed_and_builtins_keep_the_thesis_colours() -> None:
     assert methods.colour_of("fgsf") == "#d62728" and methods.colour_of("sac") == "#c9a227"
     assert methods.colour_of("shrink") == methods.colour_of("shrink") in CYCLE
+
+
+def test_a_method_is_told_its_settings_and_the_runs_seed_and_sizes() -> None:
+    """What a method gets instead of the run's config: each part its own settings record and
+    the same RunContext."""
+    cfg = TrainConfig(
+        method="reset+redo", seed=7, steps=900, replay_ratio=2, batch_size=32, hidden=(16, 8)
+    )
+    made = cfg.intervention()
+    assert isinstance(made, methods.Composite)
+    context = methods.RunContext(seed=7, steps=900, replay_ratio=2.0, batch_size=32, hidden=(16, 8))
+    assert [p.context for p in made.parts] == [context, context] and made.context == context
+    assert [p.opts for p in made.parts] == [ResetOptions(), ReDoOptions()]
 
 
 def _trained_critic() -> tuple[SAC, Network[TwinCritic]]:

@@ -12,8 +12,7 @@ from torch import nn
 from conftest import random_batch
 from fgsf.flat import flatten_parameters
 from fgsf.rl.config import TrainConfig
-from fgsf.rl.methods import make_intervention
-from fgsf.rl.methods.shrink_perturb import unit_scores
+from fgsf.rl.methods.redo import unit_scores
 from fgsf.rl.sac import SAC
 
 CPU = torch.device("cpu")
@@ -47,7 +46,7 @@ def test_shrink_perturb_is_alpha_theta_plus_p_fresh_on_its_networks_only(network
         method="shrink-perturb", hidden=(8, 8), sp_alpha=0.4, sp_perturb=0.1, sp_every=5,
         sp_networks=networks,
     )  # fmt: skip
-    agent, sp = _agent(cfg), make_intervention(cfg)
+    agent, sp = _agent(cfg), cfg.intervention()
     before = _state(agent)
     assert sp.after_update(agent, None, {}, 4) == []  # not due
     assert torch.equal(agent.critic.flat.vector(), before["critic"][0])
@@ -95,7 +94,7 @@ def _expected_recycling(net, scores, tau: float):
 
 def test_redo_recycles_exactly_the_dormant_units():
     cfg = TrainConfig(method="redo", hidden=(8, 8), redo_tau=0.05, redo_every=10, redo_probe=32)
-    agent, redo = _agent(cfg), make_intervention(cfg)
+    agent, redo = _agent(cfg), cfg.intervention()
     probe = random_batch(torch.Generator().manual_seed(3), 32, 4, 2)
     redo.bind(lambda size: probe)
     critic = agent.critic

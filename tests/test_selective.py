@@ -13,7 +13,6 @@ from torch import nn
 from conftest import random_batch
 from fgsf.flat import flatten_parameters
 from fgsf.rl.config import TrainConfig
-from fgsf.rl.methods import make_intervention
 from fgsf.rl.methods.fisher_sp import FisherSPOptions, s_max, strengths
 from test_plasticity import _agent, _state
 
@@ -83,7 +82,7 @@ def _fisher_sp(**kw) -> TrainConfig:
 
 def test_fisher_sp_is_the_formula_on_each_weight_and_the_target():
     cfg = _fisher_sp()
-    agent, method = _agent(cfg), make_intervention(cfg)
+    agent, method = _agent(cfg), cfg.intervention()
     probe = random_batch(torch.Generator().manual_seed(3), 32, 4, 2)
     method.bind(lambda size: probe)
     before = _state(agent)
@@ -123,7 +122,7 @@ def test_uniform_strength_is_shrink_perturb_bit_for_bit():
     probe = random_batch(torch.Generator().manual_seed(3), 32, 4, 2)
     states = []
     for cfg in (uniform, plain):
-        agent, method = _agent(cfg), make_intervention(cfg)
+        agent, method = _agent(cfg), cfg.intervention()
         method.bind(lambda size: probe)
         torch.manual_seed(7)
         assert method.after_update(agent, None, {}, 5) == ["critic", "actor"]

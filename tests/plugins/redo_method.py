@@ -12,8 +12,7 @@ from typing import Any
 
 import torch
 
-from fgsf.rl.config import TrainConfig
-from fgsf.rl.methods import Intervention, Method, register
+from fgsf.rl.methods import Intervention, Method, RunContext, register
 from fgsf.rl.metrics import relu_outputs
 from fgsf.rl.options import Options, at_least, in_range, setting
 from fgsf.rl.sac import Agent, UpdateResult
@@ -28,8 +27,8 @@ class RecycleOptions(Options):
 
 
 class Recycle(Intervention[RecycleOptions]):
-    def __init__(self, cfg: TrainConfig, opts: RecycleOptions) -> None:
-        super().__init__(cfg, opts)
+    def __init__(self, context: RunContext, opts: RecycleOptions) -> None:
+        super().__init__(context, opts)
         self.recycled = 0
 
     def after_update(

@@ -13,8 +13,7 @@ from typing import Any
 
 import torch
 
-from fgsf.rl.config import TrainConfig
-from fgsf.rl.methods import Intervention, Method, register
+from fgsf.rl.methods import Intervention, Method, RunContext, register
 from fgsf.rl.options import Options, at_least, setting
 from fgsf.rl.sac import Agent, UpdateResult
 
@@ -30,8 +29,8 @@ class ShrinkOptions(Options):
 
 
 class Shrink(Intervention[ShrinkOptions]):
-    def __init__(self, cfg: TrainConfig, opts: ShrinkOptions) -> None:
-        super().__init__(cfg, opts)
+    def __init__(self, context: RunContext, opts: ShrinkOptions) -> None:
+        super().__init__(context, opts)
         self.shrinks = 0
 
     def after_update(

@@ -166,8 +166,16 @@ class TrainConfig:
         )
 
     def intervention(self) -> methods.Intervention[typing.Any]:
-        """The run's method, each part given its own settings."""
-        return methods.make_intervention(self)
+        """The run's method, each part given its own settings and the run's seed and sizes (a
+        method reads no ``TrainConfig``)."""
+        context = methods.RunContext(
+            seed=self.seed,
+            steps=self.steps,
+            replay_ratio=self.replay_ratio,
+            batch_size=self.batch_size,
+            hidden=self.hidden,
+        )
+        return methods.make_intervention(self.method, self.options, context)
 
     def run_dir(self) -> Path:
         return layout.run_dir(self.out, self.task, self.method, self.seed)

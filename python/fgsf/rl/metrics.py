@@ -126,7 +126,7 @@ COLUMN_HELP: dict[str, str] = {
     "resets": "agent rebuilds so far (a reset)",
 }
 COLUMNS = tuple(COLUMN_HELP)
-# The noise methods' figures of their last scrub and noise energy (fgsf.rl.methods.base).
+# The noise methods' figures of their last scrub and noise energy (fgsf.rl.methods.noise).
 SCRUB_HELP: dict[str, str] = {
     **_per_network(
         "scrub_capped_{net}",

@@ -29,22 +29,16 @@ stream: the same distribution of s, no relation to the Fisher).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 
-from fgsf.rl.methods.shrink_perturb import (
-    ShrinkPerturb,
-    ShrinkPerturbOptions,
-    fresh_weights,
-    shrink_perturb,
-)
+from fgsf.rl.methods.base import RunContext, fresh_weights
+from fgsf.rl.methods.registry import Method, register
+from fgsf.rl.methods.shrink_perturb import ShrinkPerturb, ShrinkPerturbOptions, shrink_perturb
 from fgsf.rl.networks import Network
 from fgsf.rl.options import at_least, in_range, setting
 from fgsf.rl.sac import Agent
-
-if TYPE_CHECKING:
-    from fgsf.rl.config import TrainConfig
 
 __all__ = ["SELECTIONS", "FisherSPOptions", "FisherShrinkPerturb", "s_max", "strengths"]
 
@@ -122,8 +116,8 @@ class FisherShrinkPerturb(ShrinkPerturb):
 
     opts: FisherSPOptions
 
-    def __init__(self, cfg: TrainConfig, opts: FisherSPOptions) -> None:
-        super().__init__(cfg, opts)
+    def __init__(self, context: RunContext, opts: FisherSPOptions) -> None:
+        super().__init__(context, opts)
         self.capped = float("nan")  # the fraction of s at s_max, at the last application
 
     def apply(self, agent: Agent, changed: dict[str, Network[Any]]) -> None:
@@ -150,3 +144,21 @@ class FisherShrinkPerturb(ShrinkPerturb):
     def load_state_dict(self, state: dict[str, Any]) -> None:
         super().load_state_dict(state)
         self.capped = float(state.get("capped", float("nan")))
+
+
+register(
+    Method(
+        "fisher-sp",
+        FisherShrinkPerturb,
+        "ours: Shrink & Perturb with a strength per weight from the diagonal Fisher, "
+        "s ∝ (F/F̄)^power (--sp-select inverse, shuffled: the controls)",
+        options=FisherSPOptions,
+        colour="#1f4e9e",  # dark blue: apart from SAC's gold, whose bands it sits in
+        width=1.4,
+        columns={
+            "sp_applied": "shrink-and-perturbs so far",
+            "sp_capped": "the fraction of weights whose strength s was clipped to "
+            "min(1/(1 - alpha), 1/p), at the last application",
+        },
+    )
+)

@@ -1,31 +1,5 @@
-"""The method registry: one record per method, and all that the rest of fgsf asks about one.
-
-A method is an :class:`~fgsf.rl.methods.base.Intervention` subclass plus its :class:`Method`
-record: its name (``--method NAME``, the run directory's METHOD), its settings (a typed
-:class:`~fgsf.rl.options.Options` record: flags ``--NAME``, ``config.json``'s ``options``,
-defaults, help and checks), and its colour in ``fgsf plot`` (a colour cycle where it names
-none). The values it records in ``metrics.csv`` are whatever its ``metrics()`` returns; its
-record's ``columns`` says what each one means (the docs' metrics page reads them).
-Registering the record is all it takes for ``fgsf train``, ``fgsf study``, ``fgsf report`` and
-``fgsf plot`` to run it::
-
-    from dataclasses import dataclass
-    from fgsf.rl.methods import Intervention, Method, register
-    from fgsf.rl.options import Options, setting
-
-    @dataclass(frozen=True)
-    class ShrinkOptions(Options):
-        shrink: float = setting(0.8, "weight factor at each shrink")
-
-    class Shrink(Intervention[ShrinkOptions]): ...
-
-    register(Method("shrink", Shrink, "multiply every weight", options=ShrinkOptions))
-
-A package makes its methods visible to every ``fgsf`` command, subprocesses included, with an
-entry point in the group ``fgsf.methods`` naming the module that registers them.
-
-Methods compose: ``--method reset+fgsf`` runs both interventions, in that order, in one run
-(at most one of them may perturb weights, since the ``scrub_*`` diagnostics describe one noise).
+"""The method registry: one :class:`Method` record per method, and all that the rest of fgsf asks
+about one (its settings, its parts when composed, its colour), plugins loaded on first use.
 """
 
 from __future__ import annotations
@@ -33,26 +7,10 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-from fgsf.rl.methods.base import (
-    Composite,
-    FGSFOptions,
-    FisherScrub,
-    GaussianNoise,
-    GaussianOptions,
-    Intervention,
-    NoOptions,
-    Reset,
-    ResetOptions,
-)
-from fgsf.rl.methods.fisher_sp import FisherShrinkPerturb, FisherSPOptions
-from fgsf.rl.methods.shrink_perturb import ReDo, ReDoOptions, ShrinkPerturb, ShrinkPerturbOptions
-from fgsf.rl.metrics import SCRUB_HELP
+from fgsf.rl.methods.base import Composite, Intervention, NoOptions, RunContext
 from fgsf.rl.options import Options, Setting, settings_of
-
-if TYPE_CHECKING:
-    from fgsf.rl.config import TrainConfig
 
 __all__ = [
     "Method",
@@ -77,7 +35,7 @@ CYCLE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#8c564b", "#e377c2", "#7f7f7f", "#bcb
 @dataclass(frozen=True)
 class Method:
     name: str
-    intervention: Callable[[TrainConfig, Any], Intervention[Any]]  # (cfg, its options record)
+    intervention: Callable[[RunContext, Any], Intervention[Any]]  # (the run, its options)
     description: str
     options: type[Options] = NoOptions
     perturbs: bool = False  # adds noise to weights (it fills the scrub_* diagnostics)
@@ -168,9 +126,12 @@ def options_of(method: str) -> dict[str, Setting]:
     return {s.name: s for m in parts(method) for s in settings_of(m.options)}
 
 
-def make_intervention(cfg: TrainConfig) -> Intervention[Any]:
-    made = [m.intervention(cfg, m.options.parse(cfg.options)) for m in parts(cfg.method)]
-    return made[0] if len(made) == 1 else Composite(cfg, made)
+def make_intervention(
+    method: str, options: dict[str, Any], context: RunContext
+) -> Intervention[Any]:
+    """The (composed) ``method`` of a run, each part with its own of the settings ``options``."""
+    made = [m.intervention(context, m.options.parse(options)) for m in parts(method)]
+    return made[0] if len(made) == 1 else Composite(context, made)
 
 
 def colour_of(name: str) -> str:
@@ -187,84 +148,5 @@ def width_of(name: str) -> float:
     return method.width if method is not None else 1.2
 
 
+# The base itself is the method of no intervention, first of the built-ins.
 register(Method("sac", Intervention, "no intervention", colour="#c9a227", width=2.6))
-register(
-    Method(
-        "reset",
-        Reset,
-        "Nikishin et al. 2022: a brand-new agent every --reset-every steps "
-        "(and once after priming)",
-        options=ResetOptions,
-        colour="#1b9e9e",
-        width=2.1,
-    )
-)
-register(
-    Method(
-        "fgsf",
-        FisherScrub,
-        "Fisher-shaped noise every --scrub-every updates",
-        options=FGSFOptions,
-        perturbs=True,
-        colour="#d62728",
-        width=1.6,
-        columns={
-            "lam": "the forgetting strength λ in force (it follows --lam-schedule)",
-            **SCRUB_HELP,
-        },
-    )
-)
-register(
-    Method(
-        "gaussian",
-        GaussianNoise,
-        "isotropic noise every --scrub-every updates (§5.4), "
-        "or of FGSF's energy (--noise-match fgsf)",
-        options=GaussianOptions,
-        perturbs=True,
-        colour="#6a3d9a",
-        width=1.2,
-        columns=SCRUB_HELP,
-    )
-)
-register(
-    Method(
-        "shrink-perturb",
-        ShrinkPerturb,
-        "Ash & Adams 2020: weights to alpha·θ + p·θ_fresh every --sp-every updates",
-        options=ShrinkPerturbOptions,
-        colour="#e7298a",
-        width=1.4,
-        columns={"sp_applied": "shrink-and-perturbs so far"},
-    )
-)
-register(
-    Method(
-        "fisher-sp",
-        FisherShrinkPerturb,
-        "ours: Shrink & Perturb with a strength per weight from the diagonal Fisher, "
-        "s ∝ (F/F̄)^power (--sp-select inverse, shuffled: the controls)",
-        options=FisherSPOptions,
-        colour="#1f4e9e",  # dark blue: apart from SAC's gold, whose bands it sits in
-        width=1.4,
-        columns={
-            "sp_applied": "shrink-and-perturbs so far",
-            "sp_capped": "the fraction of weights whose strength s was clipped to "
-            "min(1/(1 - alpha), 1/p), at the last application",
-        },
-    )
-)
-register(
-    Method(
-        "redo",
-        ReDo,
-        "Sokar et al. 2023: dormant hidden units recycled every --redo-every updates",
-        options=ReDoOptions,
-        colour="#66a61e",
-        width=1.4,
-        columns={
-            "redo_recycled": "hidden units recycled so far",
-            "redo_fraction": "the fraction of the hidden units recycled at the last recycling",
-        },
-    )
-)
