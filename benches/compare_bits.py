@@ -76,6 +76,10 @@ def _last_checkpoint(run: Path) -> dict[str, Any]:
     return payload
 
 
+def _bytes(t: torch.Tensor) -> torch.Tensor:
+    return t.detach().contiguous().reshape(-1).view(torch.uint8)
+
+
 def _same(a: Any, b: Any) -> bool:
     """Equal values, tensors bit for bit (NaN equal to NaN)."""
     if isinstance(a, torch.Tensor) or isinstance(b, torch.Tensor):
@@ -84,7 +88,7 @@ def _same(a: Any, b: Any) -> bool:
             and isinstance(b, torch.Tensor)
             and a.dtype == b.dtype
             and a.shape == b.shape
-            and torch.equal(a.view(torch.uint8), b.view(torch.uint8))
+            and torch.equal(_bytes(a), _bytes(b))
         )
     if isinstance(a, dict) and isinstance(b, dict):
         return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
