@@ -1,18 +1,35 @@
 """``fgsf plot STUDY``: the thesis's figures from a study's finished runs, as PNG and PDF.
 
-Each figure has one panel per task; each curve is one method (and variant) with its mean over
-seeds and min–max shading, as in the thesis. A method keeps its colour in every figure (its
-record's in :mod:`fgsf.rl.methods`, the thesis's: SAC gold, reset teal, FGSF red; Gaussian
-purple; a fixed colour of a cycle for methods that name none); variants of a grid axis are
-lighter shades of it, and dashed, lighter meaning a larger value (the thesis's convention for λ).
-Methods are drawn widest first, so a curve that coincides with another still shows under it.
-Traces are averaged in log space (a geometric mean), as they span orders of magnitude. Every
-panel marks learning start (dotted grey) and every reset of its runs (dotted teal);
-returns are on the tasks' 0–1000 scale with the random policy's return dashed. A figure whose
-task panels would hold more than four groups comes again as small multiples, ``NAME_by_arm``:
-a panel per task and variant beside SAC and the base variant's FGSF. One more figure,
-``phase_analysis``, is the thesis's Fig. 4.1 per task: a run's log Tr(F) with its
-Savitzky–Golay fit, ΔTr(F), and the detected peak.
+Every figure keeps to the same rules, so that it reads at a glance:
+
+- **One task per row of panels.** A task whose panels do not fit one row takes several; no
+  row and no legend holds two tasks.
+- **At most** :data:`MAX_ARMS` **arms a panel**, each panel with its own legend (below it)
+  and its own y-axis, never shared: an arm that diverges (the absolute law's Tr(F) and
+  weights on quadruped-walk) never flattens another panel's arms, and an arm whose curve
+  rises a hundredfold (on a log axis, a thousandfold) above the references' gets a panel of
+  its own (a linear panel whose curves' peaks are still a hundredfold apart goes log). A
+  task's panels are filled in the study's order of arms, the base variant's first: up to
+  :data:`MAX_REFERENCES` SAC arms in every panel as the references (dotted, dash-dotted,
+  without markers), then the other arms, each beside the controls read against it (the
+  Gaussian matched to FGSF's noise, a fisher-sp that selects otherwise), solid, dashed and
+  dash-dotted with a marker each. Arms of one panel so differ by line style, and by marker,
+  as well as by colour (a method's, from :mod:`fgsf.rl.methods`: SAC gold, reset teal, FGSF
+  red, Gaussian purple; a grid axis's larger values lighter).
+- **Every y label says what its line and band are**: over fewer than
+  :data:`~fgsf.study.intervals.MIN_BOOTSTRAP` seeds the mean and the seeds' min–max, from
+  there the IQM and its 95% bootstrap interval (:func:`fgsf.study.intervals.seed_interval`).
+  Traces are summarised in log space (a geometric mean), as they span orders of magnitude.
+- **Learning start and resets** are dashed vertical lines (grey, teal) named in the legend.
+  Returns are on the tasks' 0–1000 scale (every panel of a task up to the same top, that of
+  its highest band) with the random policy's return a thin dashed line across.
+
+The figures: each of :data:`FIGURES`; for a study whose task has more than
+:data:`MAX_ARMS` arms also ``NAME_by_arm``, a panel per task and variant, the arm's own
+groups beside SAC and the base variant's FGSF; ``phase_analysis``, the thesis's Fig. 4.1 per
+task (a run's log Tr(F) with its Savitzky–Golay fit, ΔTr(F), the detected peak);
+``plasticity_TASK``, the plasticity diagnostics; ``dose_response``, curve area against the
+critic's dose per application, a line per method and knob.
 """
 
 from __future__ import annotations
@@ -21,13 +38,15 @@ import json
 import math
 import re
 import warnings
-from dataclasses import dataclass
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, TypeVar
 
 import numpy as np
 
 from fgsf.rl.methods import colour_of, width_of
+from fgsf.study.intervals import MIN_BOOTSTRAP, seed_interval
 from fgsf.study.results import (
     Group,
     RunRecord,
@@ -44,10 +63,24 @@ from fgsf.study.results import (
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure as MplFigure
+    from matplotlib.text import Annotation
 
-__all__ = ["FIGURES", "write_figures"]
+__all__ = ["FIGURES", "MAX_ARMS", "write_figures"]
 
-STYLES = ("-", "--", ":", "-.")
+T = TypeVar("T")
+
+MAX_ARMS = 4  # arms (lines, bands, a dose figure's lines) in one panel
+MAX_REFERENCES = 2  # SAC arms drawn in every panel of their task
+MAX_COLUMNS = 4
+ARM_STYLES = ("-", "--", "-.", ":")
+REFERENCE_STYLES = (":", "-.")
+MARKERS = ("o", "s", "^", "D")
+LEARNING_STARTS, RESET, RANDOM = "learning starts", "reset", "random policy"
+MARKER_LABELS = (LEARNING_STARTS, RESET, RANDOM)
+# How far above the references an arm's curve rises before it gets a panel of its own.
+DIVERGES_LINEAR, DIVERGES_LOG = 100.0, 1000.0
+# The panel legends' font size, and how many characters of it a line holds.
+LEGEND_SIZE, LEGEND_WRAP = 7, 34
 
 
 @dataclass(frozen=True)
@@ -152,32 +185,71 @@ THESIS = {
 }
 
 
-def _style(group: Group, variants: list[str]) -> dict[str, Any]:
-    from matplotlib.colors import to_rgb
-
-    i = variants.index(group.variant)
-    lighten = 0.55 * i / max(1, len(variants) - 1)
-    rgb = tuple(c + (1.0 - c) * lighten for c in to_rgb(colour_of(group.method)))
-    return {"color": rgb, "linestyle": STYLES[i % len(STYLES)]}
+# ---------------------------------------------------------------------------------------------
+# Summaries over seeds
 
 
-def _aggregate(
-    runs: list[RunRecord], fig: Figure
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Steps common to every seed, and the mean, min and max over seeds there."""
+@dataclass(frozen=True)
+class Curve:
+    """A group's summary over seeds at the steps common to every seed (seed_interval's)."""
+
+    steps: np.ndarray
+    centre: np.ndarray
+    low: np.ndarray
+    high: np.ndarray
+    kinds: frozenset[str]  # seed_interval's "range" and/or "bootstrap", over the steps
+    runs: int
+
+    def peak(self) -> float:
+        finite = self.centre[np.isfinite(self.centre)]
+        return float(finite.max()) if finite.size else math.nan
+
+
+def _summarise(columns: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, set[str]]:
+    """seed_interval of every column of ``columns`` (seeds × steps): centre, low, high, and
+    which intervals they are."""
+    out = np.full((3, columns.shape[1]), np.nan)
+    kinds: set[str] = set()
+    for j in range(columns.shape[1]):
+        s = seed_interval(columns[:, j])
+        if s["n"]:
+            kinds.add(str(s["interval"]))
+            out[:, j] = float(s["centre"]), float(s["low"]), float(s["high"])
+    return out[0], out[1], out[2], kinds
+
+
+def _aggregate(runs: list[RunRecord], fig: Figure) -> Curve:
+    """The steps common to every seed and the summary over seeds there (of log10 for a log
+    figure: a geometric mean)."""
     curves = [fig.curve(r) for r in runs]
     steps = curves[0][0]
     for s, _ in curves[1:]:
         steps = np.intersect1d(steps, s)
-    ys = np.stack([y[np.searchsorted(s, steps)] for s, y in curves])
+    ys = np.stack([y[np.searchsorted(s, steps)] for s, y in curves]).astype(float)
     if fig.log:
-        ys = np.log10(np.where(ys > 0, ys, np.nan))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns: before the first trace
-        mean, low, high = np.nanmean(ys, 0), np.nanmin(ys, 0), np.nanmax(ys, 0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            ys = np.log10(np.where(ys > 0, ys, np.nan))
+    centre, low, high, kinds = _summarise(ys)
     if fig.log:
-        mean, low, high = 10**mean, 10**low, 10**high
-    return steps, mean, low, high
+        centre, low, high = 10**centre, 10**low, 10**high
+    return Curve(steps, centre, low, high, frozenset(kinds), len(runs))
+
+
+def _note(
+    kinds: Iterable[str], *, log: bool = False, line: str = "line", band: str = "band"
+) -> str:
+    """What a panel's lines and bands are, by the intervals of seed_interval they show."""
+    kinds = set(kinds) or {"range"}
+    of = " of log10" if log else ""
+    if kinds == {"range"}:
+        return f"{line}: {'geometric mean' if log else 'mean'} of seeds; {band}: min–max"
+    if kinds == {"bootstrap"}:
+        return f"{line}: IQM{of} of seeds; {band}: 95% bootstrap CI"
+    return (
+        f"{line}: mean{of} of seeds (IQM from {MIN_BOOTSTRAP}); "
+        f"{band}: min–max (95% CI from {MIN_BOOTSTRAP})"
+    )
 
 
 def _random_return(runs: list[RunRecord]) -> float:
@@ -190,24 +262,200 @@ def _random_return(runs: list[RunRecord]) -> float:
     return float(flat.mean()) if flat.size else math.nan
 
 
+# ---------------------------------------------------------------------------------------------
+# Which arms share a panel
+
+
+# Fields of a run's configuration that do not make it another arm.
+NOT_SETTINGS = {"seed", "out", "device", "torch_threads", "tensorboard", "options", "method"}
+
+
+def _top_level(cfg: Any) -> dict[str, Any]:
+    return {k: v for k, v in vars(cfg).items() if k not in NOT_SETTINGS and not k.startswith("_")}
+
+
+def _setting(method: str, cfg: Any, options: dict[str, Any], drop: Sequence[str] = ()) -> str:
+    """A comparable key of a method at a configuration's settings (less the ``drop`` options)."""
+    opts = {k: v for k, v in options.items() if k not in drop}
+    return json.dumps([method, _top_level(cfg), opts], sort_keys=True, default=str)
+
+
+def _default_options(method: str) -> dict[str, Any]:
+    from fgsf.rl.config import TrainConfig
+
+    try:
+        return dict(TrainConfig(method=method).options)
+    except (ValueError, KeyError, TypeError):
+        return {}
+
+
+def _control_target(cfg: Any) -> tuple[str, dict[str, Any], dict[str, Any]] | None:
+    """(method, settings, options) of the arm that a run with configuration ``cfg`` is a
+    control of: the Gaussian with noise matched to method m is read against m at the same
+    settings; a fisher-sp that selects other than by the Fisher against fisher-sp's own
+    selection. None for any other run."""
+    opts = dict(cfg.options)
+    match, select = opts.get("noise_match"), opts.get("sp_select")
+    if cfg.method == "gaussian" and match not in (None, "none"):
+        keys = _default_options(str(match))
+        return str(match), _top_level(cfg), {k: v for k, v in opts.items() if k in keys}
+    if select not in (None, "fisher"):
+        return cfg.method, _top_level(cfg), {**opts, "sp_select": "fisher"}
+    return None
+
+
+def _is_control(control: Any, arm: Any, drop: Sequence[str] = ()) -> bool:
+    """Whether a run of configuration ``control`` is a control of one of ``arm``
+    (:func:`_control_target`): the arm's method at the control's settings, where the arm has
+    options the control does not name, at their defaults (less the ``drop`` options)."""
+    target = _control_target(control)
+    if target is None or arm.method != target[0] or _top_level(arm) != target[1]:
+        return False
+    defaults = _default_options(arm.method)
+    for key, value in arm.options.items():
+        if key in drop:
+            continue
+        expected = target[2][key] if key in target[2] else defaults.get(key, value)
+        if expected != value:
+            return False
+    return True
+
+
+def _units(arms: list[T], is_control: Callable[[T, T], bool]) -> list[list[T]]:
+    """``arms`` as units drawn together: an arm and the controls read against it, in the order
+    of the arms (a control whose arm is not among them is a unit of its own)."""
+    partner = [
+        next((j for j, b in enumerate(arms) if j != i and is_control(a, b)), None)
+        for i, a in enumerate(arms)
+    ]
+    heads: dict[int, list[T]] = {}
+    for i, a in enumerate(arms):
+        j = partner[i]
+        if j is not None and partner[j] is None:
+            heads.setdefault(j, [arms[j]]).append(a)
+        else:
+            heads.setdefault(i, [a])
+    return [heads[i] for i in sorted(heads)]
+
+
+def _pack(units: list[list[T]], capacity: int, alone: set[T] | None = None) -> list[list[T]]:
+    """Units into panels of at most ``capacity`` arms, each unit whole where it fits (first
+    fit, in order); a unit too large for one panel goes over several, its first arm in each;
+    an arm of ``alone`` gets a panel of its own."""
+    alone = alone or set()
+    capacity = max(1, capacity)
+    pieces: list[tuple[list[T], bool]] = []
+    for unit in units:
+        solo = [a for a in unit if a in alone]
+        rest = [a for a in unit if a not in alone]
+        pieces += [([a], True) for a in solo]
+        if len(rest) <= capacity:
+            pieces += [(rest, False)] if rest else []
+        elif capacity == 1:
+            pieces += [([a], False) for a in rest]
+        else:
+            head, tail = rest[0], rest[1:]
+            pieces += [
+                ([head, *tail[i : i + capacity - 1]], False)
+                for i in range(0, len(tail), capacity - 1)
+            ]
+    panels: list[list[T]] = []
+    closed: list[bool] = []
+    for piece, lone in pieces:
+        if lone:
+            panels.append(piece)
+            closed.append(True)
+            continue
+        for i, panel in enumerate(panels):
+            if not closed[i] and len(panel) + len(piece) <= capacity:
+                panel.extend(piece)
+                break
+        else:
+            panels.append(list(piece))
+            closed.append(False)
+    return panels
+
+
+def _references(here: Iterable[Group], base: str | None = None) -> list[Group]:
+    """A task's references, in every panel of it: its first SAC arms, the base variant's
+    first."""
+    sac = sorted((g for g in here if g.method == "sac"), key=lambda g: g.variant != base)
+    return sac[:MAX_REFERENCES]
+
+
+def _diverging(curves: dict[Group, Curve], references: list[Group], log: bool) -> set[Group]:
+    """The arms whose curve peaks far above the references' (above the arms' median peak
+    where there are none): :data:`DIVERGES_LOG` times on a log axis, else
+    :data:`DIVERGES_LINEAR` times."""
+    peaks = {g: c.peak() for g, c in curves.items()}
+    base = [peaks[g] for g in references if math.isfinite(peaks[g])]
+    if not base:
+        others = [p for g, p in peaks.items() if math.isfinite(p)]
+        base = [float(np.median(others))] if others else []
+    if not base or not max(base) > 0:
+        return set()
+    limit = max(base) * (DIVERGES_LOG if log else DIVERGES_LINEAR)
+    return {g for g, p in peaks.items() if g not in references and p > limit}
+
+
+def _task_panels(
+    here: dict[Group, list[RunRecord]], alone: set[Group] | None = None, base: str | None = None
+) -> list[tuple[list[Group], list[Group]]]:
+    """(arms, references) of each panel of one task: the base variant's arms first."""
+    references = _references(here, base)
+    arms = sorted((g for g in here if g not in references), key=lambda g: g.variant != base)
+    if not arms:
+        return [(references, [])]
+    units = _units(arms, lambda a, b: _is_control(here[a][0].config, here[b][0].config))
+    return [(p, references) for p in _pack(units, MAX_ARMS - len(references), alone)]
+
+
+# ---------------------------------------------------------------------------------------------
+# Drawing
+
+
+def _colour(group: Group, variants: list[str]) -> tuple[float, float, float]:
+    """The method's colour, lighter for a later variant of a grid axis."""
+    from matplotlib.colors import to_rgb
+
+    i = variants.index(group.variant) if group.variant in variants else 0
+    lighten = 0.5 * i / max(1, len(variants) - 1)
+    r, g, b = (c + (1.0 - c) * lighten for c in to_rgb(colour_of(group.method)))
+    return (r, g, b)
+
+
+def _panel_styles(arms: int, references: int) -> tuple[list[str], list[str]]:
+    """The line styles of a panel's arms and of its references, all different: references
+    dotted and dash-dotted, arms solid, dashed, then what is left."""
+    refs = list(REFERENCE_STYLES[:references])
+    free = [s for s in ARM_STYLES if s not in refs]
+    refs += free[arms:][: references - len(refs)]
+    return free[:arms], refs
+
+
 def _thousands(ax: Axes) -> None:
     from matplotlib.ticker import FuncFormatter
 
     ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}"))
-    ax.set_xlabel("environment steps (thousands)")
+    ax.set_xlabel("environment steps (thousands)", fontsize=8)
 
 
 def _markers(ax: Axes, runs: list[RunRecord]) -> None:
-    """Learning start, and every run's resets after it (:func:`reset_steps`)."""
-    starts = {r.config.learning_starts for r in runs}
-    for x in starts:
-        ax.axvline(x, color="0.5", ls=":", lw=1.0, zorder=0)
-    for x in sorted({s for r in runs for s in reset_steps(r)} - starts):
-        ax.axvline(x, color=colour_of("reset"), ls=":", lw=1.0, zorder=0)
+    """Learning start (grey) and every run's resets after it (teal, :func:`reset_steps`),
+    dashed, each named once in the legend."""
+    starts = sorted({r.config.learning_starts for r in runs})
+    for i, x in enumerate(starts):
+        label = LEARNING_STARTS if i == 0 else "_nolegend_"
+        ax.axvline(x, color="0.45", ls=(0, (5, 3)), lw=1.0, zorder=0.5, label=label)
+    resets = sorted({s for r in runs for s in reset_steps(r)} - set(starts))
+    for i, x in enumerate(resets):
+        label = RESET if i == 0 else "_nolegend_"
+        ax.axvline(x, color=colour_of("reset"), ls=(0, (2, 2)), lw=1.0, zorder=0.5, label=label)
 
 
 def _with_seeds(name: str, seeds: set[int]) -> str:
-    """A curve's label: its name and how many seeds its mean is over (a range over panels)."""
+    """A curve's label: its name and how many seeds its summary is over (a range over
+    points)."""
     if not seeds:
         return name
     low, high = min(seeds), max(seeds)
@@ -215,37 +463,216 @@ def _with_seeds(name: str, seeds: set[int]) -> str:
     return f"{name} ({count} seed{'' if high == 1 else 's'})"
 
 
-def _split_seeds(label: str) -> tuple[str, set[int]]:
-    """``_with_seeds``'s inverse for one panel's label."""
-    match = re.fullmatch(r"(.*) \((\d+) seeds?\)", label)
-    return (match[1], {int(match[2])}) if match else (label, set())
+def _wrap(label: str, width: int = LEGEND_WRAP) -> str:
+    """A legend label over lines of at most ``width`` characters where it can break (after a
+    comma or at a space)."""
+    lines: list[str] = []
+    for token in re.split(r"(?<=,)|(?= \()", label):
+        if lines and len(lines[-1]) + len(token) <= width:
+            lines[-1] += token
+        else:
+            lines.append(token.lstrip() if lines else token)
+    return "\n".join(lines)
 
 
-def _legend_and_title(figure: MplFigure, axes: np.ndarray, n_tasks: int, title: str) -> None:
-    """A one-line title, and one legend for all panels beside them on the right: the figure
-    grows by about the legend's width, so the panels keep theirs (constrained layout places
-    the legend exactly)."""
-    # One entry per curve name over all panels, with the seed counts the panels have for it
-    # ("sac (1–3 seeds)" where a task has fewer runs so far).
-    entries: dict[str, tuple[Any, set[int]]] = {}
-    for ax in axes.flat[:n_tasks]:
-        for h, lab in zip(*ax.get_legend_handles_labels()):
-            name, seeds = _split_seeds(lab)
-            entries.setdefault(name, (h, set()))[1].update(seeds)
-    handles = [h for h, _ in entries.values()]
-    labels = [_with_seeds(name, seeds) for name, (_, seeds) in entries.items()]
-    # At 8 pt about 19 characters an inch, plus the line sample before each label; a second
-    # column once one would run past the panels' height.
-    longest = max((len(lab) for lab in labels), default=0)
-    ncol = 1 if len(labels) * 0.17 < figure.get_figheight() else 2
-    if labels:
-        figure.set_figwidth(figure.get_figwidth() + ncol * (longest + 6) / 19)
-    figure.set_layout_engine("constrained")
-    figure.suptitle(title, fontsize=10)
-    if labels:
-        figure.legend(
-            handles, labels, loc="outside right center", ncol=ncol, frameon=False, fontsize=8
+def _panel_legend(ax: Axes) -> None:
+    """The panel's own legend, below its x label, its arms first and the markers last."""
+    from matplotlib.transforms import ScaledTranslation
+
+    handles, labels = ax.get_legend_handles_labels()
+    if not labels:
+        return
+    order = sorted(range(len(labels)), key=lambda i: labels[i] in MARKER_LABELS)
+    handles, labels = [handles[i] for i in order], [_wrap(labels[i]) for i in order]
+    longest = max(len(line) for lab in labels for line in lab.split("\n"))
+    ncol = 2 if longest <= LEGEND_WRAP * 0.75 and len(labels) > 2 else 1
+    figure = ax.get_figure()
+    assert figure is not None
+    below = ScaledTranslation(0, -0.42, figure.dpi_scale_trans)  # under the ticks and x label
+    ax.legend(
+        handles,
+        labels,
+        loc="upper center",
+        bbox_to_anchor=(0.5, 0.0),
+        bbox_transform=ax.transAxes + below,
+        ncol=ncol,
+        frameon=False,
+        fontsize=LEGEND_SIZE,
+        handlelength=3.2,
+    )
+
+
+def _row_legend(ax: Axes, axes: Sequence[Axes], anchor: tuple[float, float] = (1.03, 0.5)) -> None:
+    """One legend for a row of panels that show the same arms, right of ``ax``."""
+    entries: dict[str, Any] = {}
+    for a in axes:
+        for h, lab in zip(*a.get_legend_handles_labels()):
+            entries.setdefault(lab, h)
+    if entries:
+        labels = sorted(entries, key=lambda lab: lab in MARKER_LABELS)
+        ax.legend(
+            [entries[lab] for lab in labels],
+            [_wrap(lab) for lab in labels],
+            loc="upper left" if anchor[1] >= 1 else "center left",
+            bbox_to_anchor=anchor,
+            frameon=False,
+            fontsize=LEGEND_SIZE + 1,
+            handlelength=3.2,
         )
+
+
+def _log_if_apart(ax: Axes, curves: Iterable[Curve], fig: Figure) -> bool:
+    """A linear panel whose positive curves' peaks are over a hundredfold apart goes log."""
+    if fig.log or fig.returns:
+        return False
+    cs = list(curves)
+    finite = [c.centre[np.isfinite(c.centre)] for c in cs]
+    if not finite or any(not f.size or f.min() <= 0 for f in finite):
+        return False
+    peaks = [float(f.max()) for f in finite]
+    if max(peaks) > 100 * min(peaks):
+        ax.set_yscale("log")
+        return True
+    return False
+
+
+def _draw(
+    ax: Axes, g: Group, c: Curve, colour: Any, ls: str, marker: str | None, label: str, i: int
+) -> None:
+    """A group's summary over seeds: its line (with sparse markers) and band."""
+    every = max(1, len(c.steps) // 8)
+    lw = width_of(g.method)
+    ax.plot(
+        c.steps,
+        c.centre,
+        color=colour,
+        ls=ls,
+        lw=lw,
+        marker=marker,
+        ms=5,
+        markevery=(min(len(c.steps) - 1, i * every // 4), every) if len(c.steps) else None,
+        label=_with_seeds(label, {c.runs}),
+        zorder=2 + 1 / lw,
+    )
+    ax.fill_between(c.steps, c.low, c.high, color=colour, alpha=0.14, lw=0, zorder=1)
+
+
+def _curve_panel(
+    ax: Axes,
+    arms: list[Group],
+    references: list[Group],
+    runs: dict[Group, list[RunRecord]],
+    curves: dict[Group, Curve],
+    fig: Figure,
+    variants: list[str],
+    title: str,
+    *,
+    legend: bool = True,
+    top: float = 1000.0,
+) -> None:
+    """One panel: ``arms`` (solid, dashed, …, a marker each) beside ``references`` (dotted,
+    dash-dotted), the markers, the axes (returns from 0 to ``top``) and (with ``legend``)
+    the panel's own legend."""
+    arm_styles, ref_styles = _panel_styles(len(arms), len(references))
+    drawn: list[tuple[Group, str, str | None]] = [
+        (g, ls, MARKERS[i]) for i, (g, ls) in enumerate(zip(arms, arm_styles))
+    ]
+    drawn += [(g, ls, None) for g, ls in zip(references, ref_styles)]
+    for i, (g, ls, marker) in enumerate(drawn):
+        _draw(ax, g, curves[g], _colour(g, variants), ls, marker, _arm_name(g, len(variants)), i)
+    here = [g for g, _, _ in drawn]
+    everyone = [r for g in here for r in runs[g]]
+    _markers(ax, everyone)
+    if fig.returns:
+        ax.set_ylim(0, top)
+        rnd = _random_return(everyone)
+        if math.isfinite(rnd):
+            ax.axhline(rnd, color="0.2", ls="--", lw=0.9, label=RANDOM, zorder=0.5)
+    went_log = _log_if_apart(ax, (curves[g] for g in here), fig)
+    ylabel = fig.ylabel + (" (log scale)" if went_log else "")
+    kinds = {k for g in here for k in curves[g].kinds}
+    ax.set_ylabel(f"{ylabel}\n{_note(kinds, log=fig.log)}", fontsize=7.5)
+    ax.set_title(title, fontsize=9)
+    _thousands(ax)
+    if fig.log:
+        ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    if legend:
+        _panel_legend(ax)
+
+
+def _grid(
+    counts: list[int], cols: int, width: float, height: float
+) -> tuple[MplFigure, list[list[Axes]]]:
+    """A figure with a row (or rows) of panels per task, ``counts[i]`` panels for task i; the
+    axes of each task's panels."""
+    import matplotlib.pyplot as plt
+
+    cols = max(1, min(cols, max(counts, default=1)))
+    rows = [max(1, math.ceil(n / cols)) for n in counts]
+    figure, axes = plt.subplots(
+        sum(rows),
+        cols,
+        figsize=(width * cols, height * sum(rows) + 0.5),
+        squeeze=False,
+        layout="constrained",
+    )
+    per_task, top = [], 0
+    for n, k in zip(counts, rows):
+        cells = list(axes[top : top + k].flat)
+        per_task.append(cells[:n])
+        for ax in cells[n:]:
+            ax.set_visible(False)
+        top += k
+    return figure, per_task
+
+
+def _panel_title(task: str, arms: list[Group], i: int, n: int) -> str:
+    if n == 1:
+        return task
+    methods = list(dict.fromkeys(g.method for g in arms))
+    return f"{task} ({i + 1}/{n}): {', '.join(methods)}"
+
+
+def _curves(groups: dict[Group, list[RunRecord]], fig: Figure) -> dict[Group, Curve]:
+    return {g: _aggregate(runs, fig) for g, runs in groups.items()}
+
+
+def _returns_top(curves: Iterable[Curve]) -> float:
+    """The top of a task's return axes: its highest band, rounded up to 100, at most 1000
+    (the same in every panel of the task, so that they read against each other)."""
+    highs = [float(np.nanmax(c.high)) for c in curves if np.isfinite(c.high).any()]
+    return float(min(1000, max(100, 100 * math.ceil(1.04 * max(highs, default=1000) / 100))))
+
+
+def _curve_plot(
+    groups: dict[Group, list[RunRecord]],
+    tasks: list[str],
+    variants: list[str],
+    fig: Figure,
+    title: str,
+    curves: dict[Group, Curve] | None = None,
+) -> MplFigure:
+    """``fig`` over every task: a row of panels per task, at most :data:`MAX_ARMS` arms
+    each (:func:`_task_panels`), an arm that diverges alone beside the references."""
+    curves = curves if curves is not None else _curves(groups, fig)
+    base = _base_variant(variants)
+    layout = []
+    for task in tasks:
+        here = {g: runs for g, runs in groups.items() if g.task == task}
+        references = _references(here, base)
+        alone = (
+            set() if fig.returns else _diverging({g: curves[g] for g in here}, references, fig.log)
+        )
+        layout.append((task, here, _task_panels(here, alone, base)))
+    figure, axes = _grid([len(p) for _, _, p in layout], MAX_COLUMNS, 4.4, 4.3)
+    for (task, here, panels), row in zip(layout, axes):
+        top = _returns_top(curves[g] for g in here)
+        for i, (ax, (arms, references)) in enumerate(zip(row, panels)):
+            title_ = _panel_title(task, arms, i, len(panels))
+            _curve_panel(ax, arms, references, here, curves, fig, variants, title_, top=top)
+    figure.suptitle(title, fontsize=10)
+    return figure
 
 
 def _save(figure: MplFigure, out: Path, name: str) -> list[Path]:
@@ -254,250 +681,15 @@ def _save(figure: MplFigure, out: Path, name: str) -> list[Path]:
     paths = []
     for ext in ("png", "pdf"):
         path = out / f"{name}.{ext}"
-        figure.savefig(path, dpi=130)
+        # No creation date in a PDF: the same runs give the same file.
+        figure.savefig(path, dpi=130, metadata={"CreationDate": None} if ext == "pdf" else None)
         paths.append(path)
     plt.close(figure)
     return paths
 
 
-def _phase_figure(
-    groups: dict[Group, list[RunRecord]], tasks: list[str], study: str, out: Path
-) -> list[Path]:
-    """Thesis Fig. 4.1 per task: the first SAC run's (else the first run's) critic log Tr(F)
-    after learning starts with its Savitzky–Golay fit and peak, and ΔTr(F) below."""
-    import matplotlib.pyplot as plt
-
-    from fgsf.rl.metrics import phase_analysis, savgol_fit
-
-    figure, axes = plt.subplots(
-        2, len(tasks), figsize=(4.2 * len(tasks), 5.6), squeeze=False, sharex="col"
-    )
-    for col, task in enumerate(tasks):
-        candidates = [runs for g, runs in groups.items() if g.task == task]
-        sac = [runs for g, runs in groups.items() if g.task == task and g.method == "sac"]
-        run = (sac or candidates)[0][0]
-        m = run.metrics
-        keep = m["step"] > run.config.learning_starts
-        fit = savgol_fit(m["step"][keep], m["trace_critic"][keep])
-        top, bottom = axes[0, col], axes[1, col]
-        title = f"{task} ({run.config.method}, seed {run.config.seed})"
-        if fit is not None:
-            steps, log_trace, smooth, slope, w = fit
-            top.plot(steps, log_trace, ".", ms=3, color="0.55", label="log10 Tr(F) critic")
-            top.plot(
-                steps,
-                smooth,
-                color=colour_of(run.config.method),
-                lw=1.6,
-                label=f"Savitzky–Golay fit ({w} points, order 2)",
-            )
-            bottom.plot(steps, slope * 1000, color=colour_of(run.config.method), lw=1.4)
-            result = phase_analysis(m["step"][keep], m["trace_critic"][keep])
-            title += ": rise and fall " + ("present" if result["present"] else "absent")
-            for key, style, label in (
-                ("peak_step", "--", "peak of the fit"),
-                ("boundary_step", ":", "phase boundary (ΔTr(F) < 0 from here)"),
-            ):
-                if result.get(key) is not None:
-                    for ax in (top, bottom):
-                        ax.axvline(
-                            as_float(result[key]),
-                            color="k",
-                            ls=style,
-                            lw=1.0,
-                            label=label if ax is top else None,
-                        )
-        top.set_title(title, fontsize=9)
-        bottom.axhline(0, color="0.5", lw=0.8)
-        top.set_ylabel("log10 Tr(F)")
-        bottom.set_ylabel("ΔTr(F) (decades / 1k steps)")
-        for ax in (top, bottom):
-            ax.grid(alpha=0.3)
-        _thousands(bottom)
-    _legend_and_title(
-        figure,
-        axes,
-        len(tasks),
-        f"The critic's Fisher trace and its phases: study {study} (thesis Fig. 4.1)",
-    )
-    return _save(figure, out, "phase_analysis")
-
-
-# The plasticity diagnostics (fgsf.rl.metrics), one panel each per network.
-PLASTICITY = (
-    ("erank", "effective rank of the features", False),
-    ("srank", "stable rank of the features", False),
-    ("weight_norm", "weight norm ‖θ‖", False),
-    ("init_distance", "distance from the weights built ‖θ − θ₀‖", False),
-    ("grad_norm", "gradient norm ‖∇θ‖ (log)", True),
-)
-
-
-def _plasticity_figure(
-    groups: dict[Group, list[RunRecord]], variants: list[str], task: str, study: str, out: Path
-) -> list[Path]:
-    """One task's plasticity diagnostics over steps: a row per network, a panel per measure;
-    nothing for runs from before these columns."""
-    import matplotlib.pyplot as plt
-
-    groups = {g: runs for g, runs in groups.items() if "erank_critic" in runs[0].metrics}
-    if not groups:
-        return []
-    figure, axes = plt.subplots(2, len(PLASTICITY), figsize=(3.3 * len(PLASTICITY), 5.4))
-    for row, net in enumerate(("critic", "actor")):
-        for col, (name, label, log) in enumerate(PLASTICITY):
-            ax = axes[row, col]
-            fig = Figure(name, label, label, _column(f"{name}_{net}", learning=True), log=log)
-            for g, runs in sorted(groups.items(), key=lambda kv: -width_of(kv[0].method)):
-                steps, mean, low, high = _aggregate(runs, fig)
-                style = _style(g, variants)
-                ax.plot(steps, mean, label=g.label(len(variants)), lw=width_of(g.method), **style)
-                ax.fill_between(steps, low, high, color=style["color"], alpha=0.15, lw=0)
-            ax.set_title(f"{net}: {label}", fontsize=9)
-            _thousands(ax)
-            if log:
-                ax.set_yscale("log")
-            ax.grid(alpha=0.3)
-    _legend_and_title(figure, axes, 1, f"Plasticity diagnostics: study {study}, {task}")
-    return _save(figure, out, f"plasticity_{task}")
-
-
-# Settings that give a method's points a line of their own, and what each adds to the line's
-# label where it is not the method's default: FGSF with the shrink; fisher-sp's controls (a
-# selection other than by the Fisher is another method, not another dose of it).
-LINE_SETTINGS: dict[str, Callable[[object], str | None]] = {
-    "scrub_shrink": lambda on: "shrink" if on else None,
-    "sp_select": lambda select: None if select in (None, "fisher") else str(select),
-}
-
-
-def _line_of(g: Group, runs: list[RunRecord]) -> tuple[str, str]:
-    """(method, line label) of a group's point in the dose figure."""
-    options = runs[0].config.options
-    on = [label(options.get(s)) for s, label in LINE_SETTINGS.items()]
-    return g.method, ", ".join([g.method, *(o for o in on if o)])
-
-
-def _dose_figure(
-    groups: dict[Group, list[RunRecord]], tasks: list[str], study: str, out: Path
-) -> list[Path]:
-    """Curve-area IQM with its 95% interval against the critic's mean dose per application, a
-    line per method through its variants in the order of their knob (a method that inflates
-    the weights can move less per application at a larger knob); methods that act at most once
-    a run (none, a reset when priming ends) are bands across. A method's points with a setting
-    of :data:`LINE_SETTINGS` (``scrub_shrink``, ``sp_select``) make a line of their own,
-    dashed or dotted; where one method has several bands (SAC unprimed and primed, at replay
-    ratio 1 and 10), that of its smallest knob is dashed. Nothing unless some method acts
-    more often."""
-    import matplotlib.pyplot as plt
-
-    from fgsf.study.intervals import bootstrap_interval
-
-    def dose(runs: list[RunRecord]) -> tuple[float, float]:
-        per_run = [dose_per_application(r, "critic") for r in runs]
-        return float(np.mean([d for d, _ in per_run])), float(np.mean([n for _, n in per_run]))
-
-    doses = {g: dose(runs) for g, runs in groups.items()}
-    if not any(n > 1 for _, n in doses.values()):
-        return []
-    figure, axes = plt.subplots(1, len(tasks), figsize=(6.0 * len(tasks), 4.2), squeeze=False)
-    for ax, task in zip(axes.flat, tasks):
-        lines: dict[tuple[str, str], list[tuple[float, dict[str, float], str]]] = {}
-        banded = [g for g in groups if g.task == task and doses[g][1] <= 1]
-        dashed = {
-            (m, min((b.variant for b in banded if b.method == m), key=variant_key))
-            for m in {b.method for b in banded}
-            if sum(b.method == m for b in banded) > 1
-        }
-        for g, runs in groups.items():
-            if g.task != task:
-                continue
-            x, applications = doses[g]
-            area = bootstrap_interval([curve_area(r) for r in runs])
-            if applications <= 1:
-                colour = colour_of(g.method)
-                shade = 0.12 if (g.method, g.variant) in dashed else 0.25
-                name = (
-                    g.method if g.variant in (g.method, "default") else f"{g.method}, {g.variant}"
-                )
-                acted = f", dose {x:.2g}" if math.isfinite(x) else ""
-                ax.axhspan(area["low"], area["high"], color=colour, alpha=shade, lw=0)
-                ax.axhline(
-                    area["iqm"],
-                    color=colour,
-                    lw=1.2,
-                    ls="--" if shade < 0.2 else "-",
-                    label=f"{name} (band: 95% CI{acted})",
-                )
-            elif x > 0:
-                lines.setdefault(_line_of(g, runs), []).append((x, area, g.variant))
-        ranks: dict[str, int] = {}  # a method's lines so far: its plain one first (sorted)
-        for (method, line), points in sorted(lines.items()):
-            rank = ranks[method] = ranks.get(method, -1) + 1
-            points.sort(key=lambda p: variant_key(p[2]))  # by the knob: dose need not follow it
-            xs = [p[0] for p in points]
-            ys = [p[1]["iqm"] for p in points]
-            err = [
-                [p[1]["iqm"] - p[1]["low"] for p in points],
-                [p[1]["high"] - p[1]["iqm"] for p in points],
-            ]
-            ax.errorbar(
-                xs,
-                ys,
-                yerr=err,
-                color=colour_of(method),
-                marker="o",
-                ms=4,
-                lw=1.4,
-                capsize=3,
-                ls=STYLES[rank % len(STYLES)],
-                label=line,
-            )
-            for x, area, variant in points:
-                ax.annotate(
-                    variant.split(",", 1)[0] if method in ("fgsf", "gaussian") else variant,
-                    (x, area["iqm"]),
-                    fontsize=6,
-                    xytext=(3, 3),
-                    textcoords="offset points",
-                    color=colour_of(method),
-                )
-        ax.set_xscale("log")
-        ax.set_xlabel("critic's dose per application, Σ‖Δθ‖² / ‖θ‖² (mean over seeds)")
-        ax.set_ylabel("curve area (IQM over seeds, 95% CI)")
-        ax.set_title(task, fontsize=10)
-        ax.grid(alpha=0.3)
-    _legend_and_title(figure, axes, len(tasks), f"Return against dose: study {study}")
-    return _save(figure, out, "dose_response")
-
-
-def _draw(
-    ax: Axes, g: Group, runs: list[RunRecord], fig: Figure, style: dict[str, Any], label: str
-) -> None:
-    """A group's mean over seeds with its min–max band."""
-    steps, mean, low, high = _aggregate(runs, fig)
-    ax.plot(steps, mean, label=_with_seeds(label, {len(runs)}), lw=width_of(g.method), **style)
-    ax.fill_between(steps, low, high, color=style["color"], alpha=0.15, lw=0)
-
-
-def _decorate(ax: Axes, here: dict[Group, list[RunRecord]], fig: Figure, title: str) -> None:
-    """A panel's markers, axes, title and (for returns) the random policy's return."""
-    _markers(ax, [r for runs in here.values() for r in runs])
-    if fig.returns:
-        ax.set_ylim(0, 1000)
-        rnd = _random_return([r for runs in here.values() for r in runs])
-        if math.isfinite(rnd):
-            ax.axhline(rnd, color="0.3", ls="--", lw=1.0, label="random policy")
-    ax.set_title(title, fontsize=10)
-    ax.set_ylabel(fig.ylabel, fontsize=9)
-    _thousands(ax)
-    if fig.log:
-        ax.set_yscale("log")
-    ax.grid(alpha=0.3)
-
-
-# A task panel with more groups than this also gets the figure as small multiples.
-MAX_LINES = 4
+# ---------------------------------------------------------------------------------------------
+# The small multiples, arm by arm
 
 
 # What every arm's panel of a ``NAME_by_arm`` figure is read against: each of SAC's variants
@@ -527,6 +719,58 @@ def _panel_groups(
     }
 
 
+def _arm_panels(
+    here: Iterable[Group], variant: str, base: str
+) -> list[tuple[list[Group], list[Group]]]:
+    """(own, references) of the panels of one arm of ``NAME_by_arm``: its own groups (but a
+    SAC of another variant) and, in every panel, as many references as fit: SAC's, then the
+    base variant's FGSF."""
+    here = list(here)
+    own = [g for g in here if g.variant == variant and (g.method != "sac" or variant != base)]
+    references = [g for g in _references(here, base) if g not in own]
+    references += [g for g in here if g not in own and g not in references and g.method == "sac"]
+    references += [g for g in here if g not in own and _is_base_fgsf(g, base)]
+    if len(own) >= MAX_ARMS:
+        return [(chunk, references[:1]) for chunk in _pack([[g] for g in own], MAX_ARMS - 1)]
+    return [(own, references[: MAX_ARMS - len(own)])]
+
+
+def _by_arm_plot(
+    groups: dict[Group, list[RunRecord]],
+    tasks: list[str],
+    variants: list[str],
+    fig: Figure,
+    title: str,
+    curves: dict[Group, Curve] | None = None,
+) -> MplFigure | None:
+    """``fig`` as small multiples: a row per task, a panel per variant, its groups (solid,
+    dashed) beside the task's SAC groups and the base variant's FGSF (dotted, dash-dotted).
+    None when no task has more than :data:`MAX_ARMS` groups."""
+    if max(sum(g.task == t for g in groups) for t in tasks) <= MAX_ARMS:
+        return None
+    curves = curves if curves is not None else _curves(groups, fig)
+    base = _base_variant(variants)
+    layout = []
+    for task in tasks:
+        panels = []
+        # The base variant first; SAC's own variants are in every panel already.
+        for variant in sorted(variants, key=lambda v: v != base):
+            if any(g.task == task and g.variant == variant and g.method != "sac" for g in groups):
+                here = _panel_groups(groups, task, variant, base)
+                panels += [(variant, own, refs) for own, refs in _arm_panels(here, variant, base)]
+        layout.append((task, panels))
+    figure, axes = _grid([len(p) for _, p in layout], MAX_COLUMNS, 4.4, 4.3)
+    for (task, panels), row in zip(layout, axes):
+        here = {g: runs for g, runs in groups.items() if g.task == task}
+        top = _returns_top(curves[g] for g in here)
+        for ax, (variant, own, refs) in zip(row, panels):
+            title_ = f"{task}: {variant}"
+            _curve_panel(ax, own, refs, here, curves, fig, variants, title_, top=top)
+    fgsf = any(_is_base_fgsf(g, base) for g in groups)
+    figure.suptitle(f"{title}, arm by arm beside SAC" + (" and FGSF" if fgsf else ""), fontsize=10)
+    return figure
+
+
 def _by_arm_figure(
     groups: dict[Group, list[RunRecord]],
     tasks: list[str],
@@ -534,55 +778,483 @@ def _by_arm_figure(
     fig: Figure,
     title: str,
     out: Path,
+    curves: dict[Group, Curve] | None = None,
 ) -> list[Path]:
-    """``fig`` as small multiples, ``NAME_by_arm``: a panel per task and variant, its groups
-    beside the task's SAC groups and the base variant's FGSF (dotted), so that each panel holds
-    one arm's lines and what its claim is read against. Nothing when every task's panel of the
-    main figure holds at most :data:`MAX_LINES` groups."""
-    import matplotlib.pyplot as plt
+    """:func:`_by_arm_plot` saved as ``NAME_by_arm``; nothing when it draws nothing."""
+    figure = _by_arm_plot(groups, tasks, variants, fig, title, curves)
+    return [] if figure is None else _save(figure, out, f"{fig.name}_by_arm")
 
-    if max(sum(g.task == t for g in groups) for t in tasks) <= MAX_LINES:
-        return []
-    base = _base_variant(variants)
-    panels = [  # SAC's own variants are in every panel already
-        (task, variant)
-        for task in tasks
-        for variant in variants
-        if any(g.task == task and g.variant == variant and g.method != "sac" for g in groups)
-    ]
-    cols = min(4, len(panels))
-    rows = math.ceil(len(panels) / cols)
-    figure, axes = plt.subplots(
-        rows, cols, figsize=(4.2 * cols, 3.0 * rows + 0.4), squeeze=False, sharey=True
+
+# ---------------------------------------------------------------------------------------------
+# The phase analysis and the plasticity diagnostics
+
+
+def _phase_plot(groups: dict[Group, list[RunRecord]], tasks: list[str], study: str) -> MplFigure:
+    """Thesis Fig. 4.1, a row per task: the first SAC run's (else the first run's) critic
+    log Tr(F) after learning starts with its Savitzky–Golay fit and peak, and ΔTr(F)."""
+    from fgsf.rl.metrics import phase_analysis, savgol_fit
+
+    figure, axes = _grid([2] * len(tasks), 2, 5.0, 3.1)
+    for (top, bottom), task in zip(axes, tasks):
+        candidates = [runs for g, runs in groups.items() if g.task == task]
+        sac = [runs for g, runs in groups.items() if g.task == task and g.method == "sac"]
+        run = (sac or candidates)[0][0]
+        m = run.metrics
+        keep = m["step"] > run.config.learning_starts
+        fit = savgol_fit(m["step"][keep], m["trace_critic"][keep])
+        title = f"{task} ({run.config.method}, seed {run.config.seed})"
+        colour = colour_of(run.config.method)
+        if fit is not None:
+            steps, log_trace, smooth, slope, w = fit
+            top.plot(steps, log_trace, ".", ms=3, color="0.55", label="log10 Tr(F), each row")
+            fit_label = f"Savitzky–Golay fit ({w} points, order 2)"
+            top.plot(steps, smooth, color=colour, lw=1.6, label=fit_label)
+            bottom.plot(steps, slope * 1000, color=colour, lw=1.4)
+            result = phase_analysis(m["step"][keep], m["trace_critic"][keep])
+            title += ": rise and fall " + ("present" if result["present"] else "absent")
+            for key, style, label in (
+                ("peak_step", "--", "peak of the fit"),
+                ("boundary_step", ":", "phase boundary (ΔTr(F) < 0 from here)"),
+            ):
+                if result.get(key) is not None:
+                    for ax in (top, bottom):
+                        ax.axvline(
+                            as_float(result[key]),
+                            color="k",
+                            ls=style,
+                            lw=1.0,
+                            label=label if ax is top else None,
+                        )
+        top.set_title(title, fontsize=9)
+        bottom.set_title(f"{task}: the fit's slope", fontsize=9)
+        bottom.axhline(0, color="0.5", lw=0.8)
+        top.set_ylabel(
+            "log10 Tr(F) of the critic\npoints: one run; line: its fit (no band)", fontsize=8
+        )
+        bottom.set_ylabel(
+            "ΔTr(F) (decades / 1k steps)\nline: the fit's slope (no band)", fontsize=8
+        )
+        for ax in (top, bottom):
+            ax.grid(alpha=0.3)
+            _thousands(ax)
+        _row_legend(bottom, [top, bottom])
+    figure.suptitle(
+        f"The critic's Fisher trace and its phases: study {study} (thesis Fig. 4.1)", fontsize=10
     )
-    for ax, (task, variant) in zip(axes.flat, panels):
-        here = _panel_groups(groups, task, variant, base)
-        for g, runs in sorted(here.items(), key=lambda kv: -width_of(kv[0].method)):
-            style = _style(g, variants)
-            # The references dotted, an arm's own lines solid (whatever dash its variant has
-            # in the main figure), so that the arm stands out.
-            if g.variant != variant:
-                style["linestyle"] = ":"
-            elif variant != base:
-                style["linestyle"] = "-"
-            _draw(ax, g, runs, fig, style, g.label(len(variants)))
-        _decorate(ax, here, fig, f"{task}: {variant}")
-        ax.legend(fontsize=7, frameon=False)
-    for ax in axes.flat[len(panels) :]:
-        ax.set_visible(False)
-    fgsf = any(_is_base_fgsf(g, base) for g in groups)
-    figure.suptitle(f"{title}, arm by arm beside SAC" + (" and FGSF" if fgsf else ""), fontsize=10)
-    figure.set_layout_engine("constrained")
-    return _save(figure, out, f"{fig.name}_by_arm")
+    return figure
+
+
+def _phase_figure(
+    groups: dict[Group, list[RunRecord]], tasks: list[str], study: str, out: Path
+) -> list[Path]:
+    return _save(_phase_plot(groups, tasks, study), out, "phase_analysis")
+
+
+# The plasticity diagnostics (fgsf.rl.metrics), one panel each per network.
+PLASTICITY = (
+    ("erank", "effective rank of the features", False),
+    ("srank", "stable rank of the features", False),
+    ("weight_norm", "weight norm ‖θ‖", False),
+    ("init_distance", "distance from the weights built ‖θ − θ₀‖", False),
+    ("grad_norm", "gradient norm ‖∇θ‖ (log scale)", True),
+)
+SHORT = {
+    "erank": "effective rank",
+    "srank": "stable rank",
+    "weight_norm": "weight norm",
+    "init_distance": "distance from init",
+    "grad_norm": "gradient norm",
+}
+NETWORKS = ("critic", "actor")
+
+
+def _plasticity_plot(
+    groups: dict[Group, list[RunRecord]], variants: list[str], task: str, study: str
+) -> MplFigure | None:
+    """One task's plasticity diagnostics over steps: a panel per measure, a row per network
+    and set of at most :data:`MAX_ARMS` arms (an arm that diverges on any measure in a set of
+    its own), a legend per set; None for runs from before these columns."""
+    groups = {g: runs for g, runs in groups.items() if "erank_critic" in runs[0].metrics}
+    if not groups:
+        return None
+    figs = {
+        (net, name): Figure(name, label, label, _column(f"{name}_{net}", learning=True), log=log)
+        for net in NETWORKS
+        for name, label, log in PLASTICITY
+    }
+    curves = {key: _curves(groups, f) for key, f in figs.items()}
+    base = _base_variant(variants)
+    references = _references(groups, base)
+    alone = set().union(*(_diverging(curves[key], references, f.log) for key, f in figs.items()))
+    sets = _task_panels(groups, alone, base)
+    figure, rows = _grid([len(PLASTICITY)] * (len(NETWORKS) * len(sets)), len(PLASTICITY), 3.4, 3.2)
+    for s, (arms, refs) in enumerate(sets):
+        for n, net in enumerate(NETWORKS):
+            row = rows[s * len(NETWORKS) + n]
+            for ax, (name, _, _) in zip(row, PLASTICITY):
+                what = f"{net}: {SHORT[name]}"
+                what = f"({s + 1}/{len(sets)}) {what}" if len(sets) > 1 else what
+                key = (net, name)
+                _curve_panel(
+                    ax, arms, refs, groups, curves[key], figs[key], variants, what, legend=False
+                )
+            if n == 0:
+                _row_legend(row[-1], row, anchor=(1.04, 1.0))
+    figure.suptitle(f"Plasticity diagnostics: study {study}, {task}", fontsize=10)
+    return figure
+
+
+def _plasticity_figure(
+    groups: dict[Group, list[RunRecord]], variants: list[str], task: str, study: str, out: Path
+) -> list[Path]:
+    figure = _plasticity_plot(groups, variants, task, study)
+    return [] if figure is None else _save(figure, out, f"plasticity_{task}")
+
+
+# ---------------------------------------------------------------------------------------------
+# The dose figure
+
+# Each method's knob: its points at other values of these options make one line.
+KNOBS: dict[str, tuple[str, ...]] = {
+    "fgsf": ("lam",),
+    "gaussian": ("lam",),
+    "shrink-perturb": ("sp_alpha", "sp_perturb"),
+    "fisher-sp": ("sp_alpha", "sp_perturb"),
+    "redo": ("redo_tau",),
+}
+KNOB_NAMES = {"lam": "λ", "sp_alpha": "α", "sp_perturb": "p", "redo_tau": "τ"}
+# How a line's label names a setting where it is not the method's default (others: k=v).
+LINE_SETTINGS: dict[str, Callable[[object], str | None]] = {
+    "scrub_shrink": lambda on: "shrink" if on else None,
+    "sp_select": lambda select: None if select in (None, "fisher") else str(select),
+    "noise_match": lambda m: None if m in (None, "none") else f"matched to {m}",
+}
+
+
+def _line_of(g: Group, runs: list[RunRecord]) -> tuple[str, str]:
+    """(method, line label) of a group's point in the dose figure: the method and the
+    settings of :data:`LINE_SETTINGS` it has (FGSF with the shrink; fisher-sp selecting
+    otherwise, which is another control, not another dose; the Gaussian matched to FGSF).
+    The figure adds any other setting that differs between the method's lines."""
+    options = runs[0].config.options
+    named = [LINE_SETTINGS[k](v) for k, v in options.items() if k in LINE_SETTINGS]
+    return g.method, ", ".join([g.method, *(n for n in named if n)])
+
+
+def _arm_name(g: Group, variants: int) -> str:
+    """A group's name: its method, and its variant where the study has several and it is not
+    the method's name (the dose study's ``reset``)."""
+    return g.method if g.variant == g.method else g.label(variants)
+
+
+def _knob_text(method: str, options: dict[str, Any]) -> str:
+    return ", ".join(f"{KNOB_NAMES.get(k, k)}={options.get(k)}" for k in KNOBS.get(method, ()))
+
+
+@dataclass
+class DosePoint:
+    x: float
+    summary: dict[str, float | int | str]  # seed_interval of the runs' curve areas
+    knob: str  # the knob's value(s), as its annotation
+    order: tuple[float, ...]
+
+
+@dataclass(eq=False)
+class DoseItem:
+    """One arm of a dose panel: a method's line over its knob, a point of a method that acts
+    once, or a band across for one that does not act (SAC)."""
+
+    kind: str  # "line", "once" or "band"
+    method: str
+    label: str
+    setting: str
+    config: Any  # a run's, for which arm it is a control of
+    group: Group
+    points: list[DosePoint] = field(default_factory=list)
+    seeds: set[int] = field(default_factory=set)
+
+
+def _dose_items(
+    groups: dict[Group, list[RunRecord]], task: str
+) -> tuple[list[DoseItem], list[DoseItem]] | None:
+    """(references, arms) of a task's dose panels; None when no method acts more than once."""
+
+    def dose(runs: list[RunRecord]) -> tuple[float, float]:
+        per_run = [dose_per_application(r, "critic") for r in runs]
+        return float(np.mean([d for d, _ in per_run])), float(np.mean([n for _, n in per_run]))
+
+    here = {g: runs for g, runs in groups.items() if g.task == task}
+    doses = {g: dose(runs) for g, runs in here.items()}
+    if not any(n > 1 for _, n in doses.values()):
+        return None
+    lines: dict[str, DoseItem] = {}
+    once: list[DoseItem] = []
+    bands: list[DoseItem] = []
+    variants = len({g.variant for g in groups})
+    for g, runs in here.items():
+        x, applications = doses[g]
+        cfg = runs[0].config
+        summary = seed_interval([curve_area(r) for r in runs])
+        knob = KNOBS.get(g.method, ())
+        point = DosePoint(
+            x,
+            summary,
+            _knob_text(g.method, cfg.options),
+            tuple(as_float(cfg.options.get(k)) for k in knob),
+        )
+        setting = _setting(g.method, cfg, cfg.options, knob)
+        if applications > 1 and x > 0:
+            item = lines.setdefault(
+                setting,
+                DoseItem(
+                    "line",
+                    g.method,
+                    _line_of(g, runs)[1],
+                    setting,
+                    cfg,
+                    g,
+                ),
+            )
+            item.points.append(point)
+            item.seeds.add(len(runs))
+        else:
+            name = _arm_name(g, variants)
+            kind = "once" if math.isfinite(x) and x > 0 else "band"
+            item = DoseItem(kind, g.method, name, setting, cfg, g, [point], {len(runs)})
+            (bands if kind == "band" else once).append(item)
+
+    # Settings beside the knob that differ between the task's lines (of one method, for its
+    # options; where not the method's default) name them.
+    def varying(settings: list[dict[str, Any]]) -> list[str]:
+        keys = sorted({k for s in settings for k in s} - set(LINE_SETTINGS))
+        return [k for k in keys if len({str(s.get(k)) for s in settings}) > 1]
+
+    parsed = {key: json.loads(key) for key in lines}
+    tops = varying([p[1] for p in parsed.values()])
+    for key, item in lines.items():
+        mine = [p[2] for p in parsed.values() if p[0] == item.method]
+        top, opts = parsed[key][1], parsed[key][2]
+        defaults = _default_options(item.method)
+        named = [f"{k}={top[k]}" for k in tops] + [
+            f"{k}={opts.get(k)}"
+            for k in varying(mine)
+            if k not in defaults or json.dumps(defaults[k], default=str) != json.dumps(opts.get(k))
+        ]
+        item.label = ", ".join([item.label, *named])
+        item.points.sort(key=lambda p: p.order)  # by the knob: dose need not follow it
+        if len(item.points) == 1:  # no line: the arm's own name says its knob
+            item.label = _arm_name(item.group, variants)
+            item.points[0].knob = ""
+    order = {m: i for i, m in enumerate(KNOBS)}
+    ordered = sorted(
+        lines.values(), key=lambda i: (order.get(i.method, len(order)), -len(i.points), i.label)
+    )
+    references = [b for b in bands if b.method == "sac"][:MAX_REFERENCES]
+    arms = ordered + [b for b in bands if b not in references] + once
+    return references, arms
+
+
+def _labels_apart(ax: Axes, labels: list[tuple[float, float, str, Any]]) -> list[Annotation]:
+    """Annotate each (x, y, text, colour) where its text overlaps no other label, no point and
+    no error bar of the panel (the first of offsets growing around the point that is free;
+    else the one that overlaps least). The figure's layout must be final."""
+    from matplotlib.transforms import Bbox
+
+    figure = ax.get_figure()
+    assert figure is not None
+    renderer = figure.canvas.get_renderer()  # type: ignore[attr-defined]
+    frame = ax.get_window_extent(renderer)
+    pad = 2.0
+    m = 5.0 * figure.dpi / 72.0  # half a marker's or an error bar's cap's width
+    obstacles: list[Bbox] = []
+    for line in ax.get_lines():
+        xy = line.get_xydata()
+        if line.get_marker() in (None, "None", "", " ") or not len(xy):  # type: ignore[arg-type]
+            continue
+        for px, py in ax.transData.transform(np.asarray(xy)):
+            if np.isfinite(px) and np.isfinite(py):
+                obstacles.append(Bbox.from_extents(px - m, py - m, px + m, py + m))
+    for collection in ax.collections:  # error bars
+        for seg in getattr(collection, "get_segments", lambda: [])():
+            (x0, y0), (x1, y1) = ax.transData.transform(np.asarray(seg))
+            obstacles.append(Bbox.from_extents(min(x0, x1) - 2, min(y0, y1), max(x0, x1) + 2,
+                                               max(y0, y1)))  # fmt: skip
+    placed: list[Bbox] = []
+    out = []
+    scale = figure.dpi / 72.0
+    offsets = [
+        (dx * k, dy * k, ha, va)
+        for k in (1.0, 2.2, 3.6, 5.0)
+        for dx, dy, ha, va in (
+            (5, 3, "left", "bottom"),
+            (5, -3, "left", "top"),
+            (-5, 3, "right", "bottom"),
+            (-5, -3, "right", "top"),
+            (0, 6, "center", "bottom"),
+            (0, -6, "center", "top"),
+        )
+    ]
+    for x, y, text, colour in labels:
+        best: tuple[float, Any, Bbox] | None = None
+        for dx, dy, ha, va in offsets:
+            ann = ax.annotate(text, (x, y), xytext=(dx, dy), textcoords="offset points",
+                              fontsize=6.5, color=colour, ha=ha, va=va)  # fmt: skip
+            box = ann.get_window_extent(renderer).padded(pad * scale)
+            overlap = sum(_area(box, o) for o in [*placed, *obstacles])
+            outside = box.width * box.height - _area(box, frame)
+            cost = overlap + 10 * outside
+            if best is None or cost < best[0]:
+                if best is not None:
+                    best[1].remove()
+                best = (cost, ann, box)
+            else:
+                ann.remove()
+            if cost == 0:
+                break
+        assert best is not None
+        best[1].set_in_layout(False)
+        placed.append(best[2])
+        out.append(best[1])
+    return out
+
+
+def _area(a: Any, b: Any) -> float:
+    w = min(a.x1, b.x1) - max(a.x0, b.x0)
+    h = min(a.y1, b.y1) - max(a.y0, b.y0)
+    return max(0.0, w) * max(0.0, h)
+
+
+def _interval_text(items: Iterable[DoseItem]) -> set[str]:
+    return {str(p.summary["interval"]) for i in items for p in i.points if p.summary["n"]}
+
+
+def _dose_plot(
+    groups: dict[Group, list[RunRecord]], tasks: list[str], study: str
+) -> MplFigure | None:
+    """Curve area against the critic's mean dose per application, a row per task: a line per
+    method and its settings through its knob's values (FGSF across λ, S&P across (α, p), ReDo
+    across τ, the matched Gaussian across λ; a fisher-sp that selects otherwise is a control of
+    fisher-sp, a point of its own beside it, never a dose), a point for a method that acts once
+    a run (a reset when priming ends), SAC's bands across (its first two in every panel). At
+    most :data:`MAX_ARMS` of these a panel, a method's controls beside it; the panels of a task
+    share its limits (the area is on the returns' 0–1000 scale), never an axis. None unless
+    some method acts more than once."""
+    layout = []
+    for task in tasks:
+        items = _dose_items(groups, task)
+        if items is None:
+            continue
+        references, arms = items
+        units = _units(arms, lambda a, b: _is_control(a.config, b.config, KNOBS.get(b.method, ())))
+        layout.append((task, references, arms, _pack(units, MAX_ARMS - len(references))))
+    if not layout:
+        return None
+    figure, axes = _grid([len(p) for *_, p in layout], 2, 5.4, 4.7)
+    annotations: list[tuple[Axes, list[tuple[float, float, str, Any]]]] = []
+    for (task, references, arms, panels), row in zip(layout, axes):
+        everything = [*references, *arms]
+        xs = [p.x for i in everything for p in i.points if i.kind != "band"]
+        lows = [float(p.summary["low"]) for i in everything for p in i.points]
+        highs = [float(p.summary["high"]) for i in everything for p in i.points]
+        lows = [v for v in lows if math.isfinite(v)] or [0.0]
+        highs = [v for v in highs if math.isfinite(v)] or [1000.0]
+        finite_x = [x for x in xs if math.isfinite(x) and x > 0]
+        span = (max(highs) - min(lows)) or 1.0
+        ylim = (min(lows) - 0.08 * span, max(highs) + 0.08 * span)
+        xlim = (min(finite_x) / 2.0, max(finite_x) * 2.0) if finite_x else None
+        for i, (ax, panel) in enumerate(zip(row, panels)):
+            labels = _dose_panel(ax, panel, references)
+            annotations.append((ax, labels))
+            ax.set_ylim(*ylim)
+            if xlim is not None:
+                ax.set_xlim(*xlim)
+            methods = ", ".join(dict.fromkeys(item.method for item in panel))
+            ax.set_title(task if len(panels) == 1 else f"{task} ({i + 1}/{len(panels)}): "
+                         f"{methods}", fontsize=9)  # fmt: skip
+            _panel_legend(ax)
+    figure.suptitle(f"Return against dose: study {study}", fontsize=10)
+    figure.canvas.draw()  # the layout, so that the labels are placed where they will be
+    figure.set_layout_engine("none")
+    for ax, labels in annotations:
+        _labels_apart(ax, labels)
+    return figure
+
+
+def _dose_panel(
+    ax: Axes, panel: list[DoseItem], references: list[DoseItem]
+) -> list[tuple[float, float, str, Any]]:
+    """One dose panel's arms and references; the labels of its points, to place."""
+    arm_styles, ref_styles = _panel_styles(len(panel), len(references))
+    labels = []
+    kinds = _interval_text([*panel, *references])
+    band = "min–max" if kinds <= {"range"} else "95% CI"
+    for item, ls in zip(references, ref_styles):
+        s = item.points[0].summary
+        colour = colour_of(item.method)
+        ax.axhspan(float(s["low"]), float(s["high"]), color=colour, alpha=0.16, lw=0, zorder=0)
+        ax.axhline(float(s["centre"]), color=colour, lw=1.6, ls=ls, zorder=1,
+                   label=_with_seeds(f"{item.label} (band: {band})", item.seeds))  # fmt: skip
+    for k, (item, ls) in enumerate(zip(panel, arm_styles)):
+        colour = colour_of(item.method)
+        if item.kind == "band":
+            s = item.points[0].summary
+            ax.axhspan(float(s["low"]), float(s["high"]), color=colour, alpha=0.16, lw=0)
+            ax.axhline(float(s["centre"]), color=colour, lw=1.4, ls=ls,
+                       label=_with_seeds(f"{item.label} (band: {band})", item.seeds))  # fmt: skip
+            continue
+        pts = item.points
+        knobs = ", ".join(KNOB_NAMES.get(k, k) for k in KNOBS.get(item.method, ()))
+        if item.kind == "once":
+            name = f"{item.label} (acts once)"
+        elif len(pts) > 1 and knobs:
+            name = f"{item.label} across {knobs}"
+        else:
+            name = item.label
+        centre = [float(p.summary["centre"]) for p in pts]
+        err = [
+            [c - float(p.summary["low"]) for c, p in zip(centre, pts)],
+            [float(p.summary["high"]) - c for c, p in zip(centre, pts)],
+        ]
+        ax.errorbar(
+            [p.x for p in pts],
+            centre,
+            yerr=err,
+            color=colour,
+            marker=MARKERS[k],
+            ms=5,
+            lw=1.5,
+            capsize=3,
+            ls=ls if len(pts) > 1 else "none",
+            label=_with_seeds(name, item.seeds),
+        )
+        labels += [(p.x, c, p.knob, colour) for p, c in zip(pts, centre) if p.knob]
+    ax.set_xscale("log")
+    ax.set_xlabel("critic's dose per application, Σ‖Δθ‖² / ‖θ‖² (mean over seeds)", fontsize=8)
+    ax.set_ylabel(
+        "curve area (mean return over training)\n" + _note(kinds, line="marker", band="bar"),
+        fontsize=7.5,
+    )
+    ax.grid(alpha=0.3)
+    return labels
+
+
+def _dose_figure(
+    groups: dict[Group, list[RunRecord]], tasks: list[str], study: str, out: Path
+) -> list[Path]:
+    figure = _dose_plot(groups, tasks, study)
+    return [] if figure is None else _save(figure, out, "dose_response")
+
+
+# ---------------------------------------------------------------------------------------------
 
 
 def write_figures(root: Path, out: Path) -> list[Path]:
-    """Every figure of :data:`FIGURES` and the phase figure for the study in ``root``, into
-    ``out``; their paths."""
+    """Every figure of :data:`FIGURES` (and its ``_by_arm`` small multiples where a task has
+    more than :data:`MAX_ARMS` arms), the phase figure, the plasticity figures and the dose
+    figure for the study in ``root``, into ``out``; their paths."""
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     groups = group_runs(load_study_dir(root))
     if not groups:
@@ -595,26 +1267,14 @@ def write_figures(root: Path, out: Path) -> list[Path]:
     )
     tasks = sorted({g.task for g in groups})
     variants = sorted({g.variant for g in groups}, key=variant_key)
-    cols = min(4, len(tasks))
-    rows = math.ceil(len(tasks) / cols)
     out.mkdir(parents=True, exist_ok=True)
     written = []
     for fig in FIGURES:
-        figure, axes = plt.subplots(
-            rows, cols, figsize=(max(5.5, 4.2 * cols), 3.2 * rows + 0.4), squeeze=False
-        )
-        for ax, task in zip(axes.flat, tasks):
-            here = {g: runs for g, runs in groups.items() if g.task == task}
-            for g, runs in sorted(here.items(), key=lambda kv: -width_of(kv[0].method)):
-                _draw(ax, g, runs, fig, _style(g, variants), g.label(len(variants)))
-            _decorate(ax, here, fig, task)
-        for ax in axes.flat[len(tasks) :]:
-            ax.set_visible(False)
         thesis = THESIS.get(study, {}).get(fig.name)
         title = f"{fig.title}: study {study}" + (f" (cf. thesis Fig. {thesis})" if thesis else "")
-        _legend_and_title(figure, axes, len(tasks), title)
-        written += _save(figure, out, fig.name)
-        written += _by_arm_figure(groups, tasks, variants, fig, title, out)
+        curves = _curves(groups, fig)
+        written += _save(_curve_plot(groups, tasks, variants, fig, title, curves), out, fig.name)
+        written += _by_arm_figure(groups, tasks, variants, fig, title, out, curves)
     written += _phase_figure(groups, tasks, study, out)
     for task in tasks:
         here = {g: runs for g, runs in groups.items() if g.task == task}
