@@ -139,10 +139,12 @@ def permutation_test(
     return float((1 + np.sum(sums >= observed - tolerance)) / (resamples + 1))
 
 
-def _improvement(x: np.ndarray, y: np.ndarray) -> float:
-    greater = (x[:, None] > y[None, :]).mean()
-    ties = (x[:, None] == y[None, :]).mean()
-    return float(greater + 0.5 * ties)
+def _improvement(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """P(X > Y) + ½ P(X = Y) over the pairs of the last axes of ``x`` and ``y`` (any leading
+    axes are resamples)."""
+    pairs = (-2, -1)
+    greater = (x[..., :, None] > y[..., None, :]).mean(axis=pairs)
+    return greater + 0.5 * (x[..., :, None] == y[..., None, :]).mean(axis=pairs)
 
 
 def probability_of_improvement(
@@ -162,12 +164,9 @@ def probability_of_improvement(
     rng = np.random.default_rng(seed)
     xs = x[rng.integers(0, len(x), size=(reps, len(x)))]
     ys = y[rng.integers(0, len(y), size=(reps, len(y)))]
-    boot = (xs[:, :, None] > ys[:, None, :]).mean(axis=(1, 2)) + 0.5 * (
-        xs[:, :, None] == ys[:, None, :]
-    ).mean(axis=(1, 2))
     tail = (1 - confidence) / 2
-    low, high = np.quantile(boot, [tail, 1 - tail])
-    return {"p": _improvement(x, y), "low": float(low), "high": float(high)}
+    low, high = np.quantile(_improvement(xs, ys), [tail, 1 - tail])
+    return {"p": float(_improvement(x, y)), "low": float(low), "high": float(high)}
 
 
 @dataclass(frozen=True)
