@@ -4,18 +4,27 @@ steps to SAC's level."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from conftest import run_cli
 from fgsf.rl.config import TrainConfig
 from fgsf.study.intervals import seed_interval
 from fgsf.study.report import _late_trace, _mean, _reached, _sac_level, comparisons
 from fgsf.study.results import (
     Group,
     RunRecord,
+    area_per_step,
+    curve_area,
+    eval_curve,
     final_return,
+    first_above_first,
+    load_study_dir,
     reset_drops,
     reset_steps,
     steps_to_fraction,
@@ -147,3 +156,59 @@ def test_comparisons_read_every_arm_against_its_reference_by_one_rule() -> None:
     assert "scale" not in {c["verdict"] for c in comparisons(fell, "sac", {})}
     named = comparisons(groups, "log_std=clip/sac", {})
     assert {c["reference"] for c in named} == {"log_std=clip/sac"} and len(named) == 4
+
+
+def test_a_run_leaves_its_first_evaluation_at_the_first_return_above_it() -> None:
+    assert first_above_first(_eval_run("default", "sac", [5.0, 3.0, 5.0, 6.0, 9.0])) == 400
+    assert first_above_first(_eval_run("default", "sac", [5.0, 5.0, 4.0])) == math.inf
+
+
+CLIP = Path(__file__).resolve().parents[1] / "results" / "thesis-clip"
+
+
+def _clip_study(tmp_path: Path) -> Path:
+    """results/thesis-clip's SAC seeds 0 and 1 (finished, 10⁵ steps), seed 1 cut back to its
+    rows up to 60,000 with its summary gone: a run in progress there."""
+    study = tmp_path / "study"
+    for seed in (0, 1):
+        rel = Path("runs/default/cheetah-run/sac") / f"seed{seed}"
+        shutil.copytree(CLIP / rel, study / rel, ignore=shutil.ignore_patterns("checkpoints"))
+    cut = study / "runs/default/cheetah-run/sac/seed1"
+    lines = (cut / "metrics.csv").read_text().splitlines(keepends=True)
+    (cut / "metrics.csv").write_text(
+        "".join([lines[0], *(x for x in lines[1:] if int(x.split(",")[0]) <= 60_000)])
+    )
+    (cut / "summary.json").unlink()
+    return study
+
+
+def test_a_study_read_at_a_step_is_every_run_cut_there(tmp_path: Path) -> None:
+    study = _clip_study(tmp_path)
+    full = {r.config.seed: r for r in load_study_dir(study)}
+    at = {r.config.seed: r for r in load_study_dir(study, at=50_000)}
+    assert [full[s].finished for s in (0, 1)] == [True, False]
+    assert [at[s].finished for s in (0, 1)] == [True, True]  # seed 1 has reached 50,000
+    for seed, r in at.items():
+        steps, returns = eval_curve(full[seed])
+        assert r.config.steps == 50_000 and r.last_step == 50_000
+        assert final_return(r) == returns[steps == 50_000][0]
+        assert curve_area(r) == pytest.approx(
+            area_per_step(steps[steps <= 50_000], returns[steps <= 50_000])
+        )
+    assert not load_study_dir(study, at=70_000)[1].finished  # seed 1 has not
+    with pytest.raises(ValueError, match=r"--at 200000 is not a step of .*seed0.*100,000 steps"):
+        load_study_dir(study, at=200_000)
+
+
+def test_fgsf_report_at_a_step_writes_its_own_report_beside_the_full_one(tmp_path: Path) -> None:
+    study = _clip_study(tmp_path)
+    done = run_cli("report", str(study), "--at", "5e4")
+    assert done.returncode == 0, done.stderr
+    text = (study / "report_at_50000.md").read_text()
+    assert "read at step 50,000" in text and "2 finished runs; 0 in progress" in text
+    report = json.loads((study / "report_at_50000.json").read_text())
+    assert report["at"] == 50_000 and report["groups"][0]["steps"] == 50_000
+    assert not (study / "report.md").exists()  # the full report is not written over
+    for bad in ("0", "1.5", "nan", "x"):
+        refused = run_cli("report", str(study), "--at", bad)
+        assert refused.returncode == 2 and "a step is a whole number" in refused.stderr

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import os
 import sys
 from collections.abc import Callable
@@ -399,6 +400,13 @@ def _results_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "characterisation and the time overhead, from the study's run directories.",
     )
     p.add_argument("study_dir", type=Path, metavar="STUDY_DIR")
+    p.add_argument(
+        "--at",
+        type=_step,
+        metavar="STEP",
+        help="read every run as it stood at this step (runs that reached it count as finished), "
+        "into report_at_STEP.md and .json beside the full report",
+    )
     p.set_defaults(run=_report)
     p = sub.add_parser(
         "plot",
@@ -411,11 +419,22 @@ def _results_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     p.set_defaults(run=_plot)
 
 
+def _step(text: str) -> int:
+    """An environment step, written as 200000 or 2e5."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value >= 1 and value == int(value)):
+        raise argparse.ArgumentTypeError(f"a step is a whole number of at least 1, got {text!r}")
+    return int(value)
+
+
 def _report(args: argparse.Namespace) -> int:
     from fgsf.study.report import write_report
 
     try:
-        print(write_report(args.study_dir))
+        print(write_report(args.study_dir, args.at))
     except ValueError as e:
         print(f"fgsf report: error: {e}", file=sys.stderr)
         return 2

@@ -2,6 +2,8 @@
 
 A run is *finished* when its ``summary.json`` records its configured steps; anything else is
 in progress and kept apart, so a table or a curve never mixes partial runs with finished ones.
+Read *at a horizon* (``load_study_dir(root, at=N)``, as the thesis reads its runs at 2×10⁵ and
+5×10⁵ steps), every run is cut at step N and counts as finished there once it has reached it.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ __all__ = [
     "dose_per_application",
     "eval_curve",
     "final_return",
+    "first_above_first",
     "group_runs",
     "last_value",
     "load_study_dir",
@@ -64,8 +67,10 @@ class Group:
         return self.method if variants <= 1 else f"{self.method}, {self.variant}"
 
 
-def load_study_dir(root: Path) -> list[RunRecord]:
-    """Every run directory under ``root/runs``; ``ValueError`` when there is none."""
+def load_study_dir(root: Path, at: int | None = None) -> list[RunRecord]:
+    """Every run directory under ``root/runs``, cut at step ``at`` when given (a run that has not
+    reached it is in progress); ``ValueError`` when there is none, or when ``at`` is not a step
+    every run has (positive and at most its configured steps)."""
     runs_dir = root / RUNS
     paths = [d for variant in sorted(runs_dir.glob("*")) for d in layout.find_runs(variant)]
     if not paths:
@@ -81,8 +86,20 @@ def load_study_dir(root: Path) -> list[RunRecord]:
         metrics = read_metrics(metrics_path) if metrics_path.exists() else {}
         metrics = training_rows(metrics)  # the curves are over environment steps
         finished = layout.finished(run_dir, cfg.steps)
-        records.append(RunRecord(out.name, cfg, metrics, finished, provenance.read(run_dir)))
+        record = RunRecord(out.name, cfg, metrics, finished, provenance.read(run_dir))
+        records.append(record if at is None else _cut(record, at, run_dir))
     return records
+
+
+def _cut(r: RunRecord, at: int, run_dir: Path) -> RunRecord:
+    """``r`` as it stood at step ``at``: its rows up to it, read as a run of ``at`` steps."""
+    if not 0 < at <= r.config.steps:
+        raise ValueError(f"--at {at} is not a step of {run_dir}, a run of {r.config.steps:,} steps")
+    reached = r.last_step >= at
+    metrics = {k: v[r.metrics["step"] <= at] for k, v in r.metrics.items()}
+    return dataclasses.replace(
+        r, config=dataclasses.replace(r.config, steps=at), metrics=metrics, finished=reached
+    )
 
 
 def group_runs(records: list[RunRecord]) -> dict[Group, list[RunRecord]]:
@@ -138,6 +155,16 @@ def first_return(r: RunRecord) -> float:
     """The run's first evaluation return: where a run that has not learned ends below."""
     _, returns = eval_curve(r)
     return float(returns[0]) if len(returns) else math.nan
+
+
+def first_above_first(r: RunRecord) -> float:
+    """The first evaluation step whose return exceeds the run's first evaluation (a run in the
+    collapse of an untrained quadruped never does: infinite); NaN without evaluations."""
+    steps, returns = eval_curve(r)
+    if not len(returns):
+        return math.nan
+    above = returns > returns[0]
+    return float(steps[np.argmax(above)]) if above.any() else math.inf
 
 
 def curve_area(r: RunRecord) -> float:
