@@ -521,3 +521,21 @@ def test_the_estimate_counts_each_checkpoint_write_by_its_filled_buffer(tmp_path
     assert _checkpoint_seconds(cfg, 990_000, per) == pytest.approx(
         10**6 * per / CHECKPOINT_BYTES_PER_S
     )
+
+
+def test_a_runs_priced_stretches_add_up_to_the_whole_run(tmp_path: Path) -> None:
+    from fgsf.study.estimate import SIDE_BY_SIDE, Rates
+
+    (run,) = [r for r in BUILTIN["thesis-1m"].runs(tmp_path) if r.name.endswith("sac/seed0")]
+    cfg = run.config
+    rates = Rates(env=1e-3, act=5e-4, update=1e-2, episode_length=1000, transition_bytes=680)
+    # 10^6 steps, learning from 5,000, an evaluation of 10 episodes every 10^4 steps: 100.
+    compute = 10**6 * 1e-3 + (10**6 - 5000) * (5e-4 + 1e-2) + 100 * 10 * 1000 * 1.5e-3
+    assert rates.seconds(cfg, 0, checkpoints=False) == pytest.approx(compute)
+    assert rates.seconds(cfg, 0, workers=2, checkpoints=False) == pytest.approx(
+        SIDE_BY_SIDE * compute
+    )
+    whole = rates.seconds(cfg, 0, workers=2)
+    cuts = [0, 4000, 200_000, 512_345, cfg.steps]  # one before learning starts, one off-grid
+    stretches = [rates.seconds(cfg, a, b, workers=2) for a, b in zip(cuts, cuts[1:])]
+    assert sum(stretches) == pytest.approx(whole) and whole > SIDE_BY_SIDE * compute

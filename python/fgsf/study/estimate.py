@@ -40,7 +40,7 @@ import numpy as np
 from fgsf.rl.config import TrainConfig
 from fgsf.study.spec import Run
 
-__all__ = ["Cost", "busy", "estimate", "makespan"]
+__all__ = ["Cost", "Rates", "busy", "estimate", "makespan", "rates"]
 
 PROCESS_BYTES = 750 * 2**20  # maxrss of a hidden-256 walker run less its buffer, measured here
 SIDE_BY_SIDE = 1.4  # a one-thread run beside another on the other core, over its time alone
@@ -63,6 +63,46 @@ class _Unit:
     transition_bytes: int
     obs_dim: int
     act_dim: int
+
+
+@dataclass(frozen=True)
+class Rates:
+    """What one run's parts take on this machine, timed alone: an environment step, a policy
+    action and one update of its method (seconds); its task's episode length, and the bytes a
+    transition holds in its replay buffer. Kept (``dataclasses.asdict``) where a study starts,
+    it prices any stretch of the run afterwards (``benches/estimate_check.py``)."""
+
+    env: float
+    act: float
+    update: float
+    episode_length: int
+    transition_bytes: int
+
+    def seconds(
+        self,
+        cfg: TrainConfig,
+        start: int,
+        stop: int | None = None,
+        workers: int = 1,
+        *,
+        checkpoints: bool = True,
+    ) -> float:
+        """The run's time from step ``start`` to ``stop`` (its end by default) among
+        ``workers`` side by side, with its checkpoint writes unless ``checkpoints`` is False
+        (what a run's own ``time_total`` leaves out)."""
+        stop = cfg.steps if stop is None else stop
+        crowd = SIDE_BY_SIDE if workers > 1 else 1.0
+        learning = max(0, stop - max(start, cfg.learning_starts))
+        evals = stop // cfg.eval_every - start // cfg.eval_every
+        priming = cfg.prime_updates if start <= cfg.learning_starts < stop else 0
+        compute = crowd * (
+            (stop - start) * self.env
+            + learning * (self.act + cfg.replay_ratio * self.update)
+            + priming * self.update
+            + evals * cfg.eval_episodes * self.episode_length * (self.env + self.act)
+        )
+        writes = _checkpoint_seconds(cfg, start, self.transition_bytes, stop) if checkpoints else 0
+        return compute + writes
 
 
 # Updates timed per method: two of FGSF's scrub cycles (every 10), after one warm-up update.
@@ -131,21 +171,26 @@ def _update(cfg: TrainConfig, unit: _Unit, buffer: Any) -> float:
     return (time.perf_counter() - t0) / UPDATES
 
 
-def _checkpoint_seconds(cfg: TrainConfig, start: int, transition_bytes: int) -> float:
-    """The writes of the checkpoints a run takes from step ``start`` to its end (the last one at
-    its end), each its replay buffer's filled part."""
-    at = [s for s in range(cfg.checkpoint_every, cfg.steps, cfg.checkpoint_every) if s > start]
-    filled = sum(min(s, cfg.buffer_size) for s in [*at, cfg.steps])
-    return filled * transition_bytes / CHECKPOINT_BYTES_PER_S
+def _checkpoint_seconds(
+    cfg: TrainConfig, start: int, transition_bytes: int, stop: int | None = None
+) -> float:
+    """The writes of the checkpoints a run takes after step ``start`` up to ``stop`` (its end
+    by default, where it writes its last one), each its replay buffer's filled part."""
+    stop = cfg.steps if stop is None else stop
+    at = [
+        s for s in range(cfg.checkpoint_every, cfg.steps, cfg.checkpoint_every) if start < s <= stop
+    ]
+    if stop >= cfg.steps > start:
+        at.append(cfg.steps)
+    return sum(min(s, cfg.buffer_size) for s in at) * transition_bytes / CHECKPOINT_BYTES_PER_S
 
 
-def estimate(runs: list[Run], done_steps: dict[str, int], workers: int = 1) -> dict[str, Cost]:
-    """Remaining time and peak memory of each run, from ``done_steps`` already trained, as it
-    runs among ``workers`` side by side (:data:`SIDE_BY_SIDE` from two on)."""
-    crowd = SIDE_BY_SIDE if workers > 1 else 1.0
+def rates(runs: list[Run]) -> dict[str, Rates]:
+    """Each run's :class:`Rates`, timed here: once per (task, network, batch, threads) and once
+    per method with its settings, shared by the runs that have them in common."""
     units: dict[tuple[object, ...], tuple[_Unit, Any]] = {}
     updates: dict[tuple[object, ...], float] = {}
-    costs = {}
+    out = {}
     for run in runs:
         cfg = run.config
         key = (cfg.task, cfg.hidden, cfg.batch_size, cfg.torch_threads)
@@ -155,22 +200,22 @@ def estimate(runs: list[Run], done_steps: dict[str, int], workers: int = 1) -> d
         method = (*key, cfg.method, json.dumps(cfg.options, sort_keys=True), cfg.fisher)
         if method not in updates:
             updates[method] = _update(cfg, u, buffer)
-        t_update = updates[method]
-        start = done_steps.get(run.name, 0)
-        steps = cfg.steps - start
-        learning = max(0, cfg.steps - max(start, cfg.learning_starts))
-        evals = cfg.steps // cfg.eval_every - start // cfg.eval_every
-        priming = cfg.prime_updates if start <= cfg.learning_starts else 0
-        seconds = crowd * (
-            steps * u.env
-            + learning * (u.act + cfg.replay_ratio * t_update)
-            + priming * t_update
-            + evals * cfg.eval_episodes * u.episode_length * (u.env + u.act)
-        ) + _checkpoint_seconds(cfg, start, u.transition_bytes)
-        costs[run.name] = Cost(
-            seconds, PROCESS_BYTES + min(cfg.buffer_size, cfg.steps) * u.transition_bytes
+        out[run.name] = Rates(u.env, u.act, updates[method], u.episode_length, u.transition_bytes)
+    return out
+
+
+def estimate(runs: list[Run], done_steps: dict[str, int], workers: int = 1) -> dict[str, Cost]:
+    """Remaining time and peak memory of each run, from ``done_steps`` already trained, as it
+    runs among ``workers`` side by side (:data:`SIDE_BY_SIDE` from two on)."""
+    measured = rates(runs)
+    return {
+        run.name: Cost(
+            measured[run.name].seconds(run.config, done_steps.get(run.name, 0), workers=workers),
+            PROCESS_BYTES
+            + min(run.config.buffer_size, run.config.steps) * measured[run.name].transition_bytes,
         )
-    return costs
+        for run in runs
+    }
 
 
 def busy(load: float, cores: int, threads: int) -> str | None:
