@@ -26,21 +26,24 @@ from pathlib import Path
 from fgsf.rl import layout, provenance
 from fgsf.rl.metrics import read_metrics, training_rows
 from fgsf.study.estimate import Rates, busy, rates
+from fgsf.study.plan import plan, threads_per_run
 from fgsf.study.runner import usable_cpus
-from fgsf.study.spec import load_study
+from fgsf.study.spec import Run, load_study
 
 
-def _runs(name: str, part: int, root: Path) -> list:
+def _runs(name: str, part: int, root: Path, workers: int) -> list[Run]:
+    """The part's runs as `fgsf study --workers N` plans them (torch threads: cores / N)."""
     study = load_study(name)
-    return [r for r in study.runs(root) if study.part_of(r) == part]
+    runs = plan(study, root, threads_per_run("local", workers=workers))
+    return [r for r in runs if study.part_of(r) == part]
 
 
 def record(args: argparse.Namespace) -> None:
     load = os.getloadavg()[0]
     if warning := busy(load, usable_cpus(), 1):
         raise SystemExit(f"{warning}: the rates would read high; not recorded")
-    runs = _runs(args.study, args.part, Path("."))
-    kept = {name: dataclasses.asdict(r) for name, r in rates(runs).items()}
+    runs = _runs(args.study, args.part, Path("."), args.workers)
+    kept = {name: dataclasses.asdict(r) for name, r in rates(runs, args.workers).items()}
     args.out.write_text(
         json.dumps(
             {
@@ -48,6 +51,7 @@ def record(args: argparse.Namespace) -> None:
                 "part": args.part,
                 "workers": args.workers,
                 "cpu": provenance.collect()["cpu"],
+                "torch_threads": runs[0].config.torch_threads,
                 "load": load,
                 "taken": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
                 "rates": kept,
@@ -69,7 +73,7 @@ def compare(args: argparse.Namespace) -> None:
         f"{'run':<36} {'step':>9} {'measured h':>10} {'estimated h':>11} {'est/meas':>8}"
         f" {'whole run: est h':>16} {'measured pace h':>15}"
     )
-    for run in _runs(kept["study"], kept["part"], args.study_dir):
+    for run in _runs(kept["study"], kept["part"], args.study_dir, workers):
         r = Rates(**kept["rates"][run.name])
         path = run.dir / layout.METRICS
         m = training_rows(read_metrics(path)) if path.exists() else {}
@@ -77,9 +81,9 @@ def compare(args: argparse.Namespace) -> None:
             print(f"{run.name:<36} {'not started':>9}")
             continue
         step, measured = int(m["step"][-1]), float(m["time_total"][-1])
-        estimated = r.seconds(run.config, 0, step, workers, checkpoints=False)
-        whole = r.seconds(run.config, 0, None, workers, checkpoints=False)
-        writes = r.seconds(run.config, 0, None, workers) - whole
+        estimated = r.seconds(run.config, 0, step, checkpoints=False)
+        whole = r.seconds(run.config, 0, checkpoints=False)
+        writes = r.seconds(run.config, 0) - whole
         pace = measured * whole / estimated + writes  # the run at its measured pace so far
         print(
             f"{run.name:<36} {step:>9,} {measured / 3600:>10.2f} {estimated / 3600:>11.2f} "

@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import re
+import time
 from pathlib import Path
 
 import pytest
 
 from conftest import TINY
+from fgsf.rl.config import TrainConfig
 from fgsf.study.estimate import busy, estimate, makespan
-from fgsf.study.runner import inspect
+from fgsf.study.runner import inspect, usable_cpus
 from fgsf.study.spec import (
     BUILTIN,
     ELEVEN_TASKS,
@@ -524,7 +527,7 @@ def test_the_estimate_counts_each_checkpoint_write_by_its_filled_buffer(tmp_path
 
 
 def test_a_runs_priced_stretches_add_up_to_the_whole_run(tmp_path: Path) -> None:
-    from fgsf.study.estimate import SIDE_BY_SIDE, Rates
+    from fgsf.study.estimate import Rates
 
     (run,) = [r for r in BUILTIN["thesis-1m"].runs(tmp_path) if r.name.endswith("sac/seed0")]
     cfg = run.config
@@ -532,10 +535,28 @@ def test_a_runs_priced_stretches_add_up_to_the_whole_run(tmp_path: Path) -> None
     # 10^6 steps, learning from 5,000, an evaluation of 10 episodes every 10^4 steps: 100.
     compute = 10**6 * 1e-3 + (10**6 - 5000) * (5e-4 + 1e-2) + 100 * 10 * 1000 * 1.5e-3
     assert rates.seconds(cfg, 0, checkpoints=False) == pytest.approx(compute)
-    assert rates.seconds(cfg, 0, workers=2, checkpoints=False) == pytest.approx(
-        SIDE_BY_SIDE * compute
-    )
-    whole = rates.seconds(cfg, 0, workers=2)
+    whole = rates.seconds(cfg, 0)
     cuts = [0, 4000, 200_000, 512_345, cfg.steps]  # one before learning starts, one off-grid
-    stretches = [rates.seconds(cfg, a, b, workers=2) for a, b in zip(cuts, cuts[1:])]
-    assert sum(stretches) == pytest.approx(whole) and whole > SIDE_BY_SIDE * compute
+    stretches = [rates.seconds(cfg, a, b) for a, b in zip(cuts, cuts[1:])]
+    assert sum(stretches) == pytest.approx(whole) and whole > compute
+
+
+def _cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc (Linux)")
+def test_the_estimate_times_each_part_beside_the_studys_other_workers() -> None:
+    from fgsf.study import estimate as est
+
+    cfg = TrainConfig(**{**TINY, "torch_threads": 1})
+    with est._beside(cfg, workers=2) as siblings:  # a second process doing SAC's updates
+        assert len(siblings) == min(2, usable_cpus()) - 1
+        for s in siblings:
+            before = _cpu_seconds(s.pid)
+            time.sleep(1.0)
+            assert _cpu_seconds(s.pid) - before > 0.5, "the sibling does no work"
+    assert all(s.returncode == 0 for s in siblings)  # each gone, cleanly, once timing is done
+    with est._beside(cfg, workers=1) as alone:
+        assert alone == []

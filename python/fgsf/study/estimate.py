@@ -1,9 +1,10 @@
 """What a study will cost, measured on this machine before it runs (``fgsf study --dry-run``).
 
 For every distinct (task, network, batch, threads) the real parts are timed for a moment:
-200 environment steps, 50 policy actions; and for every distinct method with its settings, a
-cycle of 20 SAC updates with what the method adds to each (the Fisher tapes it asks for, its
-``after_update``: FGSF's scrubs every 10 updates, say). A run's time is then
+200 environment steps, 50 policy actions; and for every distinct method with its settings,
+SAC's update with what the method adds to each (the Fisher tapes it asks for, its
+``after_update``: FGSF's scrubs every 10 updates, say), over five blocks of 20 updates after
+10 warm-up ones, the median block kept. A run's time is then
 
     steps · (t_env + t_act) + (updates + priming updates) · t_update
         + evaluations · episodes · T · (t_env + t_act)
@@ -13,14 +14,14 @@ updates as left), plus its checkpoints' writes (each the replay buffer's filled 
 agent, at :data:`CHECKPOINT_BYTES_PER_S`). The diagnostics of a metrics row add about 1% on
 top (benches/README.md, "What a run costs", where this is checked against trained runs).
 
-**Calibration.** The parts are timed one process at a time, but a study's workers run side by
-side, and a one-thread run beside another on the other core is slower than alone (memory
-bandwidth, shared caches, the boost clock): against results/thesis's parts whose estimate was
-taken on idle cores (parts 6, 7 and 8: 1.2, 1.3 and 1.2 h estimated, 1.6, 2.0 and 1.7 h
-measured, AMD EPYC, two workers), the estimate read 25–35% low (part 7's 2.0 h had a session's
-checks on its cores). So with two or more workers every run's time is multiplied by
-:data:`SIDE_BY_SIDE`, which puts parts 6 and 8 within 6% and part 7 within 10%. Timed on busy
-cores the parts read high instead (parts 3 and 4: 20–57%), and ``--dry-run`` warns.
+**Side by side.** A study's workers run together, and a one-thread run beside another may be
+slower than alone (memory bandwidth, shared caches, the boost clock) by as much as the machine
+makes it: on the AMD EPYC results/thesis's parts 6–8 took 1.25–1.35× their estimate timed
+alone; on the Intel Xeon a 10⁶-step quadruped-walk run's update beside another took 12.4 ms,
+its probe alone 12.7 ms (results/thesis-1m, part 1). So nothing is assumed: with two or more
+workers every part is timed while ``workers − 1`` sibling processes (as many as the cores
+allow) do the same SAC updates on the other cores, as the study's other workers will.
+Timed on cores busy with other work the parts read high, and ``--dry-run`` warns.
 
 Memory is the replay buffer's filled part (numpy touches its pages only as it fills) plus the
 process's own footprint (PyTorch, MuJoCo, networks), measured at about 0.75 GB here.
@@ -28,10 +29,16 @@ process's own footprint (PyTorch, MuJoCo, networks), measured at about 0.75 GB h
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import heapq
 import json
+import os
+import subprocess
+import sys
+import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -43,7 +50,6 @@ from fgsf.study.spec import Run
 __all__ = ["Cost", "Rates", "busy", "estimate", "makespan", "rates"]
 
 PROCESS_BYTES = 750 * 2**20  # maxrss of a hidden-256 walker run less its buffer, measured here
-SIDE_BY_SIDE = 1.4  # a one-thread run beside another on the other core, over its time alone
 # benches/bench_checkpoint.py: a 10^6-transition quadruped-walk checkpoint (652 MiB) writes in
 # 9.3 s (atomic, fsynced, hashed) on the Intel Xeon, beside two training runs.
 CHECKPOINT_BYTES_PER_S = 70 * 2**20
@@ -67,10 +73,11 @@ class _Unit:
 
 @dataclass(frozen=True)
 class Rates:
-    """What one run's parts take on this machine, timed alone: an environment step, a policy
-    action and one update of its method (seconds); its task's episode length, and the bytes a
-    transition holds in its replay buffer. Kept (``dataclasses.asdict``) where a study starts,
-    it prices any stretch of the run afterwards (``benches/estimate_check.py``)."""
+    """What one run's parts take on this machine, timed beside the study's other workers: an
+    environment step, a policy action and one update of its method (seconds); its task's
+    episode length, and the bytes a transition holds in its replay buffer. Kept
+    (``dataclasses.asdict``) where a study starts, it prices any stretch of the run afterwards
+    (``benches/estimate_check.py``)."""
 
     env: float
     act: float
@@ -83,19 +90,17 @@ class Rates:
         cfg: TrainConfig,
         start: int,
         stop: int | None = None,
-        workers: int = 1,
         *,
         checkpoints: bool = True,
     ) -> float:
-        """The run's time from step ``start`` to ``stop`` (its end by default) among
-        ``workers`` side by side, with its checkpoint writes unless ``checkpoints`` is False
-        (what a run's own ``time_total`` leaves out)."""
+        """The run's time from step ``start`` to ``stop`` (its end by default), with its
+        checkpoint writes unless ``checkpoints`` is False (what a run's own ``time_total``
+        leaves out)."""
         stop = cfg.steps if stop is None else stop
-        crowd = SIDE_BY_SIDE if workers > 1 else 1.0
         learning = max(0, stop - max(start, cfg.learning_starts))
         evals = stop // cfg.eval_every - start // cfg.eval_every
         priming = cfg.prime_updates if start <= cfg.learning_starts < stop else 0
-        compute = crowd * (
+        compute = (
             (stop - start) * self.env
             + learning * (self.act + cfg.replay_ratio * self.update)
             + priming * self.update
@@ -105,8 +110,9 @@ class Rates:
         return compute + writes
 
 
-# Updates timed per method: two of FGSF's scrub cycles (every 10), after one warm-up update.
-UPDATES = 20
+# Updates timed per method: blocks of two of FGSF's scrub cycles (every 10), the median block
+# kept, after warm-up updates (the first ones of a fresh agent cost more).
+WARMUP, BLOCK, BLOCKS = 10, 20, 5
 
 
 def _environment(cfg: TrainConfig) -> tuple[_Unit, Any]:
@@ -146,8 +152,9 @@ def _environment(cfg: TrainConfig) -> tuple[_Unit, Any]:
 
 
 def _update(cfg: TrainConfig, unit: _Unit, buffer: Any) -> float:
-    """One update of ``cfg``'s method, timed over :data:`UPDATES`: SAC's step with the Fisher
-    tapes the method asks for, then the method's own work after it."""
+    """One update of ``cfg``'s method, the median of :data:`BLOCKS` blocks of :data:`BLOCK`:
+    SAC's step with the Fisher tapes the method asks for, then the method's own work after
+    it."""
     import torch
 
     from fgsf.rl.sac import SAC
@@ -164,11 +171,76 @@ def _update(cfg: TrainConfig, unit: _Unit, buffer: Any) -> float:
         result = agent.update(batch, update_target=True, fisher=ask)
         method.after_update(agent, result, method.fisher(agent, result), i)
 
-    update(0)  # a warm-up at an index every periodic method acts on: first calls cost more
-    t0 = time.perf_counter()
-    for i in range(1, UPDATES + 1):
+    for i in range(WARMUP):  # from index 0, which every periodic method acts on
         update(i)
-    return (time.perf_counter() - t0) / UPDATES
+    blocks = []
+    for b in range(BLOCKS):
+        t0 = time.perf_counter()
+        for i in range(BLOCK):
+            update(WARMUP + b * BLOCK + i)
+        blocks.append((time.perf_counter() - t0) / BLOCK)
+    return float(np.median(blocks))
+
+
+def _sibling() -> None:
+    """A study's other worker while the dry-run times its parts: SAC updates of the
+    configuration on stdin's first line, one after another, until stdin closes (the dry-run
+    is done, or gone)."""
+    import torch
+
+    from fgsf.rl.sac import SAC
+
+    cfg = TrainConfig.from_json(sys.stdin.readline())
+    unit, buffer = _environment(cfg)
+    rng, device = np.random.default_rng(2), torch.device("cpu")
+    agent = SAC(unit.obs_dim, unit.act_dim, cfg.agent_config(), device)
+    done = threading.Event()
+    threading.Thread(target=lambda: (sys.stdin.read(), done.set()), daemon=True).start()
+    print("ready", flush=True)
+    while not done.is_set():
+        agent.update(buffer.sample(cfg.batch_size, rng, device), update_target=True)
+
+
+@contextlib.contextmanager
+def _beside(cfg: TrainConfig, workers: int) -> Iterator[list[subprocess.Popen[str]]]:
+    """While inside, ``workers − 1`` sibling processes (as many as the other cores allow) do
+    ``cfg``'s SAC updates; yields them."""
+    from fgsf.study.runner import usable_cpus
+
+    count = max(0, min(workers, usable_cpus() // max(1, cfg.torch_threads)) - 1)
+    threads = str(cfg.torch_threads)
+    env = {**os.environ, "OMP_NUM_THREADS": threads, "RAYON_NUM_THREADS": threads}
+    code = "from fgsf.study.estimate import _sibling; _sibling()"
+    siblings = [
+        subprocess.Popen(
+            [sys.executable, "-c", code],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            env=env,
+        )  # fmt: skip
+        for _ in range(count)
+    ]
+    try:
+        for s in siblings:
+            assert s.stdin is not None and s.stdout is not None
+            s.stdin.write(cfg.to_json().replace("\n", " ") + "\n")
+            s.stdin.flush()
+            if s.stdout.readline().strip() != "ready":
+                raise RuntimeError("the dry-run's sibling process did not start")
+        yield siblings
+    finally:
+        for s in siblings:
+            if s.stdin is not None:
+                s.stdin.close()
+        for s in siblings:
+            try:
+                s.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                s.kill()
+                s.wait()
+            if s.stdout is not None:
+                s.stdout.close()
 
 
 def _checkpoint_seconds(
@@ -185,9 +257,17 @@ def _checkpoint_seconds(
     return sum(min(s, cfg.buffer_size) for s in at) * transition_bytes / CHECKPOINT_BYTES_PER_S
 
 
-def rates(runs: list[Run]) -> dict[str, Rates]:
-    """Each run's :class:`Rates`, timed here: once per (task, network, batch, threads) and once
-    per method with its settings, shared by the runs that have them in common."""
+def rates(runs: list[Run], workers: int = 1) -> dict[str, Rates]:
+    """Each run's :class:`Rates`, timed here beside ``workers − 1`` siblings: once per (task,
+    network, batch, threads) and once per method with its settings, shared by the runs that
+    have them in common."""
+    if not runs:
+        return {}
+    with _beside(runs[0].config, workers):
+        return _timed(runs)
+
+
+def _timed(runs: list[Run]) -> dict[str, Rates]:
     units: dict[tuple[object, ...], tuple[_Unit, Any]] = {}
     updates: dict[tuple[object, ...], float] = {}
     out = {}
@@ -206,11 +286,11 @@ def rates(runs: list[Run]) -> dict[str, Rates]:
 
 def estimate(runs: list[Run], done_steps: dict[str, int], workers: int = 1) -> dict[str, Cost]:
     """Remaining time and peak memory of each run, from ``done_steps`` already trained, as it
-    runs among ``workers`` side by side (:data:`SIDE_BY_SIDE` from two on)."""
-    measured = rates(runs)
+    runs among ``workers`` side by side (timed so)."""
+    measured = rates(runs, workers)
     return {
         run.name: Cost(
-            measured[run.name].seconds(run.config, done_steps.get(run.name, 0), workers=workers),
+            measured[run.name].seconds(run.config, done_steps.get(run.name, 0)),
             PROCESS_BYTES
             + min(run.config.buffer_size, run.config.steps) * measured[run.name].transition_bytes,
         )
