@@ -168,7 +168,9 @@ def _update(cfg: TrainConfig, unit: _Unit, buffer: Any) -> float:
     def update(i: int) -> None:
         ask = method.wants_fisher(i)
         batch = buffer.sample(cfg.batch_size, rng, device)
-        result = agent.update(batch, update_target=True, fisher=ask)
+        result = agent.update(
+            batch, update_target=True, fisher=ask, step_norms=method.wants_step_norms
+        )  # as the training loop asks
         method.after_update(agent, result, method.fisher(agent, result), i)
 
     for i in range(WARMUP):  # from index 0, which every periodic method acts on
