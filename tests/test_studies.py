@@ -554,9 +554,11 @@ def test_the_estimate_times_each_part_beside_the_studys_other_workers() -> None:
     with est._beside(cfg, workers=2) as siblings:  # a second process doing SAC's updates
         assert len(siblings) == min(2, usable_cpus()) - 1
         for s in siblings:
+            # Working, not waiting: a sibling blocked on its stdin gains no CPU time; one doing
+            # updates gains about a core's share (0.1 s of 2 s leaves room for busy cores).
             before = _cpu_seconds(s.pid)
-            time.sleep(1.0)
-            assert _cpu_seconds(s.pid) - before > 0.5, "the sibling does no work"
+            time.sleep(2.0)
+            assert _cpu_seconds(s.pid) - before > 0.1, "the sibling does no work"
     assert all(s.returncode == 0 for s in siblings)  # each gone, cleanly, once timing is done
     with est._beside(cfg, workers=1) as alone:
         assert alone == []
