@@ -11,7 +11,8 @@ so the comparison holds for a part no one session can finish.
 
     python benches/estimate_check.py record thesis-1m --part 1 --workers 2 \\
         --out results/thesis-1m/estimate_part1.json
-    python benches/estimate_check.py compare results/thesis-1m/estimate_part1.json results/thesis-1m
+    python benches/estimate_check.py compare results/thesis-1m/estimate_part1.json \\
+        results/thesis-1m [--window 25000]
 """
 
 from __future__ import annotations
@@ -89,6 +90,18 @@ def compare(args: argparse.Namespace) -> None:
             f"{run.name:<36} {step:>9,} {measured / 3600:>10.2f} {estimated / 3600:>11.2f} "
             f"{estimated / measured:>8.2f} {(whole + writes) / 3600:>16.2f} {pace / 3600:>15.2f}"
         )
+        if args.window:  # where the pace changed: a session's other work on the cores, say
+            edges = [s for s in range(0, step + 1, args.window) if s in set(m["step"].astype(int))]
+            for a, b in zip(edges, edges[1:]):
+                spent = _time_at(m, b) - _time_at(m, a)
+                priced = r.seconds(run.config, a, b, checkpoints=False)
+                print(f"    {a:>9,} – {b:>9,}: est/meas {priced / spent:.2f}")
+
+
+def _time_at(m: dict, step: int) -> float:
+    """The run's ``time_total`` at the row of ``step`` (0 before its first row)."""
+    at = m["step"] == step
+    return float(m["time_total"][at][0]) if step and at.any() else 0.0
 
 
 def main() -> None:
@@ -103,6 +116,7 @@ def main() -> None:
     c = sub.add_parser("compare", help="price each run's progress with the kept rates")
     c.add_argument("rates", type=Path)
     c.add_argument("study_dir", type=Path)
+    c.add_argument("--window", type=int, help="also est/meas over each stretch of this many steps")
     c.set_defaults(run=compare)
     args = p.parse_args()
     args.run(args)
