@@ -197,7 +197,12 @@ def _sibling() -> None:
     rng, device = np.random.default_rng(2), torch.device("cpu")
     agent = SAC(unit.obs_dim, unit.act_dim, cfg.agent_config(), device)
     done = threading.Event()
-    threading.Thread(target=lambda: (sys.stdin.read(), done.set()), daemon=True).start()
+
+    def wait_for_eof() -> None:
+        sys.stdin.read()
+        done.set()
+
+    threading.Thread(target=wait_for_eof, daemon=True).start()
     print("ready", flush=True)
     while not done.is_set():
         agent.update(buffer.sample(cfg.batch_size, rng, device), update_target=True)
