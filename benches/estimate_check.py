@@ -45,13 +45,14 @@ def record(args: argparse.Namespace) -> None:
         raise SystemExit(f"{warning}: the rates would read high; not recorded")
     runs = _runs(args.study, args.part, Path("."), args.workers)
     kept = {name: dataclasses.asdict(r) for name, r in rates(runs, args.workers).items()}
+    cpu = provenance.collect()["cpu"]
     args.out.write_text(
         json.dumps(
             {
                 "study": args.study,
                 "part": args.part,
                 "workers": args.workers,
-                "cpu": provenance.collect()["cpu"],
+                "cpu": cpu,
                 "torch_threads": runs[0].config.torch_threads,
                 "load": load,
                 "taken": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
@@ -61,7 +62,7 @@ def record(args: argparse.Namespace) -> None:
         )
         + "\n"
     )
-    print(f"{args.out}: rates of {len(kept)} runs on {provenance.collect()['cpu']}")
+    print(f"{args.out}: rates of {len(kept)} runs on {cpu}")
 
 
 def compare(args: argparse.Namespace) -> None:
@@ -91,7 +92,8 @@ def compare(args: argparse.Namespace) -> None:
             f"{estimated / measured:>8.2f} {(whole + writes) / 3600:>16.2f} {pace / 3600:>15.2f}"
         )
         if args.window:  # where the pace changed: a session's other work on the cores, say
-            edges = [s for s in range(0, step + 1, args.window) if s in set(m["step"].astype(int))]
+            rows = set(m["step"].astype(int))
+            edges = [s for s in range(0, step + 1, args.window) if s in rows]
             for a, b in zip(edges, edges[1:]):
                 spent = _time_at(m, b) - _time_at(m, a)
                 priced = r.seconds(run.config, a, b, checkpoints=False)

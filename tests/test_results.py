@@ -196,6 +196,11 @@ def test_a_study_read_at_a_step_is_every_run_cut_there(tmp_path: Path) -> None:
             area_per_step(steps[steps <= 50_000], returns[steps <= 50_000])
         )
     assert not load_study_dir(study, at=70_000)[1].finished  # seed 1 has not
+    fresh = study / "runs/default/cheetah-run/sac/seed2"  # started, no metrics row yet
+    fresh.mkdir()
+    shutil.copy(study / "runs/default/cheetah-run/sac/seed0/config.json", fresh)
+    assert not load_study_dir(study, at=50_000)[2].finished
+    shutil.rmtree(fresh)
     with pytest.raises(ValueError, match=r"--at 200000 is not a step of .*seed0.*100,000 steps"):
         load_study_dir(study, at=200_000)
 

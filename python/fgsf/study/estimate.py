@@ -225,7 +225,7 @@ def _beside(cfg: TrainConfig, workers: int) -> Iterator[list[subprocess.Popen[st
             stdout=subprocess.PIPE,
             text=True,
             env=env,
-        )  # fmt: skip
+        )
         for _ in range(count)
     ]
     try:

@@ -96,7 +96,8 @@ def _cut(r: RunRecord, at: int, run_dir: Path) -> RunRecord:
     if not 0 < at <= r.config.steps:
         raise ValueError(f"--at {at} is not a step of {run_dir}, a run of {r.config.steps:,} steps")
     reached = r.last_step >= at
-    metrics = {k: v[r.metrics["step"] <= at] for k, v in r.metrics.items()}
+    steps = r.metrics.get("step")  # none in a run directory without a metrics row yet
+    metrics = {} if steps is None else {k: v[steps <= at] for k, v in r.metrics.items()}
     return dataclasses.replace(
         r, config=dataclasses.replace(r.config, steps=at), metrics=metrics, finished=reached
     )
@@ -160,11 +161,8 @@ def first_return(r: RunRecord) -> float:
 def first_above_first(r: RunRecord) -> float:
     """The first evaluation step whose return exceeds the run's first evaluation (a run in the
     collapse of an untrained quadruped never does: infinite); NaN without evaluations."""
-    steps, returns = eval_curve(r)
-    if not len(returns):
-        return math.nan
-    above = returns > returns[0]
-    return float(steps[np.argmax(above)]) if above.any() else math.inf
+    first = first_return(r)
+    return steps_to_return(r, np.nextafter(first, math.inf)) if math.isfinite(first) else first
 
 
 def curve_area(r: RunRecord) -> float:
