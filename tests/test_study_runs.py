@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -358,6 +359,34 @@ def test_interrupted_and_killed_study_completes_without_redoing_finished_runs(
     assert max(attempts.values()) >= 2  # some run was resumed ...
     logs = "".join(p.read_text() for p in (out / "logs").glob("*.log"))
     assert "--resume" in logs  # ... from its checkpoint
+
+
+def test_a_run_whose_checkpoints_are_gone_keeps_its_record_and_starts_again(
+    tmp_path: Path,
+) -> None:
+    """A study moved to another machine brings its run directories without their (ignored)
+    checkpoints: each unfinished run starts again from 0, and what it had logged is kept."""
+    toml = _toml(tmp_path / "t.toml", tasks=("cartpole-balance",), methods=("sac",), seeds=1)
+    out = tmp_path / "out"
+    assert _study(str(toml), "--out", str(out)).returncode == 0
+    run = out / "runs/default/cartpole-balance/sac/seed0"
+    before = _rows(run / "metrics.csv")
+    for lost in (1, 2):  # the second time, the first record stays where it is
+        shutil.rmtree(run / "checkpoints")
+        (run / "summary.json").unlink()  # an unfinished run has none
+        logged = (run / "metrics.csv").read_bytes()
+        again = _study(str(toml), "--out", str(out))
+        assert again.returncode == 0, again.stderr
+        where = f"lost/default/cartpole-balance/sac/seed0/{lost}"
+        assert f"logged {int(before[-1]['step']):,} steps but holds no checkpoint" in again.stderr
+        assert f"its record moved to {where}, starting again from step 0" in again.stderr
+        assert (out / where / "metrics.csv").read_bytes() == logged
+        log = (out / "logs/default__cartpole-balance__sac__seed0.log").read_text()
+        assert "--resume" not in log.split("\n== ")[-1]  # the last attempt started afresh
+        after = _rows(run / "metrics.csv")  # trained again from 0: the same run on this CPU
+        assert [{k: v for k, v in r.items() if not k.startswith("time")} for r in after] == [
+            {k: v for k, v in r.items() if not k.startswith("time")} for r in before
+        ]
 
 
 def test_a_failing_run_is_retried_reported_and_does_not_stop_the_others(tmp_path: Path) -> None:

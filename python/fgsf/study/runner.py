@@ -4,9 +4,12 @@ with ``--ensemble K``, runs that can share a batched model go in packs of up to 
 
 The run directory is the source of truth. Before anything starts, each run is inspected: done
 (``summary.json`` reached the study's steps), resumable (a checkpoint exists: ``--resume``),
-or new. A directory left without a checkpoint (killed in its first minutes) holds nothing
-that a fresh start would not rewrite identically, so it is cleared and started again. A
-directory whose configuration differs from the study's is an error before any run starts.
+or new. A directory left without a checkpoint is started again: where it logged nothing
+(killed in its first minutes) it is cleared, since a fresh start rewrites it identically;
+where it logged rows, its checkpoints were lost (the study moved to another machine, whose
+bits would differ anyway), and the directory is moved to ``STUDY/lost/RUN/N`` so that its
+record survives (:func:`clear`). A directory whose configuration differs from the study's is
+an error before any run starts.
 
 Each attempt appends its output to ``STUDY/logs/RUN.log``; a failed attempt is recorded in
 ``STUDY/failures.jsonl`` and retried (resuming where it can) up to ``retries`` times while
@@ -47,6 +50,7 @@ __all__ = [
     "runs_of",
     "RunState",
     "StudyInterrupted",
+    "clear",
     "execute",
     "inspect",
     "run_study",
@@ -182,6 +186,23 @@ def latest_step(run: Job) -> int:
         return 0
 
 
+def clear(run: Run, root: Path) -> Path | None:
+    """Make way for a fresh start of ``run``, which has no checkpoint. A directory that logged
+    no row is removed (a fresh start rewrites it); one that did is moved to the first free
+    ``root/lost/RUN/N`` and that path returned, so a run whose checkpoints stayed on another
+    machine keeps its record."""
+    if not run.dir.exists():
+        return None
+    if latest_step(run) == 0:
+        shutil.rmtree(run.dir)
+        return None
+    lost = root / "lost" / run.name
+    lost.mkdir(parents=True, exist_ok=True)
+    n = 1 + max((int(p.name) for p in lost.iterdir() if p.name.isdigit()), default=0)
+    shutil.move(run.dir, lost / str(n))
+    return lost / str(n)
+
+
 def _relative(config: TrainConfig, root: Path) -> TrainConfig:
     """``config`` with its ``out`` relative to the study directory, where its process works."""
     return dataclasses.replace(config, out=os.path.relpath(config.out, root))
@@ -197,8 +218,7 @@ def _command(job: Job, root: Path, log: Path) -> list[str]:
     if state.status == "resumable":
         where = os.path.relpath(run.dir, root)
         return [*base, "--resume", where, "--steps", str(run.config.steps)]
-    if run.dir.exists():
-        shutil.rmtree(run.dir)  # no checkpoint: nothing a fresh start would not rewrite
+    clear(run, root)
     return [*base, *to_flags(_relative(run.config, root))]
 
 
@@ -208,8 +228,8 @@ def _ensemble_command(job: Pack, root: Path, log: Path) -> list[str]:
     states = {r.name: inspect(r).status for r in job.members}
     members = [r for r in job.members if states[r.name] != "done"]
     for run in members:
-        if states[run.name] == "new" and run.dir.exists():
-            shutil.rmtree(run.dir)  # no checkpoint: nothing a fresh start would not rewrite
+        if states[run.name] == "new":
+            clear(run, root)
     listing = log.with_suffix(".members.json")
     # Whole configs, ``out`` too: a run's config.json leaves it out, a listing says where to train.
     configs = [dataclasses.asdict(_relative(r.config, root)) for r in members]
@@ -449,6 +469,15 @@ def run_study(
         desc="study",
     )
     say = on_event or (lambda msg: tqdm.write(msg, file=sys.stderr))
+    for member in (r for job in todo for r in runs_of(job) if inspect(r).status == "new"):
+        logged = latest_step(member)
+        moved = clear(member, root)
+        if moved is not None:
+            say(
+                f"lost    {member.name}: logged {logged:,} steps but holds no checkpoint (another "
+                f"machine's?); its record moved to {os.path.relpath(moved, root)}, "
+                "starting again from step 0"
+            )
     previous = signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
 
     def show() -> None:
