@@ -24,6 +24,8 @@ import os
 import time
 from pathlib import Path
 
+import numpy as np
+
 from fgsf.rl import layout, provenance
 from fgsf.rl.metrics import read_metrics, training_rows
 from fgsf.study.estimate import Rates, busy, rates
@@ -94,10 +96,18 @@ def compare(args: argparse.Namespace) -> None:
         if args.window:  # where the pace changed: a session's other work on the cores, say
             rows = set(m["step"].astype(int))
             edges = [s for s in range(0, step + 1, args.window) if s in rows]
+            learning = []  # the stretches that update: what a session's other work slows most
             for a, b in zip(edges, edges[1:]):
                 spent = _time_at(m, b) - _time_at(m, a)
-                priced = r.seconds(run.config, a, b, checkpoints=False)
-                print(f"    {a:>9,} – {b:>9,}: est/meas {priced / spent:.2f}")
+                ratio = r.seconds(run.config, a, b, checkpoints=False) / spent
+                print(f"    {a:>9,} – {b:>9,}: est/meas {ratio:.2f}")
+                if a >= run.config.learning_starts:
+                    learning.append(ratio)
+            if learning:  # the best stretch is the nearest to idle cores the run had
+                print(
+                    f"    stretches from learning on: median {np.median(learning):.2f}, "
+                    f"best {max(learning):.2f}"
+                )
 
 
 def _time_at(m: dict, step: int) -> float:
