@@ -25,6 +25,7 @@ from fgsf.study.results import (
     final_return,
     first_above_first,
     load_study_dir,
+    moved_energy,
     reset_drops,
     reset_steps,
     steps_to_fraction,
@@ -217,3 +218,55 @@ def test_fgsf_report_at_a_step_writes_its_own_report_beside_the_full_one(tmp_pat
     for bad in ("0", "1.5", "nan", "x"):
         refused = run_cli("report", str(study), "--at", bad)
         assert refused.returncode == 2 and "a step is a whole number" in refused.stderr
+
+
+def test_the_energy_a_method_moved_is_each_rows_doses_times_its_squared_norm() -> None:
+    cfg = TrainConfig(method="fgsf")
+    nan = math.nan
+    metrics = {
+        "step": np.arange(1, 5) * 1000,
+        "dose_total_critic": np.array([nan, 0.1, 0.3, 0.3]),  # none before learning starts
+        "weight_norm_critic": np.array([1.0, 2.0, 3.0, 4.0]),
+        "dose_total_actor": np.array([nan, nan, nan, nan]),  # a network never scrubbed
+        "weight_norm_actor": np.ones(4),
+    }
+    run = RunRecord("default", cfg, metrics, True)
+    assert moved_energy(run, "critic") == pytest.approx(0.1 * 2.0**2 + 0.2 * 3.0**2)
+    assert math.isnan(moved_energy(run, "actor"))
+    assert math.isnan(
+        moved_energy(RunRecord("default", cfg, {"step": metrics["step"]}, True), "actor")
+    )
+
+
+def test_the_report_reads_the_noise_the_weights_keep_against_the_references_norm(
+    tmp_path: Path,
+) -> None:
+    """On copies of committed runs (thesis-clip, seed 0 of SAC and of FGSF): the share kept is
+    (‖θ‖² − SAC's ‖θ‖²) / Σ‖Δθ‖², from each run's own last row; SAC, which adds no noise, has
+    no row in the table."""
+    study = tmp_path / "study"
+    for method in ("sac", "fgsf"):
+        rel = Path("runs/default/cheetah-run") / method / "seed0"
+        shutil.copytree(CLIP / rel, study / rel, ignore=shutil.ignore_patterns("checkpoints"))
+    done = run_cli("report", str(study))
+    assert done.returncode == 0, done.stderr
+    rows = {g["method"]: g for g in json.loads((study / "report.json").read_text())["groups"]}
+    sac, fgsf = (load_study_dir(study)[i] for i in (1, 0))
+    assert (sac.config.method, fgsf.config.method) == ("sac", "fgsf")
+    for net in ("critic", "actor"):
+        norm_sq = {
+            m: float(r.metrics[f"weight_norm_{net}"][-1]) ** 2
+            for m, r in (("sac", sac), ("fgsf", fgsf))
+        }
+        w = rows["fgsf"]["weights"][net]
+        assert w["moved"]["mean"] == pytest.approx(moved_energy(fgsf, net))
+        assert w["kept"]["mean"] == pytest.approx(
+            (norm_sq["fgsf"] - norm_sq["sac"]) / moved_energy(fgsf, net)
+        )
+        assert rows["sac"]["weights"][net]["moved"]["n"] == 0
+    text = (study / "report.md").read_text()
+    assert (
+        "## The noise the weights keep" in text
+        and "| default | cheetah-run | sac |"
+        not in (text.split("## The noise the weights keep")[1].split("##")[0])
+    )

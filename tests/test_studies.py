@@ -135,10 +135,15 @@ def test_the_headline_studies_keep_the_thesis_protocol_at_its_own_scale(tmp_path
         assert (c.eval_every, c.eval_episodes, c.log_std) == (10**4, 10, "clip")
         if c.method == "reset":  # the thesis's: five segments
             assert c.reset_every == 2 * 10**5
-    parts = [sorted(r.name for r in runs if study.part_of(r) == n) for n in (1, 2, 3, 4, 5)]
-    assert [len(p) for p in parts] == [2, 2, 2, 4, 0]
+    parts = [sorted(r.name for r in runs if study.part_of(r) == n) for n in range(1, 7)]
+    assert [len(p) for p in parts] == [2, 2, 2, 4, 3, 0]
     assert parts[0] == ["default/quadruped-walk/fgsf/seed0", "default/quadruped-walk/sac/seed0"]
     assert [r.config.seed for r in runs if r.variant == "scrub=critic"] == [0]
+    shrink = [r.config for r in runs if study.part_of(r) == 5]
+    assert {(c.method, c.options["scrub_shrink"], c.seed) for c in shrink} == {
+        ("fgsf", True, s) for s in (0, 1, 2)
+    }
+    assert not any(r.config.options.get("scrub_shrink") for r in runs if study.part_of(r) < 5)
     clip = BUILTIN["thesis-clip"].runs(tmp_path)
     assert {(r.config.method, r.config.log_std) for r in clip} == {
         ("sac", "clip"),
@@ -185,7 +190,7 @@ def test_builtin_studies_expand_to_the_thesis_grids(tmp_path: Path) -> None:
         # head on cheetah-run) × 3 seeds
         "thesis": 42,
         "thesis-clip": 15,  # (SAC, FGSF, matched Gaussian) × 5 seeds on cheetah-run
-        "thesis-1m": 10,  # (SAC, FGSF, reset) × 3 seeds + FGSF on the critic only, seed 0
+        "thesis-1m": 13,  # (SAC, FGSF, reset, FGSF with shrink) × 3 seeds + critic only, seed 0
     }
     assert len(set(ELEVEN_TASKS)) == 11 and len({t.split("-")[0] for t in ELEVEN_TASKS}) == 11
     lam = BUILTIN["lambda"].runs(tmp_path)

@@ -204,8 +204,10 @@ def _sibling() -> None:
 
     threading.Thread(target=wait_for_eof, daemon=True).start()
     print("ready", flush=True)
-    while not done.is_set():
-        agent.update(buffer.sample(cfg.batch_size, rng, device), update_target=True)
+    while not done.is_set():  # a SAC worker's update: no step norms (no method asks for them)
+        agent.update(
+            buffer.sample(cfg.batch_size, rng, device), update_target=True, step_norms=False
+        )
 
 
 @contextlib.contextmanager

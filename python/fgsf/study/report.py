@@ -35,6 +35,10 @@ Written as ``report.md`` (for reading) and ``report.json`` (the same numbers, fo
   weights last built, gradient norm;
 - the dose (:mod:`fgsf.rl.dose`): per network, each run's mean dose per application and its
   number of applications, mean ± std over seeds, beside the curve area's IQM;
+- the noise the weights keep, for the methods that add noise: per network, ‖θ‖ at the end
+  beside the reference's, the Σ‖Δθ‖² the scrubs moved the weights in all
+  (:func:`fgsf.study.results.moved_energy`), and the share of it still in ‖θ‖²: (‖θ‖² − the
+  reference's mean ‖θ‖²) / Σ‖Δθ‖², per run (1: training undid none of it);
 - each task's observation and action dimensions (thesis Table 4.1), from dm-control;
 - the scrub diagnostics of the methods that add noise: per network, the mean fraction of
   weights at the law's bound, the median p90/p10 spread of the noise std, and the noise energy
@@ -81,6 +85,7 @@ from fgsf.study.results import (
     group_runs,
     last_value,
     load_study_dir,
+    moved_energy,
     reset_drops,
     steps_to_fraction,
     steps_to_return,
@@ -157,6 +162,27 @@ def _sac_level(groups: dict[Group, list[RunRecord]], rows: list[dict[str, Any]])
         row["sac_level"] = {"target": target, "steps": _stats(steps), "of": len(runs)}
 
 
+def _kept(groups: dict[Group, list[RunRecord]], rows: list[dict[str, Any]], ref: str) -> None:
+    """Each row's ``weights`` as stats: ‖θ‖ of its runs and of its reference's
+    (:func:`_reference_of`), Σ‖Δθ‖², and per run the share of it ‖θ‖² kept over the
+    reference's mean ‖θ‖² (NaN without a reference or without applications)."""
+    norm_sq = {
+        g: {net: _mean(w["norm_sq"]) for net, w in row["weights"].items()}
+        for g, row in zip(groups, rows, strict=True)
+    }
+    for g, row in zip(groups, rows, strict=True):
+        other = _reference_of(g, groups, ref)
+        for net, w in row["weights"].items():
+            base = norm_sq[other][net] if other else math.nan
+            kept = [(n - base) / m if m > 0 else math.nan for n, m in zip(w["norm_sq"], w["moved"])]
+            row["weights"][net] = {
+                "norm": _stats([math.sqrt(n) for n in w["norm_sq"]]),
+                "reference_norm": math.sqrt(base) if base >= 0 else math.nan,
+                "moved": _stats(w["moved"]),
+                "kept": _stats(kept),
+            }
+
+
 def _dimensions(tasks: list[str]) -> dict[str, dict[str, int]]:
     """Each task's observation and action sizes, from dm-control (thesis Table 4.1)."""
     from fgsf.rl.envs import DMCEnv
@@ -173,6 +199,8 @@ def build_report(root: Path, at: int | None = None) -> dict[str, Any]:
     every run as it stood at that step (:func:`fgsf.study.results.load_study_dir`)."""
     records = load_study_dir(root, at)
     groups = group_runs(records)
+    study_json = root / "study.json"
+    study = json.loads(study_json.read_text()) if study_json.exists() else {"name": root.name}
     rows: list[dict[str, Any]] = []
     for g, runs in groups.items():
         phases = [segment_phases(r.metrics, r.config.learning_starts) for r in runs]
@@ -255,6 +283,13 @@ def build_report(root: Path, at: int | None = None) -> dict[str, Any]:
                     }
                     for net in NETWORKS
                 },
+                "weights": {
+                    net: {
+                        "norm_sq": [last_value(r, f"weight_norm_{net}") ** 2 for r in runs],
+                        "moved": [moved_energy(r, net) for r in runs],
+                    }
+                    for net in NETWORKS
+                },
                 "time_total": _stats([float(r.metrics["time_total"][-1]) for r in runs]),
                 "time_update": _stats(update_time),
                 "time_fisher_scrub": _stats(
@@ -266,6 +301,7 @@ def build_report(root: Path, at: int | None = None) -> dict[str, Any]:
             }
         )
     _sac_level(groups, rows)
+    _kept(groups, rows, _reference_and_claims(study)[0])
     for measure, ratio_name in (
         ("time_total", "time_vs_sac"),
         ("time_update", "update_time_vs_sac"),
@@ -274,8 +310,6 @@ def build_report(root: Path, at: int | None = None) -> dict[str, Any]:
         for r in rows:
             base = sac.get((r["variant"], r["task"]), math.nan)
             r[ratio_name] = r[measure]["mean"] / base if base else math.nan
-    study_json = root / "study.json"
-    study = json.loads(study_json.read_text()) if study_json.exists() else {"name": root.name}
     tasks = sorted({g.task for g in groups} | {r.config.task for r in records})
     report = {
         "study": study,
@@ -445,8 +479,8 @@ def _sci(s: dict[str, float]) -> str:
     return "–" if not s["n"] else f"{s['mean']:.3g} ± {s['std']:.2g}"
 
 
-def _ratio(x: float) -> str:
-    return "–" if math.isnan(x) else f"{x:.3f}"
+def _ratio(x: float, digits: int = 3) -> str:
+    return "–" if math.isnan(x) else f"{x:.{digits}f}"
 
 
 def _percent(s: dict[str, float]) -> dict[str, float]:
@@ -795,6 +829,33 @@ def render(report: dict[str, Any]) -> str:
                 for r in noisy
                 for net in ("critic", "actor")
                 if r["scrub"][net]["capped"]["n"]
+            ],
+        )
+        out += [
+            "## The noise the weights keep",
+            "",
+            "Noise that training does not undo stays in the weights: per network, ‖θ‖ at the "
+            "last row (mean ± std over seeds) beside the reference's mean, the squared distance "
+            "the method's scrubs moved the weights in all (Σ‖Δθ‖², from each row's doses and "
+            "‖θ‖), and the share of it still in ‖θ‖², (‖θ‖² − the reference's mean ‖θ‖²) / "
+            "Σ‖Δθ‖² per run: about 1 where none of the noise was undone, 0 where all of it "
+            "was (mean ± std, and min–max).",
+            "",
+        ]
+        out += _table(
+            [*lead, "network", "‖θ‖", "reference's ‖θ‖", "Σ‖Δθ‖²", "kept"],
+            [
+                key(r)
+                + [
+                    net,
+                    _pm(r["weights"][net]["norm"], 1, spread=False),
+                    _ratio(r["weights"][net]["reference_norm"], 1),
+                    _sci(r["weights"][net]["moved"]),
+                    _pm(r["weights"][net]["kept"], 2),
+                ]
+                for r in noisy
+                for net in ("critic", "actor")
+                if r["weights"][net]["moved"]["n"]
             ],
         )
     out += [

@@ -34,6 +34,7 @@ __all__ = [
     "group_runs",
     "last_value",
     "load_study_dir",
+    "moved_energy",
     "reset_drops",
     "reset_steps",
     "steps_to_fraction",
@@ -223,6 +224,21 @@ def dose_per_application(r: RunRecord, net: str) -> tuple[float, int]:
     if total is None or applied is None or not len(applied) or not applied[-1] > 0:
         return math.nan, 0
     return float(total[-1] / applied[-1]), int(applied[-1])
+
+
+def moved_energy(r: RunRecord, net: str) -> float:
+    """Σ‖Δθ‖² over every application of the run's method to network ``net``: each metrics
+    row's doses (relative to ‖θ‖², :mod:`fgsf.rl.dose`) times its ‖θ‖², the norm of the
+    row's end standing in for those its applications started from (a row's hundred scrubs
+    move ‖θ‖ by a fraction of a percent); NaN without any application."""
+    total, norm = r.metrics.get(f"dose_total_{net}"), r.metrics.get(f"weight_norm_{net}")
+    if total is None or norm is None:
+        return math.nan
+    ok = np.isfinite(total) & np.isfinite(norm)
+    total, norm = total[ok], norm[ok]
+    if not total.size or not total[-1] > 0:
+        return math.nan
+    return float(np.sum(np.diff(total, prepend=0.0) * norm**2))
 
 
 def last_value(r: RunRecord, column: str) -> float:

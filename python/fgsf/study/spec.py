@@ -473,7 +473,11 @@ def _thesis_parts() -> tuple[tuple[str, ...], ...]:
 # checkpoint every 2.5×10^4 steps (at most about 10 minutes of a run on an AMD EPYC, under 3%
 # of one on the Intel Xeon: benches/bench_checkpoint.py), in parts
 # of two runs side by side: SAC and FGSF seed by seed, then the resets with FGSF on the critic
-# only, seed 0, in the spare worker. results/thesis-1m/README.md says what each part decides.
+# only, seed 0, in the spare worker; then FGSF with --scrub-shrink, seeds 0-2 (added after
+# part 1 started, before any of its runs: the thesis's FGSF keeps every scrub's noise, its
+# excess ‖θ‖² over SAC's 0.75-1.14 of the energy it injected in all 12 runs of results/thesis
+# and thesis-clip, and shrink makes each scrub replace weight energy instead).
+# results/thesis-1m/README.md says what each part decides.
 CLIP_HEAD = {"log_std": "clip"}
 THESIS_CLIP_TASK = THESIS_TASKS[1]
 THESIS_1M_STEPS = 1_000_000
@@ -481,10 +485,13 @@ THESIS_1M_PROTOCOL = {**CLIP_HEAD, "reset_every": 200_000, "eval_every": 10_000,
                       "eval_episodes": 10, "checkpoint_every": 25_000}  # fmt: skip
 
 
+SHRINK_ARM = "scrub_shrink=true"
+
+
 def _thesis_1m_parts() -> tuple[tuple[str, ...], ...]:
     q = THESIS_QUADRUPED
     seeds = tuple((f"default/{q}/sac/seed{s}", f"default/{q}/fgsf/seed{s}") for s in range(3))
-    return (*seeds, (f"default/{q}/reset/*", f"scrub=critic/{q}/*"))
+    return (*seeds, (f"default/{q}/reset/*", f"scrub=critic/{q}/*"), (f"{SHRINK_ARM}/{q}/*",))
 
 
 BUILTIN: dict[str, Study] = {
@@ -607,13 +614,17 @@ BUILTIN: dict[str, Study] = {
         seeds=(0, 1, 2),
         steps=THESIS_1M_STEPS,
         overrides=THESIS_1M_PROTOCOL,
-        arms=(Arm("scrub=critic", ("fgsf",), {"scrub": "critic"}, seeds=(0,)),),
+        arms=(
+            Arm("scrub=critic", ("fgsf",), {"scrub": "critic"}, seeds=(0,)),
+            Arm(SHRINK_ARM, ("fgsf",), {"scrub_shrink": True}),
+        ),
         parts=_thesis_1m_parts(),
         # §5.1.1: FGSF 850 ± 30, reset 780 ± 35, SAC 650 ± 25
         claims={"default/fgsf/final_return": 200.0, "default/reset/final_return": 130.0},
         description="§5.1 at the thesis's scale: SAC, FGSF and a reset every 2×10^5 steps "
         "on quadruped-walk for 10^6 steps, 3 seeds, the default SAC; FGSF on the critic only "
-        "(seed 0) fills the last part's spare worker; in four parts",
+        "(seed 0) fills the fourth part's spare worker; FGSF with --scrub-shrink, 3 seeds, "
+        "in a fifth; in five parts",
     ),
     "high-rr": Study(
         "high-rr",
