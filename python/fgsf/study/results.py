@@ -229,9 +229,10 @@ def dose_per_application(r: RunRecord, net: str) -> tuple[float, int]:
 def moved_energy(r: RunRecord, net: str) -> float:
     """Σ‖Δθ‖² over every application of the run's method to network ``net``: each metrics
     row's doses (relative to ‖θ‖², :mod:`fgsf.rl.dose`) times its ‖θ‖², the norm at the
-    row's end standing in for those its applications started from. Close for methods that
-    move the weights a little at a time (FGSF's hundred scrubs between two rows move ‖θ‖ by
-    well under 1%), not for a reset's jump; NaN without any application."""
+    row's end standing in for those its applications started from. Close where ‖θ‖ moves
+    little from row to row (FGSF's critic on quadruped-walk: up to 28% a row over the 7,000
+    steps after learning starts, where the noise's share is small, then under 3%, and under
+    1% after 10⁵ steps), not across a reset's jump; NaN without any application."""
     total, norm = r.metrics.get(f"dose_total_{net}"), r.metrics.get(f"weight_norm_{net}")
     if total is None or norm is None:
         return math.nan
