@@ -220,6 +220,64 @@ def test_fgsf_report_at_a_step_writes_its_own_report_beside_the_full_one(tmp_pat
         assert refused.returncode == 2 and "a step is a whole number" in refused.stderr
 
 
+def _lose(study: Path, seed: int, n: int, up_to: int) -> Path:
+    """results/thesis-clip's SAC seed ``seed`` up to step ``up_to``, kept as the study's lost
+    record ``n`` of that run (as fgsf.study.runner.clear leaves one: no summary, no checkpoint)."""
+    rel = Path("default/cheetah-run/sac") / f"seed{seed}"
+    record = study / "lost" / rel / str(n)
+    shutil.copytree(CLIP / "runs" / rel, record, ignore=shutil.ignore_patterns("checkpoints"))
+    lines = (record / "metrics.csv").read_text().splitlines(keepends=True)
+    (record / "metrics.csv").write_text(
+        "".join([lines[0], *(x for x in lines[1:] if int(x.split(",")[0]) <= up_to)])
+    )
+    (record / "summary.json").unlink()
+    return record
+
+
+def test_a_study_read_at_a_step_with_lost_records_reads_the_newest_that_reached_it(
+    tmp_path: Path,
+) -> None:
+    study = _clip_study(tmp_path)  # seed 0 finished; seed 1 in progress at 60,000
+    older, newer = _lose(study, 1, 1, 90_000), _lose(study, 1, 2, 70_000)
+    only = _lose(study, 2, 1, 80_000)  # a run the study holds no directory of any more
+
+    def read(at: int) -> dict[int, RunRecord]:
+        return {r.config.seed: r for r in load_study_dir(study, at=at, lost=True)}
+
+    at = read(80_000)
+    assert [at[s].lost for s in (0, 1, 2)] == [None, older, only]
+    assert all(r.finished and r.last_step == 80_000 for r in at.values())
+    whole = next(r for r in load_study_dir(CLIP) if (r.config.method, r.config.seed) == ("sac", 1))
+    steps, returns = eval_curve(whole)
+    assert final_return(at[1]) == returns[steps == 80_000][0]
+    assert at[1].variant == "default" and at[1].config.steps == 80_000
+    assert read(65_000)[1].lost == newer  # both reached it: the newest
+    late = read(95_000)  # no record of seeds 1 and 2 reached it
+    assert (late[1].lost, late[1].finished, late[1].last_step) == (None, False, 60_000)
+    assert (late[2].lost, late[2].finished, late[2].last_step) == (only, False, 80_000)
+    assert sorted(r.config.seed for r in load_study_dir(study, at=80_000)) == [0, 1]
+    with pytest.raises(ValueError, match="a lost record is a run that did not finish"):
+        load_study_dir(study, lost=True)
+
+
+def test_fgsf_report_and_plot_with_lost_write_beside_the_lost_records(tmp_path: Path) -> None:
+    study = _clip_study(tmp_path)
+    _lose(study, 1, 1, 90_000)
+    done = run_cli("report", str(study), "--at", "8e4", "--lost")
+    assert done.returncode == 0, done.stderr
+    text = (study / "lost/report_at_80000.md").read_text()
+    assert "2 finished runs; 0 in progress" in text
+    assert "default/cheetah-run/sac/seed1 from `lost/default/cheetah-run/sac/seed1/1`" in text
+    report = json.loads((study / "lost/report_at_80000.json").read_text())
+    assert [p["record"] for p in report["lost"]] == ["lost/default/cheetah-run/sac/seed1/1"]
+    assert not (study / "report_at_80000.md").exists()
+    refused = run_cli("report", str(study), "--lost")
+    assert refused.returncode == 2 and "read it at a step (--at)" in refused.stderr
+    drawn = run_cli("plot", str(study), "--at", "8e4", "--lost")
+    assert drawn.returncode == 0, drawn.stderr
+    assert (study / "lost/figures_at_80000/learning_curves.png").stat().st_size > 0
+
+
 def test_the_energy_a_method_moved_is_each_rows_doses_times_its_squared_norm() -> None:
     cfg = TrainConfig(method="fgsf")
     nan = math.nan

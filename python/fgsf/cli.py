@@ -407,6 +407,7 @@ def _results_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         help="read every run as it stood at this step (runs that reached it count as finished), "
         "into report_at_STEP.md and .json beside the full report",
     )
+    _lost_argument(p, "into STUDY_DIR/lost/report_at_STEP.md")
     p.set_defaults(run=_report)
     p = sub.add_parser(
         "plot",
@@ -415,8 +416,27 @@ def _results_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "STUDY_DIR/figures (or --out).",
     )
     p.add_argument("study_dir", type=Path, metavar="STUDY_DIR")
-    p.add_argument("--out", type=Path, help="folder for the figures (default: STUDY_DIR/figures)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        help="folder for the figures (default: STUDY_DIR/figures; with --at, figures_at_STEP; "
+        "with --lost, under STUDY_DIR/lost)",
+    )
+    p.add_argument(
+        "--at", type=_step, metavar="STEP", help="draw every run as it stood at this step"
+    )
+    _lost_argument(p, "")
     p.set_defaults(run=_plot)
+
+
+def _lost_argument(p: argparse.ArgumentParser, where: str) -> None:
+    p.add_argument(
+        "--lost",
+        action="store_true",
+        help="with --at: a run that has not reached STEP is read from the newest record of it "
+        "under STUDY_DIR/lost that has (what it logged before its checkpoints stayed on "
+        "another machine)" + (f", {where}" if where else ""),
+    )
 
 
 def _step(text: str) -> int:
@@ -434,7 +454,7 @@ def _report(args: argparse.Namespace) -> int:
     from fgsf.study.report import write_report
 
     try:
-        print(write_report(args.study_dir, args.at))
+        print(write_report(args.study_dir, args.at, lost=args.lost))
     except ValueError as e:
         print(f"fgsf report: error: {e}", file=sys.stderr)
         return 2
@@ -443,9 +463,12 @@ def _report(args: argparse.Namespace) -> int:
 
 def _plot(args: argparse.Namespace) -> int:
     from fgsf.study.plots import write_figures
+    from fgsf.study.results import LOST
 
     try:
-        for path in write_figures(args.study_dir, args.out or args.study_dir / "figures"):
+        name = "figures" if args.at is None else f"figures_at_{args.at}"
+        default = args.study_dir / LOST / name if args.lost else args.study_dir / name
+        for path in write_figures(args.study_dir, args.out or default, args.at, lost=args.lost):
             print(path)
     except ValueError as e:
         print(f"fgsf plot: error: {e}", file=sys.stderr)

@@ -1248,17 +1248,21 @@ def _dose_figure(
 # ---------------------------------------------------------------------------------------------
 
 
-def write_figures(root: Path, out: Path) -> list[Path]:
+def write_figures(
+    root: Path, out: Path, at: int | None = None, *, lost: bool = False
+) -> list[Path]:
     """Every figure of :data:`FIGURES` (and its ``_by_arm`` small multiples where a task has
     more than :data:`MAX_ARMS` arms), the phase figure, the plasticity figures and the dose
-    figure for the study in ``root``, into ``out``; their paths."""
+    figure for the study in ``root``, into ``out``; their paths. ``at`` and ``lost`` read the
+    runs as :func:`fgsf.study.results.load_study_dir` does."""
     import matplotlib
 
     matplotlib.use("Agg")
 
-    groups = group_runs(load_study_dir(root))
+    groups = group_runs(load_study_dir(root, at, lost=lost))
     if not groups:
-        raise ValueError(f"{root}: no finished runs yet; nothing to plot")
+        where = "" if at is None else f" at step {at:,}"
+        raise ValueError(f"{root}: no finished runs{where} yet; nothing to plot")
     study_path = root / "study.json"
     study = (
         json.loads(study_path.read_text()).get("name", root.name)
@@ -1272,6 +1276,7 @@ def write_figures(root: Path, out: Path) -> list[Path]:
     for fig in FIGURES:
         thesis = THESIS.get(study, {}).get(fig.name)
         title = f"{fig.title}: study {study}" + (f" (cf. thesis Fig. {thesis})" if thesis else "")
+        title += "" if at is None else f", at step {at:,}"
         curves = _curves(groups, fig)
         written += _save(_curve_plot(groups, tasks, variants, fig, title, curves), out, fig.name)
         written += _by_arm_figure(groups, tasks, variants, fig, title, out, curves)

@@ -73,6 +73,7 @@ from fgsf.study.intervals import (
     verdict,
 )
 from fgsf.study.results import (
+    LOST,
     Group,
     RunRecord,
     as_float,
@@ -194,10 +195,11 @@ def _dimensions(tasks: list[str]) -> dict[str, dict[str, int]]:
     return out
 
 
-def build_report(root: Path, at: int | None = None) -> dict[str, Any]:
+def build_report(root: Path, at: int | None = None, *, lost: bool = False) -> dict[str, Any]:
     """Every number of the report, from the run directories under ``root``; with ``at``, of
-    every run as it stood at that step (:func:`fgsf.study.results.load_study_dir`)."""
-    records = load_study_dir(root, at)
+    every run as it stood at that step, and with ``lost`` also of the records the study kept
+    of runs whose checkpoints were left behind (:func:`fgsf.study.results.load_study_dir`)."""
+    records = load_study_dir(root, at, lost=lost)
     groups = group_runs(records)
     study_json = root / "study.json"
     study = json.loads(study_json.read_text()) if study_json.exists() else {"name": root.name}
@@ -324,6 +326,11 @@ def build_report(root: Path, at: int | None = None) -> dict[str, Any]:
             if not r.finished
         ],
         "finished_runs": sum(len(v) for v in groups.values()),
+        "lost": [
+            {"run": _name(r), "record": r.lost.relative_to(root).as_posix()}
+            for r in records
+            if r.lost is not None
+        ],
     }
     if any(r.provenance for r in records):  # a study of runs before provenance: as it was
         report["provenance"] = _provenance(records)
@@ -539,6 +546,15 @@ def render(report: dict[str, Any]) -> str:
         out += [
             f"Every run as it stood at step {at:,} (`fgsf report --at {at}`): its rows up to it, "
             "read as a run of that many steps; a run counts as finished once it has reached it.",
+            "",
+        ]
+    if report.get("lost"):
+        out += [
+            f"{len(report['lost'])} of them read from the records the study keeps in `lost/` "
+            "(`fgsf report --lost`): what a run logged before its checkpoints stayed on a machine "
+            "the study left, as far as it got, cut at this step like any run; "
+            + "; ".join(f"{p['run']} from `{p['record']}`" for p in report["lost"])
+            + ".",
             "",
         ]
     made = report.get("provenance")
@@ -924,12 +940,14 @@ def render(report: dict[str, Any]) -> str:
     return "\n".join(out)
 
 
-def write_report(root: Path, at: int | None = None) -> Path:
+def write_report(root: Path, at: int | None = None, *, lost: bool = False) -> Path:
     """Writes ``report.md`` and ``report.json`` into ``root`` (with ``at``, ``report_at_N.md``
-    and ``.json``, beside the full report); returns the Markdown path."""
-    report = build_report(root, at)
+    and ``.json``, beside the full report; with ``lost`` too, into ``root/lost``, beside the
+    records it read); returns the Markdown path."""
+    report = build_report(root, at, lost=lost)
     name = "report" if at is None else f"report_at_{at}"
-    (root / f"{name}.json").write_text(json.dumps(_strict(report), indent=1, allow_nan=False))
-    path = root / f"{name}.md"
+    folder = root / LOST if lost else root
+    (folder / f"{name}.json").write_text(json.dumps(_strict(report), indent=1, allow_nan=False))
+    path = folder / f"{name}.md"
     path.write_text(render(report))
     return path

@@ -22,6 +22,7 @@ from fgsf.rl.metrics import read_metrics, training_rows
 from fgsf.study.spec import RUNS
 
 __all__ = [
+    "LOST",
     "Group",
     "RunRecord",
     "area_per_step",
@@ -50,6 +51,7 @@ class RunRecord:
     metrics: dict[str, np.ndarray]
     finished: bool
     provenance: list[dict[str, Any]] = field(default_factory=list)  # fgsf.rl.provenance
+    lost: Path | None = None  # the record under STUDY/lost it was read from, if it was
 
     @property
     def last_step(self) -> int:
@@ -68,28 +70,62 @@ class Group:
         return self.method if variants <= 1 else f"{self.method}, {self.variant}"
 
 
-def load_study_dir(root: Path, at: int | None = None) -> list[RunRecord]:
+LOST = "lost"  # where fgsf.study.runner.clear keeps a run's record when its checkpoints are gone
+
+
+def load_study_dir(root: Path, at: int | None = None, *, lost: bool = False) -> list[RunRecord]:
     """Every run directory under ``root/runs``, cut at step ``at`` when given (a run that has not
-    reached it is in progress); ``ValueError`` when there is none, or when ``at`` is not a step
-    every run has (positive and at most its configured steps)."""
+    reached it is in progress). With ``lost`` (only with ``at``), a run that has not reached
+    ``at`` is read from the newest of its records under ``root/lost`` that has, and a run
+    known only there is read too: a lost record is what its run logged before its checkpoints
+    were left behind, so it holds that run's rows as far as they go. ``ValueError`` when there
+    is no run, when ``at`` is not a step every run has (positive and at most its configured
+    steps), or when ``lost`` comes without ``at``."""
+    if lost and at is None:
+        raise ValueError("a lost record is a run that did not finish: read it at a step (--at)")
     runs_dir = root / RUNS
-    paths = [d for variant in sorted(runs_dir.glob("*")) for d in layout.find_runs(variant)]
-    if not paths:
+    own = {
+        d.relative_to(runs_dir): d
+        for variant in sorted(runs_dir.glob("*"))
+        for d in layout.find_runs(variant)
+    }
+    kept = _lost_records(root) if lost else {}
+    if not own and not kept:
         raise ValueError(
             f"{root}: no run directories under {runs_dir} (is this a study directory?)"
         )
     records = []
-    for run_dir in paths:
-        out = layout.out_of(run_dir)
-        cfg = TrainConfig.from_json((run_dir / layout.CONFIG).read_text())
-        cfg = dataclasses.replace(cfg, out=str(out))
-        metrics_path = run_dir / layout.METRICS
-        metrics = read_metrics(metrics_path) if metrics_path.exists() else {}
-        metrics = training_rows(metrics)  # the curves are over environment steps
-        finished = layout.finished(run_dir, cfg.steps)
-        record = RunRecord(out.name, cfg, metrics, finished, provenance.read(run_dir))
-        records.append(record if at is None else _cut(record, at, run_dir))
+    for name in sorted(own.keys() | kept.keys()):
+        candidates = [_read_run(own[name], layout.out_of(own[name]))] if name in own else []
+        candidates += [_read_run(d, runs_dir / name.parts[0], lost=d) for d in kept.get(name, [])]
+        if at is None:
+            records.append(candidates[0])
+            continue
+        cut = [_cut(r, at, r.lost or own[name]) for r in candidates]
+        reached = [r for r in cut if r.finished]
+        furthest = cut[0] if name in own else max(cut, key=lambda r: r.last_step)
+        records.append(reached[0] if reached else furthest)
     return records
+
+
+def _read_run(run_dir: Path, out: Path, lost: Path | None = None) -> RunRecord:
+    cfg = TrainConfig.from_json((run_dir / layout.CONFIG).read_text())
+    cfg = dataclasses.replace(cfg, out=str(out))
+    metrics_path = run_dir / layout.METRICS
+    metrics = read_metrics(metrics_path) if metrics_path.exists() else {}
+    metrics = training_rows(metrics)  # the curves are over environment steps
+    finished = layout.finished(run_dir, cfg.steps)
+    return RunRecord(out.name, cfg, metrics, finished, provenance.read(run_dir), lost)
+
+
+def _lost_records(root: Path) -> dict[Path, list[Path]]:
+    """Each run's records under ``root/lost`` (``lost/RUN/N``), newest (largest N) first."""
+    base = root / LOST
+    records: dict[Path, list[Path]] = {}
+    for config in base.glob(f"*/*/*/seed*/*/{layout.CONFIG}"):
+        if config.parent.name.isdigit():
+            records.setdefault(config.parent.parent.relative_to(base), []).append(config.parent)
+    return {name: sorted(ds, key=lambda d: -int(d.name)) for name, ds in records.items()}
 
 
 def _cut(r: RunRecord, at: int, run_dir: Path) -> RunRecord:
