@@ -326,12 +326,13 @@ def build_report(root: Path, at: int | None = None, *, lost: bool = False) -> di
             if not r.finished
         ],
         "finished_runs": sum(len(v) for v in groups.values()),
-        "lost": [
+    }
+    if lost:  # a report without lost records reads as it did before there were any
+        report["lost"] = [
             {"run": _name(r), "record": r.lost.relative_to(root).as_posix()}
             for r in records
             if r.lost is not None
-        ],
-    }
+        ]
     if any(r.provenance for r in records):  # a study of runs before provenance: as it was
         report["provenance"] = _provenance(records)
     return report
