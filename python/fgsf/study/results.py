@@ -19,7 +19,7 @@ import numpy as np
 from fgsf.rl import layout, methods, provenance
 from fgsf.rl.config import TrainConfig
 from fgsf.rl.metrics import read_metrics, training_rows
-from fgsf.study.spec import RUNS
+from fgsf.study.spec import LOST, RUNS
 
 __all__ = [
     "LOST",
@@ -68,9 +68,6 @@ class Group:
 
     def label(self, variants: int) -> str:
         return self.method if variants <= 1 else f"{self.method}, {self.variant}"
-
-
-LOST = "lost"  # where fgsf.study.runner.clear keeps a run's record when its checkpoints are gone
 
 
 def load_study_dir(root: Path, at: int | None = None, *, lost: bool = False) -> list[RunRecord]:

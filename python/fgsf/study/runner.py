@@ -41,7 +41,7 @@ from typing import Any, Callable, Iterable, Protocol
 from fgsf.rl import checkpoint, layout
 from fgsf.rl.config import TrainConfig, to_flags
 from fgsf.rl.process import PARENT_ENV
-from fgsf.study.spec import Run, identity
+from fgsf.study.spec import LOST, Run, identity
 
 __all__ = [
     "Job",
@@ -196,7 +196,7 @@ def clear(run: Run, root: Path) -> Path | None:
     if latest_step(run) == 0:
         shutil.rmtree(run.dir)
         return None
-    lost = root / "lost" / run.name
+    lost = root / LOST / run.name
     lost.mkdir(parents=True, exist_ok=True)
     n = 1 + max((int(p.name) for p in lost.iterdir() if p.name.isdigit()), default=0)
     shutil.move(run.dir, lost / str(n))

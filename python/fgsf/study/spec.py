@@ -204,6 +204,7 @@ def _selective_arms() -> tuple[Arm, ...]:
 
 # A variant's runs live under STUDY/runs/VARIANT, in the fgsf train layout (fgsf.rl.layout).
 RUNS = "runs"
+LOST = "lost"  # where a run's record goes when its checkpoints are gone (runner.clear)
 # The run's identity comes from the study's axes, not from overrides.
 RUN_AXES = ("task", "method", "seed", "steps", "out")
 # Settings that change how a run executes, not what it computes; they may differ on a rerun.
