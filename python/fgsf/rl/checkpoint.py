@@ -35,6 +35,7 @@ __all__ = [
     "restore_rng",
     "save",
     "steps",
+    "write_atomically",
 ]
 
 KEEP = 2
@@ -44,9 +45,10 @@ KEEP = 2
 # with per-element ages, the agent's own update generator); 5: the method's own torch and
 # scrub-kernel streams and the agent's Fisher generator (fgsf 0.2.0: a method no longer draws
 # from the run's streams), and the diagnostics' weights as parameter vectors (format 4 saved
-# them in the rows' padded shape, which changed within it). A checkpoint of another format is
-# refused, not misread.
-FORMAT = "fgsf-train-5"
+# them in the rows' padded shape, which changed within it); 6: the run's experience log and the
+# episode in progress's start physics, digests and marks (fgsf.rl.portable). A checkpoint of
+# another format is refused, not misread.
+FORMAT = "fgsf-train-6"
 _INDEX = "LATEST.json"
 
 
@@ -74,7 +76,9 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def _write_atomically(path: Path, write: Callable[[BinaryIO], object]) -> None:
+def write_atomically(path: Path, write: Callable[[BinaryIO], object]) -> None:
+    """Writes ``path`` through ``write`` to a temporary name, fsyncs it and renames it into
+    place: a stop at any moment leaves the old file or the new one whole."""
     tmp = path.with_name(f".{path.name}.tmp")
     with tmp.open("wb") as f:
         write(f)
@@ -147,11 +151,11 @@ def save(
     path = folder / (
         f"step_{step:09d}.pt" if primed is None else f"step_{step:09d}_primed_{primed:09d}.pt"
     )
-    _write_atomically(path, lambda f: torch.save(payload, f))
+    write_atomically(path, lambda f: torch.save(payload, f))
     entry: Entry = {"file": path.name, "sha256": _sha256(path), "step": step}
     entries = [entry] + [e for e in _index(folder) if e["file"] != path.name]
     kept, dropped = entries[:KEEP], entries[KEEP:]
-    _write_atomically(folder / _INDEX, lambda f: f.write(json.dumps(kept, indent=1).encode()))
+    write_atomically(folder / _INDEX, lambda f: f.write(json.dumps(kept, indent=1).encode()))
     for e in dropped:
         (folder / str(e["file"])).unlink(missing_ok=True)
     return path
@@ -168,10 +172,15 @@ def steps(run_dir: Path) -> list[int]:
 
 
 def load(
-    run_dir: Path, map_location: str | torch.device = "cpu", *, step: int | None = None
+    run_dir: Path,
+    map_location: str | torch.device = "cpu",
+    *,
+    step: int | None = None,
+    accept: tuple[str, ...] = (FORMAT,),
 ) -> dict[str, Any]:
-    """The newest checkpoint whose file exists (of ``step``, if given), verified; raises
-    :class:`CorruptedCheckpoint` for a damaged file, :class:`CheckpointError` otherwise."""
+    """The newest checkpoint whose file exists (of ``step``, if given), verified, of one of the
+    formats ``accept``; raises :class:`CorruptedCheckpoint` for a damaged file,
+    :class:`CheckpointError` otherwise."""
     folder = run_dir / "checkpoints"
     entries = _existing(folder)
     if step is not None:
@@ -200,7 +209,7 @@ def load(
         "fgsf-train-"
     ):
         raise CheckpointError(f"{path} is not a fgsf training checkpoint")
-    if payload["format"] != FORMAT:
+    if payload["format"] not in accept:
         raise CheckpointError(
             f"{path} was written by another version of fgsf (checkpoint format "
             f"{payload['format']!r}; fgsf {fgsf.__version__} reads {FORMAT!r}); resume it "

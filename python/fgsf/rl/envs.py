@@ -7,6 +7,7 @@ which is a truncation, not a termination: the last transition still bootstraps.
 from __future__ import annotations
 
 import functools
+import hashlib
 import os
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -17,7 +18,7 @@ import numpy as np
 # EGL, whose library crashed the process here as soon as torch loaded triton (Adam's first use).
 os.environ.setdefault("MUJOCO_GL", "disable")
 
-__all__ = ["DMCEnv", "Episode", "Step", "evaluate", "task_names"]
+__all__ = ["MARK_EVERY", "DMCEnv", "Episode", "Step", "evaluate", "task_names"]
 
 
 @functools.lru_cache(maxsize=1)
@@ -73,6 +74,18 @@ class DMCEnv:
     def reset(self) -> np.ndarray:
         return self._flat(self._env.reset().observation)
 
+    def physics_state(self) -> np.ndarray:
+        """MuJoCo's state (positions, velocities, actuator activations), float64, a copy."""
+        return np.asarray(self._env.physics.get_state(), dtype=np.float64).copy()
+
+    def restart_from(self, physics: np.ndarray) -> np.ndarray:
+        """Sets the physics of the episode just reset to ``physics`` and returns its
+        observation: a start recreated from its state, not from the task's random draws."""
+        env = self._env
+        env.physics.set_state(np.asarray(physics, dtype=np.float64))
+        env.physics.forward()
+        return self._flat(env.task.get_observation(env.physics))
+
     def step(self, action: np.ndarray) -> Step:
         """Takes an action in [-1, 1]^act_dim (clipped there, then scaled to the actuators)."""
         a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
@@ -104,10 +117,28 @@ def evaluate(
     return float(np.mean(returns))
 
 
+MARK_EVERY = 100  # an episode keeps its physics state every this many steps (Episode.marks)
+
+
+def _chain(digest: bytes, values: np.ndarray | np.generic) -> bytes:
+    """The next link of a running digest: SHA-256 of the last one and ``values``' bytes."""
+    return hashlib.sha256(digest + values.tobytes()).digest()
+
+
 class Episode:
-    """The episode in progress on ``env``, kept so that a checkpoint can recreate it exactly:
-    the task's random state at its reset and the actions taken since. Restoring resets from
-    that state and replays the actions, which recreates the physics."""
+    """The episode in progress on ``env``, kept so that a checkpoint can recreate it exactly
+    and a rebuild can verify it: the task's random state at its reset, the physics state the
+    reset produced, the actions taken since, running digests of every step's physics state
+    (float64), observation (float32) and reward (float64), and the physics state every
+    :data:`MARK_EVERY` steps (to say where and by how much two simulations part).
+
+    Restoring resets from the saved random state and replays the actions. On the machine that
+    wrote it that recreates the physics bit for bit; elsewhere the reset may come out other
+    (the task normalises its random start through a BLAS call whose kernel is chosen at run
+    time), so the saved start physics is set instead (:meth:`replay`).
+    """
+
+    DIGESTS = ("physics", "obs", "reward")
 
     def __init__(self, env: DMCEnv) -> None:
         self.env = env
@@ -117,12 +148,45 @@ class Episode:
         self.start_state: Any = self.env.random.get_state()
         self.actions: list[np.ndarray] = []
         self.obs = self.env.reset()
+        self.start_physics = self.env.physics_state()
+        self.digests = dict.fromkeys(self.DIGESTS, bytes(32))
+        self.marks: list[np.ndarray] = []
 
     def step(self, action: np.ndarray) -> Step:
         result = self.env.step(action)
         self.actions.append(action)
         self.obs = result.obs
+        physics = self.env.physics_state()
+        d = self.digests
+        d["physics"] = _chain(d["physics"], physics)
+        d["obs"] = _chain(d["obs"], result.obs)
+        d["reward"] = _chain(d["reward"], np.float64(result.reward))
+        if len(self.actions) % MARK_EVERY == 0:
+            self.marks.append(physics)
         return result
+
+    def replay(
+        self,
+        start_state: Any,
+        start_physics: np.ndarray,
+        actions: np.ndarray,
+        on_step: Callable[[np.ndarray, np.ndarray, Step], None] | None = None,
+    ) -> bool:
+        """Recreates an episode from its reset's random state, its start physics and its
+        actions, calling ``on_step(obs, action, result)`` for each step; returns whether the
+        reset here came out other than ``start_physics`` (which was then set instead)."""
+        self.env.random.set_state(start_state)
+        self.start()
+        moved = not np.array_equal(self.start_physics, start_physics)
+        if moved:
+            self.obs = self.env.restart_from(start_physics)
+            self.start_physics = self.env.physics_state()
+        for action in actions:
+            obs = self.obs
+            result = self.step(action)
+            if on_step is not None:
+                on_step(obs, action, result)
+        return moved
 
     def state_dict(self) -> dict[str, Any]:
         import torch
@@ -140,20 +204,33 @@ class Episode:
                 "has_gauss": int(has_gauss),
                 "cached": float(cached),
             },
+            "episode_start_physics": torch.from_numpy(self.start_physics.copy()),
+            "episode_digests": {
+                k: torch.frombuffer(bytearray(v), dtype=torch.uint8)
+                for k, v in self.digests.items()
+            },
+            "episode_marks": torch.from_numpy(
+                np.array(self.marks, dtype=np.float64).reshape(len(self.marks), -1)
+            ),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Recreates the saved episode; ``ValueError`` when replaying it does not reproduce
-        the saved observation."""
+        the saved physics (or, without a saved physics digest, the saved observation)."""
         d = state["episode_start_state"]
-        self.env.random.set_state(
-            (d["name"], d["keys"].numpy().astype(np.uint32), d["pos"], d["has_gauss"], d["cached"])
+        start_state = (
+            d["name"],
+            d["keys"].numpy().astype(np.uint32),
+            d["pos"],
+            d["has_gauss"],
+            d["cached"],
         )
-        self.start()
-        for action in state["episode_actions"].numpy():
-            self.step(action)
-        if not np.array_equal(self.obs, state["obs"].numpy()):
+        self.replay(
+            start_state, state["episode_start_physics"].numpy(), state["episode_actions"].numpy()
+        )
+        saved = bytes(state["episode_digests"]["physics"].numpy())
+        if self.digests["physics"] != saved:
             raise ValueError(
-                "replaying the episode in progress did not reproduce the saved "
-                "observation (different MuJoCo build?)"
+                f"replaying the episode in progress ({len(self.actions)} steps) did not "
+                "reproduce the saved physics (another MuJoCo build?)"
             )

@@ -101,9 +101,13 @@ def read(run_dir: Path) -> list[dict[str, Any]]:
     return list(json.loads(path.read_text())) if path.exists() else []
 
 
-def record(run_dir: Path, from_step: int) -> None:
-    """Appends this process's entry for the part of the run that starts at ``from_step``."""
-    entries = read(run_dir) + [{"from_step": from_step, **collect()}]
+def record(run_dir: Path, from_step: int, rebuilt: dict[str, Any] | None = None) -> None:
+    """Appends this process's entry for the part of the run that starts at ``from_step``;
+    ``rebuilt``: what rebuilding its replay from the portable state found, where it was."""
+    entry = {"from_step": from_step, **collect()}
+    if rebuilt is not None:
+        entry["rebuilt_from_portable"] = rebuilt
+    entries = read(run_dir) + [entry]
     path = run_dir / layout.PROVENANCE
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(entries, indent=2))

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 import fgsf
-from fgsf.rl import checkpoint, layout, provenance
+from fgsf.rl import checkpoint, layout, portable, provenance
 from fgsf.rl.config import TrainConfig
 from fgsf.rl.diagnostics import Diagnostics
 from fgsf.rl.dose import DoseMeter
@@ -152,6 +152,7 @@ class Run:
         self.env = DMCEnv(cfg.task, cfg.seed)
         self.eval_env = DMCEnv(cfg.task, cfg.seed + 1)
         self.buffer = ReplayBuffer(cfg.buffer_size, self.env.obs_dim, self.env.act_dim)
+        self.experience = portable.Experience(self.env.act_dim, len(self.env.physics_state()))
         self.agent = make_agent(self.env.obs_dim, self.env.act_dim)
         self.intervention = cfg.intervention()
         # The intervention's own replay draws (ReDo's probe, say), apart from training's, and
@@ -203,7 +204,9 @@ class Run:
         }
 
     def _restore(self, saved: dict[str, Any]) -> None:
+        rebuilt = saved.pop("rebuilt", None)  # from a portable state: what its rebuild found
         self.agent.load_state_dict(saved["agent"])
+        self.experience.load_state_dict(saved["experience"])
         self.intervention.load_state_dict(saved.get("intervention", {}))
         self.dose.load_state_dict(saved.get("dose", {}))
         self.buffer.load_state_dict(saved["replay"])
@@ -227,7 +230,7 @@ class Run:
         # Only once restored, and with steps (or priming) left: a resume that fails or trains
         # nothing made no part of the run.
         if self.state.step < self.cfg.steps or self.priming_due():
-            provenance.record(self.run_dir, self.state.step)
+            provenance.record(self.run_dir, self.state.step, rebuilt)
 
     def _payload(self) -> dict[str, Any]:
         return {
@@ -243,12 +246,17 @@ class Run:
             **self.episode.state_dict(),
             "rng": checkpoint.capture_rng(self._generators()),
             "method_rng": self.method_generators.state._asdict(),
+            "experience": self.experience.state_dict(),
         }
 
     def checkpoint(self, *, primed: int | None = None) -> None:
-        """Saves a checkpoint of the current step (``primed``: of that many priming updates)."""
+        """Saves a checkpoint of the current step (``primed``: of that many priming updates),
+        and the portable state of the same step beside it."""
         with self.generators:
-            checkpoint.save(self.run_dir, self.state.step, self._payload(), primed=primed)
+            self.experience.flush(self.run_dir / portable.DIR)
+            payload = self._payload()
+            checkpoint.save(self.run_dir, self.state.step, payload, primed=primed)
+            portable.write(self.run_dir, payload)
 
     def checkpoint_due(self) -> bool:
         return self.state.step % self.cfg.checkpoint_every == 0
@@ -274,11 +282,13 @@ class Run:
                 action = self.agent.act(self.episode.obs, deterministic=False)
             obs = self.episode.obs
             result = self.episode.step(action)
+            self.experience.actions.append(action)
             self.buffer.add(obs, action, result.reward, result.obs, result.terminated)
             st.episode_return += result.reward
             st.step += 1
             if result.terminated or result.truncated:
                 st.last_return, st.episode_return = st.episode_return, 0.0
+                self.experience.ended(self.episode, st.step)
                 self.episode.start()
 
     def updates_due(self) -> list[bool]:
@@ -421,11 +431,13 @@ class Run:
         self.lock.release()
 
     def finish(self) -> dict[str, Any]:
-        """The last checkpoint (unless one of this step exists) and ``summary.json``."""
+        """The last checkpoint (unless one of this step exists) and ``summary.json``; the
+        portable state goes, since a finished run is read from its records alone."""
         if not checkpoint.has_checkpoint(self.run_dir) or not self.checkpoint_due():
             self.checkpoint()
         summary = self.summary()
         (self.run_dir / layout.SUMMARY).write_text(json.dumps(summary, indent=2))
+        portable.remove(self.run_dir)
         return summary
 
     def summary(self) -> dict[str, Any]:

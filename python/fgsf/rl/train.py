@@ -28,7 +28,7 @@ from typing import Any
 import torch
 
 import fgsf
-from fgsf.rl import checkpoint
+from fgsf.rl import checkpoint, portable
 from fgsf.rl.config import TrainConfig
 from fgsf.rl.replay import Batch
 from fgsf.rl.run import Run, TrainingDiverged
@@ -116,10 +116,23 @@ def compatible(cfgs: Sequence[TrainConfig]) -> None:
         raise ValueError(f"two members would write the same run directory: {', '.join(twice)}")
 
 
+def _held(cfg: TrainConfig) -> set[int]:
+    """The steps run ``cfg`` can resume from: its full checkpoints' and its portable state's
+    (an unreadable portable state counts only where no full checkpoint is there instead)."""
+    held = set(checkpoint.steps(cfg.run_dir()))
+    if portable.exists(cfg.run_dir()):
+        try:
+            held.add(portable.step_of(cfg.run_dir()))
+        except portable.PortableError:
+            if not held:
+                raise
+    return held
+
+
 def resume_steps(cfgs: Sequence[TrainConfig]) -> list[int]:
-    """The steps every run holds a checkpoint of, newest first (empty when none has one);
-    ``ValueError`` when only some runs have one, or they hold no step in common."""
-    held = [set(checkpoint.steps(cfg.run_dir())) for cfg in cfgs]
+    """The steps every run holds a checkpoint or portable state of, newest first (empty when
+    none holds one); ``ValueError`` when only some runs do, or they hold no step in common."""
+    held = [_held(cfg) for cfg in cfgs]
     if not any(held):
         return []
     if not all(held):
@@ -135,10 +148,31 @@ def resume_steps(cfgs: Sequence[TrainConfig]) -> list[int]:
     return common
 
 
-def load_checkpoints(cfgs: Sequence[TrainConfig], device: torch.device) -> list[dict[str, Any]]:
-    """Every run's checkpoint of the newest step all of them hold intact: a corrupted or
-    unreadable one makes every run fall back to the previous common step, said on stderr;
-    a checkpoint of another format is refused, not fallen back from."""
+def _load(
+    cfg: TrainConfig, step: int, device: torch.device, progress: bool | None
+) -> dict[str, Any]:
+    """Run ``cfg``'s checkpoint of ``step``: the full one where it is there and intact, else
+    its portable state's, the replay rebuilt (what the rebuild found under ``"rebuilt"``)."""
+    run_dir = cfg.run_dir()
+    if step in checkpoint.steps(run_dir):
+        try:
+            return checkpoint.load(run_dir, map_location=device, step=step)
+        except checkpoint.CheckpointError as e:  # damaged, or of the format before
+            if not (portable.exists(run_dir) and portable.step_of(run_dir) == step):
+                raise
+            print(f"fgsf: {e}; rebuilding it from {run_dir / portable.DIR}", file=sys.stderr)
+    payload, rebuilt = portable.load(run_dir, cfg.buffer_size, cfg.task, cfg.seed, progress)
+    payload["rebuilt"] = rebuilt.as_provenance()
+    return payload
+
+
+def load_checkpoints(
+    cfgs: Sequence[TrainConfig], device: torch.device, progress: bool | None = None
+) -> list[dict[str, Any]]:
+    """Every run's checkpoint of the newest step all of them hold intact, from a full
+    checkpoint or a portable state: a corrupted or unreadable one makes every run fall back to
+    the previous common step, said on stderr; a checkpoint of another format is refused, not
+    fallen back from."""
     candidates = resume_steps(cfgs)
     if not candidates:
         raise checkpoint.CheckpointError(
@@ -146,7 +180,7 @@ def load_checkpoints(cfgs: Sequence[TrainConfig], device: torch.device) -> list[
         )
     for i, step in enumerate(candidates):
         try:
-            return [checkpoint.load(c.run_dir(), map_location=device, step=step) for c in cfgs]
+            return [_load(c, step, device, progress) for c in cfgs]
         except checkpoint.CorruptedCheckpoint as e:
             if i + 1 == len(candidates):
                 raise
@@ -179,7 +213,7 @@ class Trainer:
         fgsf.set_num_threads(self.cfg.torch_threads)
         saved: list[dict[str, Any] | None] = [None] * len(cfgs)
         if resume or (resume is None and resume_steps(cfgs)):
-            saved = list(load_checkpoints(cfgs, self.device))
+            saved = list(load_checkpoints(cfgs, self.device, progress))
         self.learner: Learner | None = None
         self.size = len(cfgs)
         self.runs: list[Run] = []
