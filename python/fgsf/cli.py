@@ -4,7 +4,9 @@
 - ``fgsf ensemble`` trains several runs of one task as one batched model; both are the one
   loop of :mod:`fgsf.rl.train`, with one exit-code rule (:func:`fgsf.rl.train.exit_code`);
 - ``fgsf study`` runs a grid of them (:mod:`fgsf.study.spec`, :mod:`fgsf.study.runner`);
-- ``fgsf report`` and ``fgsf plot`` turn a study directory into tables and figures.
+- ``fgsf report`` and ``fgsf plot`` turn a study directory into tables and figures;
+- ``fgsf portable`` writes the portable resume state of a run checkpointed before fgsf kept
+  one (:mod:`fgsf.rl.portable`).
 """
 
 from __future__ import annotations
@@ -44,6 +46,25 @@ def _progress_flag(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _stop_at(text: str) -> float:
+    from fgsf.rl.process import parse_stop_at
+
+    try:
+        return parse_stop_at(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _stop_at_flag(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument(
+        "--stop-at",
+        type=_stop_at,
+        metavar="TIME",
+        help=f"stop {what} cleanly before TIME (+90s, +25m, +2h, HH:MM or an ISO date and "
+        "time), each run's checkpoint and portable state written, and exit 75; rerun to resume",
+    )
+
+
 def _train_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "train",
@@ -59,8 +80,37 @@ def _train_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         "change, to extend it)",
     )
     _progress_flag(p)
+    _stop_at_flag(p, "the run")
     add_arguments(p)
     p.set_defaults(run=_train)
+
+
+def _portable_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "portable",
+        help="write a run's portable resume state from its full checkpoint",
+        description="Write RUN_DIR/portable/ from the run's newest full checkpoint by "
+        "re-simulating the run from step 0 (on the machine that trained it, while its replay "
+        "holds every step), for a run checkpointed before fgsf kept portable states; a run "
+        "of this version writes one beside every checkpoint itself.",
+    )
+    p.add_argument("run_dirs", nargs="+", type=Path, metavar="RUN_DIR")
+    _progress_flag(p)
+    p.set_defaults(run=_portable)
+
+
+def _portable(args: argparse.Namespace) -> int:
+    from fgsf.rl.checkpoint import CheckpointError
+    from fgsf.rl.portable import from_checkpoint
+
+    for run_dir in args.run_dirs:
+        try:
+            step = from_checkpoint(run_dir, progress=args.progress)
+        except CheckpointError as e:
+            print(f"fgsf portable: error: {e}", file=sys.stderr)
+            return 2
+        print(f"{run_dir}: portable state of step {step:,} written")
+    return 0
 
 
 def _settings_given(args: argparse.Namespace) -> dict[str, Any]:
@@ -112,6 +162,7 @@ def _train(args: argparse.Namespace) -> int:
         lambda: [_train_config(args)],
         resume=args.resume is not None,
         progress=args.progress,
+        stop_at=args.stop_at,
     )
 
 
@@ -121,6 +172,7 @@ def _run_trainer(
     *,
     resume: bool | None,
     progress: bool | None,
+    stop_at: float | None,
 ) -> int:
     """Sets up and runs the one training loop; what ``fgsf train`` and ``fgsf ensemble`` do."""
     from fgsf.rl.checkpoint import CheckpointError
@@ -129,7 +181,7 @@ def _run_trainer(
 
     die_with_parent()
     try:
-        trainer = Trainer(configs(), resume=resume, progress=progress)
+        trainer = Trainer(configs(), resume=resume, progress=progress, stop_at=stop_at)
     except (ValueError, FileExistsError, CheckpointError, DirectoryLocked) as e:
         print(f"{command}: error: {e}", file=sys.stderr)
         return 2
@@ -167,6 +219,7 @@ def _ensemble_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -
         help="a JSON list of the members' configs (config.json's fields) instead",
     )
     _progress_flag(p)
+    _stop_at_flag(p, "every member")
     add_arguments(p, skip=("seed", "method"))
     p.set_defaults(run=_ensemble)
 
@@ -194,7 +247,11 @@ def _ensemble_members(args: argparse.Namespace) -> list[TrainConfig]:
 
 def _ensemble(args: argparse.Namespace) -> int:
     return _run_trainer(
-        "fgsf ensemble", lambda: _ensemble_members(args), resume=None, progress=args.progress
+        "fgsf ensemble",
+        lambda: _ensemble_members(args),
+        resume=None,
+        progress=args.progress,
+        stop_at=args.stop_at,
     )
 
 
@@ -260,6 +317,7 @@ def _study_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         default=None,
         help="show the progress display (default: when stderr is a terminal)",
     )
+    _stop_at_flag(p, "the study, every running run")
     add_arguments(p.add_argument_group("fgsf train settings for every run"), skip=RUN_AXES)
     p.set_defaults(run=_study)
 
@@ -285,11 +343,16 @@ def _study(args: argparse.Namespace) -> int:
         try:
             jobs = runner.pack(runs, args.ensemble)
             failed = runner.run_study(
-                jobs, args.out, backend, retries=args.retries, progress=args.progress
+                jobs,
+                args.out,
+                backend,
+                retries=args.retries,
+                progress=args.progress,
+                stop_at=args.stop_at,
             )
         except runner.StudyInterrupted as e:
             print(f"fgsf study: {e}", file=sys.stderr)
-            return 130
+            return e.status
     for name, outcome in failed.items():
         print(f"fgsf study: {name} failed: {outcome.error}", file=sys.stderr)
     lost = sum(len(runner.runs_of(j)) for j in jobs if j.name in failed)
@@ -498,6 +561,7 @@ def main(argv: list[str] | None = None) -> int:
     _ensemble_parser(sub)
     _study_parser(sub)
     _results_parser(sub)
+    _portable_parser(sub)
     args = parser.parse_args(argv)
     try:
         return int(args.run(args))

@@ -1,5 +1,5 @@
-"""The training process's ties to the world: a lock on the directory it writes, and its death
-with the study that started it.
+"""The training process's ties to the world: a lock on the directory it writes, its death
+with the study that started it, and the time it must stop by (``--stop-at``).
 
 A directory is locked with an OS file lock (``flock`` on ``DIR/.lock``), which the kernel drops
 when the process exits however it exits, so a SIGKILLed run leaves no stale lock; the file
@@ -8,13 +8,28 @@ keeps the holder's pid for the message that refuses a second writer.
 
 from __future__ import annotations
 
+import datetime as dt
 import fcntl
 import os
+import re
 import signal
 import sys
+import time
 from pathlib import Path
 
-__all__ = ["PARENT_ENV", "DirectoryLock", "DirectoryLocked", "die_with_parent"]
+__all__ = [
+    "PARENT_ENV",
+    "STOPPED_ON_TIME",
+    "DirectoryLock",
+    "DirectoryLocked",
+    "Deadline",
+    "die_with_parent",
+    "parse_stop_at",
+]
+
+# The exit status of a training or study stopped by --stop-at: EX_TEMPFAIL, "try again later",
+# which batch schedulers read as "requeue"; the run is checkpointed and resumes from there.
+STOPPED_ON_TIME = 75
 
 PARENT_ENV = "FGSF_PARENT_PID"
 LOCK_FILE = ".lock"
@@ -77,3 +92,56 @@ def die_with_parent() -> None:
     ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
     if os.getppid() != int(parent):  # it died before prctl took effect
         raise SystemExit(f"fgsf train: the study process {parent} is gone; not starting")
+
+
+_UNITS = {"s": 1, "m": 60, "h": 3600}
+
+
+def parse_stop_at(text: str, now: float | None = None) -> float:
+    """The moment ``--stop-at`` names, in seconds since the epoch: ``+90s``, ``+25m``, ``+2h``
+    (from now), ``HH:MM`` (its next occurrence, local time) or an ISO date and time
+    (``2026-12-24T16:30``; local time unless it names its zone). ``ValueError`` otherwise,
+    or for a moment already past."""
+    now = time.time() if now is None else now
+    relative = re.fullmatch(r"\+(\d+(?:\.\d+)?)([smh])", text.strip())
+    clock = re.fullmatch(r"(\d{1,2}):(\d{2})", text.strip())
+    if relative:
+        return now + float(relative[1]) * _UNITS[relative[2]]
+    if clock:
+        hour, minute = int(clock[1]), int(clock[2])
+        if hour > 23 or minute > 59:
+            raise ValueError(f"--stop-at {text}: not a time of day")
+        today = dt.datetime.fromtimestamp(now).replace(hour=hour, minute=minute, second=0)
+        moment = today.timestamp()
+        return moment if moment > now else moment + 86_400
+    try:
+        moment = dt.datetime.fromisoformat(text.strip()).timestamp()
+    except ValueError:
+        raise ValueError(
+            f"--stop-at {text}: give +90s, +25m, +2h, HH:MM or an ISO date and time"
+        ) from None
+    if moment <= now:
+        raise ValueError(f"--stop-at {text}: that moment has passed")
+    return moment
+
+
+class Deadline:
+    """When to start stopping so as to be done by ``at`` (seconds since the epoch, or None for
+    never): ``margin`` seconds before it, plus twice the longest stop measured so far
+    (:meth:`measured`), since a stop writes checkpoints whose time grows with the replay."""
+
+    def __init__(self, at: float | None, margin: float) -> None:
+        self.at, self.margin, self.longest = at, margin, 0.0
+
+    def due(self) -> bool:
+        return self.at is not None and time.time() + self.margin + 2 * self.longest >= self.at
+
+    def measured(self, seconds: float) -> None:
+        self.longest = max(self.longest, seconds)
+
+    def __str__(self) -> str:
+        return (
+            "never"
+            if self.at is None
+            else dt.datetime.fromtimestamp(self.at).isoformat(" ", "seconds")
+        )

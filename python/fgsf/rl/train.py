@@ -30,6 +30,7 @@ import torch
 import fgsf
 from fgsf.rl import checkpoint, portable
 from fgsf.rl.config import TrainConfig
+from fgsf.rl.process import STOPPED_ON_TIME, Deadline
 from fgsf.rl.replay import Batch
 from fgsf.rl.run import Run, TrainingDiverged
 from fgsf.rl.sac import Agent, FisherRequest, Learner
@@ -37,6 +38,7 @@ from fgsf.rl.sac import Agent, FisherRequest, Learner
 __all__ = [
     "SHARED",
     "RunInterrupted",
+    "StoppedOnTime",
     "Trainer",
     "TrainingDiverged",
     "compatible",
@@ -72,20 +74,34 @@ class RunInterrupted(Exception):
     """SIGINT or SIGTERM arrived; every run's checkpoint of the current step was written."""
 
     def __init__(self, signum: int, step: int, run_dirs: list[Path]) -> None:
-        again = (
-            f"resume with: fgsf train --resume {run_dirs[0]}"
-            if len(run_dirs) == 1
-            else "run the same command again to resume"
+        super().__init__(
+            f"stopped by {signal.Signals(signum).name} at step {step}; {_again(run_dirs)}"
         )
-        super().__init__(f"stopped by {signal.Signals(signum).name} at step {step}; {again}")
-        self.signum = signum
+        self.status = 128 + signum
+
+
+class StoppedOnTime(RunInterrupted):
+    """``--stop-at`` came near; every run's checkpoint and portable state were written."""
+
+    def __init__(self, deadline: Deadline, step: int, run_dirs: list[Path]) -> None:
+        Exception.__init__(
+            self, f"stopped at step {step} to be done by {deadline}; {_again(run_dirs)}"
+        )
+        self.status = STOPPED_ON_TIME
+
+
+def _again(run_dirs: list[Path]) -> str:
+    if len(run_dirs) == 1:
+        return f"resume with: fgsf train --resume {run_dirs[0]}"
+    return "run the same command again to resume"
 
 
 def exit_code(error: RunInterrupted | None, diverged: bool) -> int:
     """The exit status of ``fgsf train``, ``fgsf ensemble`` and a study's workers alike:
-    128 + the signal when stopped by one, 1 when a run diverged, else 0."""
+    128 + the signal when stopped by one, 75 when stopped by ``--stop-at``, 1 when a run
+    diverged, else 0."""
     if error is not None:
-        return 128 + error.signum
+        return error.status
     return 1 if diverged else 0
 
 
@@ -193,7 +209,8 @@ class Trainer:
 
     ``resume``: False starts every run (a directory holding one is refused), True resumes
     every run from its checkpoints, None resumes when every run has checkpoints and starts
-    when none has.
+    when none has. ``stop_at`` (seconds since the epoch): checkpoint every run and raise
+    :class:`StoppedOnTime` in time to be done by then.
     """
 
     def __init__(
@@ -202,6 +219,7 @@ class Trainer:
         *,
         resume: bool | None = False,
         progress: bool | None = None,
+        stop_at: float | None = None,
     ) -> None:
         cfgs = [cfgs] if isinstance(cfgs, TrainConfig) else list(cfgs)
         for cfg in cfgs:
@@ -228,6 +246,8 @@ class Trainer:
         self.diverged: dict[Path, str] = {}
         self._batches: dict[int, Batch] = {}  # each run's last batch, which a stopped run keeps
         self._stop_signal: int | None = None
+        # 30 s of slack beyond twice the slowest checkpoint of this process.
+        self.deadline = Deadline(stop_at, margin=30.0)
 
     def _make_agent(self, obs_dim: int, act_dim: int) -> Agent:
         """The next run's agent; the learner is made with the first (it knows the task's
@@ -289,14 +309,22 @@ class Trainer:
                 except TrainingDiverged as e:
                     self._halt(r, e)
 
+    def _stopping(self) -> bool:
+        return self._stop_signal is not None or self.deadline.due()
+
     def _checkpoint(self, primed: int | None = None) -> None:
         """Every live run's checkpoint; raises :class:`RunInterrupted` after it when a signal
-        came."""
+        came, :class:`StoppedOnTime` when ``stop_at`` is near."""
+        t0 = time.monotonic()
         for r in self.live:
             r.checkpoint(primed=primed)
+        self.deadline.measured(time.monotonic() - t0)
+        step = self.live[0].state.step if self.live else 0
+        dirs = [r.run_dir for r in self.runs]
         if self._stop_signal is not None:
-            step = self.live[0].state.step if self.live else 0
-            raise RunInterrupted(self._stop_signal, step, [r.run_dir for r in self.runs])
+            raise RunInterrupted(self._stop_signal, step, dirs)
+        if self.deadline.due():
+            raise StoppedOnTime(self.deadline, step, dirs)
 
     def _prime(self, bar: Any) -> None:
         """Priming, when due: at step ``learning_starts``, the updates left of
@@ -320,20 +348,21 @@ class Trainer:
                     r.log(priming=True)
                 if done:
                     r.after_priming()
-            if primed % cfg.checkpoint_every == 0 or self._stop_signal is not None:
+            if primed % cfg.checkpoint_every == 0 or self._stopping():
                 self._checkpoint(primed=primed)
         bar.set_description_str(self.label, refresh=False)
 
     def step(self) -> dict[str, float] | None:
         """One environment step of every live run, the updates it owes, its evaluation, metrics
         row and checkpoint when due; returns the first live run's row, if one was written.
-        Raises :class:`RunInterrupted` once a stop was asked for, after checkpointing."""
+        Raises :class:`RunInterrupted` once a stop was asked for or is due, after
+        checkpointing."""
         for r in self.live:
             r.step_env()
         for flags in zip(*(r.updates_due() for r in self.live), strict=True):
             self._update(logged=flags[0])
         rows = [r.end_step() for r in self.live]
-        if self.live and (self.live[0].checkpoint_due() or self._stop_signal is not None):
+        if self.live and (self.live[0].checkpoint_due() or self._stopping()):
             self._checkpoint()
         return rows[0] if rows else None
 

@@ -3,8 +3,9 @@ with ``--ensemble K``, runs that can share a batched model go in packs of up to 
 ``fgsf ensemble`` process (:func:`pack`).
 
 The run directory is the source of truth. Before anything starts, each run is inspected: done
-(``summary.json`` reached the study's steps), resumable (a checkpoint exists: ``--resume``),
-or new. A directory left without a checkpoint is started again: where it logged nothing
+(``summary.json`` reached the study's steps), resumable (a checkpoint exists, or a portable
+state carried from another machine, from which the replay is rebuilt: ``--resume``), or new.
+A directory left with neither is started again: where it logged nothing
 (killed in its first minutes) it is cleared, since a fresh start rewrites it identically;
 where it logged rows, its checkpoints were lost (the study moved to another machine, whose
 bits would differ anyway), and the directory is moved to ``STUDY/lost/RUN/N`` so that its
@@ -38,9 +39,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Protocol
 
-from fgsf.rl import checkpoint, layout
+from fgsf.rl import checkpoint, layout, portable
 from fgsf.rl.config import TrainConfig, to_flags
-from fgsf.rl.process import PARENT_ENV
+from fgsf.rl.process import PARENT_ENV, STOPPED_ON_TIME, Deadline
 from fgsf.study.spec import LOST, Run, identity
 
 __all__ = [
@@ -50,6 +51,7 @@ __all__ = [
     "runs_of",
     "RunState",
     "StudyInterrupted",
+    "StudyStopped",
     "clear",
     "execute",
     "inspect",
@@ -60,6 +62,15 @@ __all__ = [
 
 class StudyInterrupted(Exception):
     """Ctrl-C or SIGTERM: running runs were checkpointed; rerun the command to continue."""
+
+    status = 130
+
+
+class StudyStopped(StudyInterrupted):
+    """``--stop-at`` came near: running runs were checkpointed, their portable states
+    written; rerun the command (on this machine or another) to continue."""
+
+    status = STOPPED_ON_TIME
 
 
 @dataclass(frozen=True)
@@ -171,6 +182,8 @@ def inspect(job: Job) -> RunState:
         return RunState("done", steps)
     if checkpoint.has_checkpoint(run.dir):
         return RunState("resumable", checkpoint.latest_step(run.dir))
+    if portable.exists(run.dir):  # carried from another machine: its replay is rebuilt
+        return RunState("resumable", portable.step_of(run.dir))
     return RunState("new", 0)
 
 
@@ -437,11 +450,15 @@ def run_study(
     retries: int = 1,
     progress: bool | None = None,
     on_event: Callable[[str], None] | None = None,
+    stop_at: float | None = None,
 ) -> dict[str, Outcome]:
     """Brings every job of ``runs`` (runs, or packs of them) to its steps; returns the final
     failed outcomes by job name. Counts and progress are in runs and their steps.
 
-    Raises :class:`StudyInterrupted` on Ctrl-C/SIGTERM after the running runs checkpointed.
+    Raises :class:`StudyInterrupted` on Ctrl-C/SIGTERM after the running runs checkpointed;
+    :class:`StudyStopped` the same way in time to be done by ``stop_at`` (seconds since the
+    epoch): a run's stop writes its full checkpoint and portable state, which takes tens of
+    seconds at 10^6 transitions, so stopping starts 90 s before it.
     """
     from tqdm import tqdm
 
@@ -515,9 +532,17 @@ def run_study(
                     f"(log: {_log_path(root, run)})"
                 )
 
+    deadline = Deadline(stop_at, margin=90.0)
     try:
         show()
         while todo or running:
+            if deadline.due():
+                say(f"stopping: {len(running)} running runs checkpoint to be done by {deadline}")
+                finished(backend.interrupt())
+                raise StudyStopped(
+                    f"stopped on time with {tally.done}/{count} runs done; rerun the same "
+                    "command to continue"
+                )
             while todo and len(running) < backend.slots:
                 run = todo.popleft()
                 attempts[run.name] += 1

@@ -1,0 +1,324 @@
+"""The portable resume state: a run resumed from it alone, its checkpoints gone, is the run that
+never stopped; every damaged or foreign state is refused by name with the run directory left
+byte for byte as it was; ``--stop-at`` stops a study on time and it goes on from there."""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import re
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import TINY, run_cli
+from fgsf.rl import checkpoint, portable
+from fgsf.rl.config import TrainConfig
+from fgsf.rl.process import STOPPED_ON_TIME, Deadline, parse_stop_at
+from fgsf.rl.train import Trainer
+from test_train_cli import assert_same_metrics
+
+# Cartpole's episodes are 1,000 steps; chunks of 500 make runs of 2,600 steps hold full chunks
+# (the second holding the first episode's record), a tail and an episode in progress.
+CHUNK = 500
+STEPS = 2_600
+
+
+@pytest.fixture(autouse=True)
+def small_chunks(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(portable, "CHUNK_STEPS", CHUNK)
+
+
+def config(out: Path, **overrides: object) -> TrainConfig:
+    base = {"steps": STEPS, "checkpoint_every": 1_300, "log_every": 100, "eval_every": 1_300}
+    return TrainConfig(**{**TINY, **base, "out": str(out), **overrides})
+
+
+def train_to(cfgs: list[TrainConfig], step: int) -> list[dict[str, torch.Tensor]]:
+    """Trains ``cfgs`` together to ``step``, checkpoints, stops as a machine's end would; returns
+    each run's replay as it stood."""
+    trainer = Trainer(cfgs)
+    while trainer.live[0].state.step < step:
+        trainer.step()
+    trainer._checkpoint()
+    replays = [r.buffer.state_dict() for r in trainer.runs]
+    trainer.close()
+    return replays  # type: ignore[return-value]
+
+
+def carry(run_dir: Path) -> None:
+    """What reaches the next machine: everything but the full checkpoints."""
+    shutil.rmtree(run_dir / "checkpoints")
+
+
+def same(a: object, b: object) -> bool:
+    """Equal bit for bit, tensors and nested containers of them alike."""
+    if isinstance(a, torch.Tensor):
+        return isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(a, b)
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return type(a) is type(b) and len(a) == len(b) and all(map(same, a, b))
+    return a == b
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("method", "stop"), [("sac", 1_300), ("fgsf", 2_000)], ids=["sac-mid-episode", "fgsf-at-end"]
+)
+def test_a_run_resumed_from_its_portable_state_alone_is_the_run_never_stopped(
+    tmp_path, method, stop
+):
+    straight = config(tmp_path / "straight", method=method)
+    Trainer(straight).run()
+    cfg = config(tmp_path / "stopped", method=method)
+    (replay,) = train_to([cfg], stop)
+    chunks = sorted(p.name for p in (cfg.run_dir() / portable.DIR).glob("chunk_*.npz"))
+    assert chunks == [f"chunk_{i:06d}.npz" for i in range(stop // CHUNK)]
+    carry(cfg.run_dir())
+    payload, rebuilt = portable.load(cfg.run_dir(), cfg.buffer_size, cfg.task, cfg.seed)
+    assert same(payload["replay"], replay)  # the rebuilt buffer, bit for bit
+    assert rebuilt.starts_set == 0 and rebuilt.differed == {"obs": 0, "reward": 0}
+    resumed = run_cli("train", "--resume", str(cfg.run_dir()), "--no-progress")
+    assert resumed.returncode == 0, resumed.stderr
+    assert_same_metrics(straight.run_dir(), cfg.run_dir())
+    assert same(
+        checkpoint.load(straight.run_dir())["agent"], checkpoint.load(cfg.run_dir())["agent"]
+    )
+    summaries = [json.loads((c.run_dir() / "summary.json").read_text()) for c in (straight, cfg)]
+    for s in summaries:
+        del s["time_seconds"], s["overhead_fraction"]
+    assert summaries[0] == summaries[1]
+    assert not (cfg.run_dir() / portable.DIR).exists()  # a finished run is read from its records
+    entry = json.loads((cfg.run_dir() / "provenance.json").read_text())[-1]
+    assert entry["from_step"] == stop and entry["rebuilt_from_portable"]["episodes"] == 1 + (
+        stop // 1_000
+    )
+
+
+@pytest.mark.slow
+def test_an_ensemble_member_and_a_buffer_smaller_than_the_run_rebuild_exactly(tmp_path):
+    """Two members trained together; one holds only its last 1,500 transitions, which is all
+    its rebuild re-simulates into the buffer."""
+    cfgs = [config(tmp_path, seed=s, buffer_size=b) for s, b in ((0, 10_000), (1, 1_500))]
+    replays = train_to(cfgs, 2_300)
+    for cfg, replay in zip(cfgs, replays):
+        carry(cfg.run_dir())
+        payload, _ = portable.load(cfg.run_dir(), cfg.buffer_size, cfg.task, cfg.seed)
+        assert same(payload["replay"], replay)
+    assert replays[1]["size"] == 1_500
+
+
+@pytest.fixture(scope="module")
+def stopped_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A FGSF run stopped at 1,300 steps, carried without its full checkpoints."""
+    mp = pytest.MonkeyPatch()
+    mp.setattr(portable, "CHUNK_STEPS", CHUNK)
+    cfg = config(tmp_path_factory.mktemp("portable"), method="fgsf")
+    train_to([cfg], 1_300)
+    mp.undo()
+    carry(cfg.run_dir())
+    return cfg.run_dir()
+
+
+def digest_of(run_dir: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(run_dir)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(run_dir.rglob("*"))
+        if p.is_file()
+    }
+
+
+def rewrite_chunk(folder: Path, number: int, change) -> None:
+    """Rewrites chunk ``number`` through ``change(arrays)`` and its hash in the index, so that
+    only the rebuild's own checks can find what changed."""
+    path = folder / f"chunk_{number:06d}.npz"
+    with np.load(path) as z:
+        data = {k: z[k] for k in z.files}
+    change(data)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **data)
+    path.write_bytes(buf.getvalue())
+    index = json.loads((folder / "index.json").read_text())
+    index["chunks"][number]["sha256"] = hashlib.sha256(buf.getvalue()).hexdigest()
+    (folder / "index.json").write_text(json.dumps(index))
+
+
+def truncate(folder: Path) -> None:
+    path = folder / "chunk_000001.npz"
+    path.write_bytes(path.read_bytes()[:-100])
+
+
+def flip(folder: Path) -> None:
+    data = bytearray((folder / "state.pt").read_bytes())
+    data[len(data) // 2] ^= 0x01
+    (folder / "state.pt").write_bytes(bytes(data))
+
+
+def drop_first_episode(folder: Path) -> None:
+    def change(data: dict[str, np.ndarray]) -> None:
+        count = int(data["length"][0]) // 100
+        for k in portable._COLUMNS:
+            data[k] = data[k][count:] if k == "marks" else data[k][1:]
+
+    rewrite_chunk(folder, 1, change)  # the chunk of steps 500-999 holds episode 0's record
+
+
+def nudge_an_action(folder: Path) -> None:
+    def change(data: dict[str, np.ndarray]) -> None:
+        data["actions"][250, 0] = np.nextafter(data["actions"][250, 0], np.float32(2))
+
+    rewrite_chunk(folder, 0, change)
+
+
+def other_format(folder: Path) -> None:
+    index = json.loads((folder / "index.json").read_text())
+    index["format"] = "fgsf-portable-0"
+    (folder / "index.json").write_text(json.dumps(index))
+
+
+def other_run(folder: Path) -> None:
+    run = folder.parent
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["seed"] = 1
+    (run / "config.json").write_text(json.dumps(cfg))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        (truncate, r"chunk_000001.npz: the chunk of steps 500\+ is damaged or truncated"),
+        (flip, r"state.pt: the state file is damaged or truncated"),
+        (lambda f: (f / "chunk_000000.npz").unlink(), r"chunk_000000.npz: the chunk .* missing"),
+        (drop_first_episode, r"the episode that starts at step 0 is missing"),
+        (nudge_an_action, r"episode that starts at step 0 parts from its record by step 300"),
+        (other_format, r"format 'fgsf-portable-0'; this fgsf reads 'fgsf-portable-1'"),
+        (other_run, r"portable state of cartpole-balance seed 0, not of this run"),
+    ],
+    ids=["truncated", "flipped", "missing-chunk", "missing-start", "physics", "format", "run"],
+)
+def test_a_damaged_or_foreign_portable_state_is_refused_by_name_and_nothing_changes(
+    stopped_run, tmp_path, damage, message
+):
+    run_dir = tmp_path / "cartpole-balance" / "fgsf" / "seed0"
+    shutil.copytree(stopped_run, run_dir)
+    damage(run_dir / portable.DIR)
+    if damage is other_run:  # the run directory of seed 1 holding seed 0's portable state
+        run_dir = run_dir.rename(run_dir.with_name("seed1"))
+    before = digest_of(run_dir)
+    result = run_cli("train", "--resume", str(run_dir), "--no-progress")
+    assert result.returncode == 2, result.stderr
+    assert re.search(message, result.stderr), result.stderr
+    assert digest_of(run_dir) == before
+
+
+@pytest.mark.slow
+def test_a_run_checkpointed_before_portable_states_gets_one_and_resumes_exactly(tmp_path):
+    """``fgsf portable`` on a format-5 checkpoint (the experience log and the episode's start
+    physics taken out of a format-6 one, as fgsf 0.2.0 wrote it) re-simulates the run."""
+    straight = config(tmp_path / "straight")
+    Trainer(straight).run()
+    cfg = config(tmp_path / "old")
+    train_to([cfg], 1_300)
+    old = checkpoint.load(cfg.run_dir())
+    for key in ("experience", "episode_start_physics", "episode_digests", "episode_marks"):
+        del old[key]
+    shutil.rmtree(cfg.run_dir() / "checkpoints")
+    shutil.rmtree(cfg.run_dir() / portable.DIR)
+    checkpoint.save(cfg.run_dir(), 1_300, {**old, "format": "fgsf-train-5"})
+    made = run_cli("portable", str(cfg.run_dir()), "--no-progress")
+    assert made.returncode == 0 and "portable state of step 1,300 written" in made.stdout
+    carry(cfg.run_dir())
+    resumed = run_cli("train", "--resume", str(cfg.run_dir()), "--no-progress")
+    assert resumed.returncode == 0, resumed.stderr
+    assert_same_metrics(straight.run_dir(), cfg.run_dir())
+
+
+@pytest.mark.slow
+def test_a_study_stopped_on_time_goes_on_from_its_portable_states_alone(tmp_path):
+    """Stopped by --stop-at (exit 75) part way, its checkpoints left behind, the study's rerun
+    resumes both runs from their portable states and finishes them; nothing goes to lost/.
+    The runs train 12,000 steps, several times what either CPU here reaches before the stop."""
+    out, toml = tmp_path / "study", tmp_path / "tiny.toml"
+    settings = {**TINY, "checkpoint_every": 6_000, "log_every": 500, "eval_every": 3_000}
+    overrides = "\n".join(
+        f"{k} = {json.dumps(list(v) if isinstance(v, tuple) else v)}"
+        for k, v in settings.items()
+        if k not in ("task", "steps", "torch_threads")
+    )
+    toml.write_text(
+        'name = "tiny"\nmethods = ["sac"]\ntasks = ["cartpole-balance"]\nseeds = 2\n'
+        f"steps = 12000\n[overrides]\n{overrides}\n"
+    )
+    flags = ["study", str(toml), "--out", str(out), "--workers", "2", "--no-progress"]
+    t0 = time.monotonic()
+    stopped = run_cli(*flags, "--stop-at", "+110s", timeout=600)
+    assert stopped.returncode == STOPPED_ON_TIME, stopped.stderr
+    assert time.monotonic() - t0 < 110
+    runs = sorted(p.parent for p in out.rglob("seed*/config.json"))
+    assert len(runs) == 2
+    for run_dir in runs:
+        assert not (run_dir / "summary.json").exists()
+        assert portable.step_of(run_dir) == checkpoint.latest_step(run_dir) > 0
+        carry(run_dir)
+    again = run_cli(*flags, timeout=900)
+    assert again.returncode == 0, again.stderr
+    assert "lost" not in again.stderr and not (out / "lost").exists()
+    for run_dir in runs:
+        assert json.loads((run_dir / "summary.json").read_text())["steps"] == 12_000
+        steps = np.loadtxt(run_dir / "metrics.csv", delimiter=",", skiprows=1, usecols=0)
+        assert steps.tolist() == list(range(500, 12_001, 500))  # no row lost or repeated
+
+
+def test_stop_at_reads_offsets_clock_times_and_dates_and_refuses_the_past():
+    now = 1_800_000_000.0  # 2027-01-15 08:00 UTC
+    assert parse_stop_at("+90s", now) == now + 90
+    assert parse_stop_at("+2h", now) == now + 7_200
+    clock = parse_stop_at("07:59", now)
+    assert now < clock <= now + 86_400
+    for bad, why in [
+        ("soon", "give +90s"),
+        ("24:00", "not a time of day"),
+        ("2020-01-01", "passed"),
+    ]:
+        with pytest.raises(ValueError, match=why):
+            parse_stop_at(bad, now)
+    deadline = Deadline(time.time() + 100, margin=30)
+    assert not deadline.due()
+    deadline.measured(40)  # a stop that took 40 s: twice that, with the margin, is past it
+    assert deadline.due()
+
+
+def test_a_stop_at_that_has_passed_is_refused_before_any_work(tmp_path):
+    result = run_cli("train", "--out", str(tmp_path / "runs"), "--stop-at", "2020-01-01T00:00")
+    assert result.returncode == 2 and "that moment has passed" in result.stderr
+    assert not (tmp_path / "runs").exists()
+
+
+def test_the_portable_state_loads_without_unpickling(tmp_path):
+    """state.pt is read with weights_only: an object that would run code is refused by name."""
+
+    class Evil:
+        def __reduce__(self):
+            return (print, ("this must never run",))
+
+    folder = tmp_path / "run" / portable.DIR
+    folder.mkdir(parents=True)
+    buf = io.BytesIO()
+    torch.save({"format": checkpoint.FORMAT, "evil": Evil()}, buf)
+    (folder / "state.pt").write_bytes(buf.getvalue())
+    index = {
+        "format": portable.FORMAT,
+        "step": 0,
+        "state": {"file": "state.pt", "sha256": hashlib.sha256(buf.getvalue()).hexdigest()},
+        "chunks": [],
+    }
+    (folder / "index.json").write_text(json.dumps(index))
+    with pytest.raises(portable.PortableError, match="state.pt cannot be read"):
+        portable.load(tmp_path / "run", 100, "cartpole-balance", 0)
