@@ -196,7 +196,10 @@ def other_run(folder: Path) -> None:
         (truncate, r"chunk_000001.npz: the chunk of steps 500\+ is damaged or truncated"),
         (flip, r"state.pt: the state file is damaged or truncated"),
         (lambda f: (f / "chunk_000000.npz").unlink(), r"chunk_000000.npz: the chunk .* missing"),
-        (drop_first_episode, r"the episode that starts at step 0 is missing"),
+        (
+            drop_first_episode,
+            r"the episode that starts at step 0 is missing \(the next one starts at 1,000\)",
+        ),
         (nudge_an_action, r"episode that starts at step 0 parts from its record by step 300"),
         (other_format, r"format 'fgsf-portable-0'; this fgsf reads 'fgsf-portable-1'"),
         (other_run, r"portable state of cartpole-balance seed 0, not of this run"),
@@ -283,7 +286,7 @@ def test_stop_at_reads_offsets_clock_times_and_dates_and_refuses_the_past():
     clock = parse_stop_at("07:59", now)
     assert now < clock <= now + 86_400
     for bad, why in [
-        ("soon", "give +90s"),
+        ("soon", r"give \+90s"),
         ("24:00", "not a time of day"),
         ("2020-01-01", "passed"),
     ]:

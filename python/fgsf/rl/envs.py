@@ -210,7 +210,9 @@ class Episode:
                 for k, v in self.digests.items()
             },
             "episode_marks": torch.from_numpy(
-                np.array(self.marks, dtype=np.float64).reshape(len(self.marks), -1)
+                np.array(self.marks, dtype=np.float64).reshape(
+                    len(self.marks), self.start_physics.size
+                )
             ),
         }
 

@@ -95,7 +95,9 @@ def _record(episode: Episode, start: int) -> Record:
         "rng_cached": np.float64(cached),
         "physics": episode.start_physics.copy(),
         "digests": np.frombuffer(b"".join(episode.digests.values()), np.uint8).reshape(3, 32),
-        "marks": np.array(episode.marks, dtype=np.float64).reshape(len(episode.marks), -1),
+        "marks": np.array(episode.marks, dtype=np.float64).reshape(
+            len(episode.marks), episode.start_physics.size
+        ),
     }
 
 
@@ -307,10 +309,11 @@ def _parted(record: Record, episode: Episode, start: int, done: int) -> Portable
 
 
 def _episodes(
-    folder: Path, index: dict[str, Any], experience: dict[str, Any], act_dim: int, step: int
+    folder: Path, index: dict[str, Any], experience: dict[str, Any], act_dim: int, end: int
 ) -> tuple[list[Record], np.ndarray]:
     """Every finished episode's record and every action since step 0 (or since the oldest
-    chunk kept), checked to follow on from each other without a gap."""
+    chunk kept), checked to follow on from each other without a gap up to ``end``, where the
+    episode in progress began."""
     records, actions = [], []
     for entry in index["chunks"]:
         data = _chunk(folder, entry, act_dim)
@@ -322,13 +325,13 @@ def _episodes(
         {k: v.numpy().astype(_COLUMNS[k]) for k, v in experience["episodes"].items()}
     )
     at = int(index["chunks"][0]["first"]) if index["chunks"] else 0
-    for r in records:
-        if int(r["start"]) != at:
+    for start, length in [*((int(r["start"]), int(r["length"])) for r in records), (end, 0)]:
+        if start != at:
             raise PortableError(
-                f"{folder}: the episode that starts at step {at:,} is missing (the next "
-                f"record starts at {int(r['start']):,})"
+                f"{folder}: the record of the episode that starts at step {at:,} is missing "
+                f"(the next one starts at {start:,})"
             )
-        at += int(r["length"])
+        at += length
     return records, np.concatenate(actions)
 
 
@@ -361,8 +364,10 @@ def load(
     if step != int(index["step"]):
         raise PortableError(f"{folder}: its index is of step {index['step']}, its state of {step}")
     env = DMCEnv(task, seed)
-    records, actions = _episodes(folder, index, state["experience"], env.act_dim, step)
     in_progress = state["episode_actions"].numpy()
+    records, actions = _episodes(
+        folder, index, state["experience"], env.act_dim, step - len(in_progress)
+    )
     held = int(sum(int(r["length"]) for r in records)) + len(in_progress)
     first = int(index["chunks"][0]["first"]) if index["chunks"] else 0
     if first + held != step or len(actions) != held:
