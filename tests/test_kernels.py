@@ -29,7 +29,8 @@ def levels_buffer() -> torch.Tensor:
     return torch.from_numpy(np.tile(LEVELS, M))
 
 
-def expected_std(f, lam, sigma=1.0, damping=1e-8, power=-0.25, max_std=None):
+def expected_std(f, lam, sigma=1.0, damping=1e-8, power=-0.25, max_std=None, law="absolute"):
+    """The absolute law's std (the tests of the relative law are in test_law.py)."""
     s = (lam * sigma**2) ** 0.25 * (np.float64(f) + np.float32(damping)) ** power
     return np.minimum(s, max_std) if max_std is not None else s
 
@@ -42,7 +43,13 @@ def check_moments(noise: np.ndarray, std: np.ndarray) -> None:
 
 
 @pytest.mark.parametrize(
-    "kwargs", [{}, {"sigma": 2.0, "damping": 1e-4}, {"power": -0.5}, {"max_std": 0.01}]
+    "kwargs",
+    [
+        {"law": "absolute"},
+        {"law": "absolute", "sigma": 2.0, "damping": 1e-4},
+        {"law": "absolute", "power": -0.5},
+        {"law": "absolute", "max_std": 0.01},
+    ],
 )
 def test_noise_follows_the_fisher(kwargs):
     lam = 5e-7
@@ -52,7 +59,7 @@ def test_noise_follows_the_fisher(kwargs):
 
 
 def test_torch_path_agrees_in_distribution():
-    lam, kwargs = 1e-3, {"damping": 1e-6, "max_std": 0.5}
+    lam, kwargs = 1e-3, {"law": "absolute", "damping": 1e-6, "max_std": 0.5}
     std = np.tile(expected_std(LEVELS, lam, **kwargs), M)
     native, torch_path = torch.zeros(len(std)), torch.zeros(len(std))
     t1 = fgsf.scrub_(native, levels_buffer(), lam, seed=1, **kwargs)

@@ -67,7 +67,7 @@ def test_noise_covariance_is_c2_times_the_inverse_square_root_of_the_kronecker_f
     # vec([W b]) stacks columns, so the Fisher of the vector is A ⊗ G (documented split).
     fisher = np.kron(a + gamma_a * np.eye(len(a)), g + gamma_g * np.eye(len(g)))
     want = c**2 * _inv_sqrt(fisher)
-    got = _noise_covariance(model, kf, lam, sigma=sigma, damping=damping)
+    got = _noise_covariance(model, kf, lam, law="absolute", sigma=sigma, damping=damping)
     # Sample covariance of 20000 Gaussian draws: each entry within a few σ_ij √(2/n) ≈ 1% of
     # the scale.
     assert np.abs(got - want).max() < 0.04 * np.abs(want).max()

@@ -78,7 +78,7 @@ def test_relative_law_statistics_match_numpy(path: str) -> None:
 
 def test_capped_absolute_law_statistics_match_numpy() -> None:
     f, _ = critic_like_fisher(1)
-    stats = fgsf.scrub_stats(f, 5e-7, max_std=1e-3)
+    stats = fgsf.scrub_stats(f, 5e-7, law="absolute", max_std=1e-3)
     stds = np.minimum(5e-7**0.25 * (f.astype(np.float64) + 1e-8) ** -0.25, 1e-3)
     assert_stats_match(stats, stds, f)
     assert stats.capped_fraction > 0.9  # the problem the relative law fixes
@@ -122,7 +122,7 @@ def test_scrub_stats_writes_nothing_and_draws_no_stream() -> None:
         ({"law": "relative", "segments": [10, 5, 20]}, "segments must not decrease"),
         ({"law": "relative", "segments": [10]}, "segments must end at the buffer's length 20"),
         ({"law": "relative", "floor": 0.0}, "floor must be large enough"),
-        ({"damping": 0.0}, "damping must be large enough"),
+        ({"law": "absolute", "damping": 0.0}, "damping must be large enough"),
     ],
 )
 @pytest.mark.parametrize("path", ["native", "torch"])
@@ -146,7 +146,9 @@ def test_diagonal_fisher_scrubs_with_the_relative_law_from_the_updated_estimate(
     est.update_(torch.from_numpy(f))
     g = torch.from_numpy(np.roll(f, 7).copy())
     params = torch.zeros(f.size)
-    stats = est.update_scrub_(g, params, 5e-7, law="relative", segments=ends, stats=True, seed=2)
+    stats = est.update_scrub_(
+        g, params, 5e-7, law="relative", samples=1e6, segments=ends, stats=True, seed=2
+    )
     assert isinstance(stats, fgsf.ScrubStats)
     updated = (0.5 * f + 0.5 * g.numpy()).astype(np.float32)
     np.testing.assert_allclose(est.fisher.numpy(), updated, rtol=1e-6)

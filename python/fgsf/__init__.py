@@ -1,8 +1,9 @@
 """fgsf: Fisher-guided selective forgetting against the primacy bias in deep RL.
 
-The kernel API (all a training loop needs): :func:`scrub_`, :class:`ScrubOptions`,
-:class:`DiagonalFisher`, :class:`KroneckerFisher`, :func:`flatten_parameters`, and the
-generator and thread controls; it needs numpy and torch only. Above it, in one import
+The kernel API (all a training loop needs): :class:`Scrubber` (FGSF in three lines),
+:func:`scrub_`, :class:`ScrubOptions`, :class:`DiagonalFisher`, :class:`KroneckerFisher`,
+:func:`flatten_parameters`, and the generator and thread controls; it needs numpy and torch
+only. Above it, in one import
 direction: :mod:`fgsf.rl` (the SAC harness, ``fgsf[rl]``), :mod:`fgsf.study` (grids of runs,
 their tables and figures, ``fgsf[study]``) and :mod:`fgsf.cli` (the ``fgsf`` command).
 """
@@ -22,8 +23,9 @@ from fgsf.kernels import (
     set_rng_state,
 )
 from fgsf.kronecker import KroneckerFisher
+from fgsf.scrubber import Scrubber
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"
 
 __all__ = [
     "DiagonalFisher",
@@ -31,6 +33,7 @@ __all__ = [
     "KroneckerFisher",
     "ScrubOptions",
     "ScrubStats",
+    "Scrubber",
     "__version__",
     "flatten_parameters",
     "get_num_threads",

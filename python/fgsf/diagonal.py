@@ -19,6 +19,7 @@ from fgsf.kernels import (
     batch_weight,
     check_buffers,
     check_entries_torch,
+    mark_written,
     resolve_seed,
     scrub_,
     scrub_torch_,
@@ -126,6 +127,7 @@ class DiagonalFisher:
                 stream,
                 stats,
             )
+            mark_written(params)
             self._count += 1
             return _stats(trace, self._fisher.numel(), raw) if stats else trace
         # Not on the CPU, so not numpy.

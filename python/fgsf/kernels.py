@@ -15,6 +15,7 @@ from typing import Any, Literal, TypedDict, Union, Unpack, overload
 
 import numpy as np
 import torch
+from torch.autograd.graph import increment_version
 
 from fgsf import _native
 
@@ -33,6 +34,7 @@ __all__ = [
     "get_num_threads",
     "get_rng_state",
     "manual_seed",
+    "mark_written",
     "resolve_seed",
     "scrub_",
     "scrub_rows_",
@@ -122,6 +124,12 @@ def check_buffers(buffers: dict[str, Buffer], written: tuple[str, ...]) -> torch
             raise ValueError(f"{name} must be contiguous")
         if name in written and isinstance(x, np.ndarray) and not x.flags.writeable:
             raise ValueError(f"{name} is read-only; it must be writable")
+        if name in written and isinstance(x, torch.Tensor) and x.requires_grad and not x.is_leaf:
+            raise ValueError(
+                f"{name} was computed by autograd (it requires grad and is no leaf), so writing "
+                "it in place would corrupt its graph; pass the parameters' own buffer "
+                "(fgsf.flatten_parameters(module).params) instead"
+            )
     (first, x0), *rest = buffers.items()
     for name, x in rest:
         if _device(x) != _device(x0):
@@ -137,6 +145,15 @@ def check_buffers(buffers: dict[str, Buffer], written: tuple[str, ...]) -> torch
             if a0 < b1 and b0 < a1 and _numel(buffers[a]) > 0:
                 raise ValueError(f"{a} and {b} share memory; they must be separate buffers")
     return _device(x0)
+
+
+def mark_written(x: Buffer) -> None:
+    """After a kernel wrote ``x`` behind torch's back: bumps its autograd version counter, as
+    any in-place op does, so that a pending ``backward()`` that saved it (an ``nn.Parameter``
+    used since the last backward) raises "modified by an inplace operation" instead of using
+    the new values without a word."""
+    if isinstance(x, torch.Tensor):
+        increment_version(x)
 
 
 def as_numpy(x: Buffer) -> np.ndarray:
@@ -196,8 +213,12 @@ class LawKeywords(TypedDict, total=False):
 
 @dataclass(frozen=True)
 class ScrubOptions:
-    """The noise law's constants, with the kernel's defaults: every scrub function takes them
-    as keywords (:class:`LawKeywords`) and reads them through this one record."""
+    """The noise law's constants: every scrub function takes them as keywords
+    (:class:`LawKeywords`) and reads them through this one record. The defaults are the
+    recommended law, the one the harness uses: relative, floor 1e-3, samples 1e7 (chosen in
+    ``docs/research/notes.md``); the thesis's formula is ``law="absolute"``, whose strength
+    depends on the Fisher's scale and which diverges on a squared-gradient Fisher at the
+    thesis's λ (fgsf 0.2.0 and before defaulted to it)."""
 
     sigma: float = 1.0
     """Uncertainty of the quadratic approximation, >= 0; the strength is (λσ²)^(1/4)."""
@@ -208,11 +229,11 @@ class ScrubOptions:
     """Exponent in [-1, 0]; -1/4 is the thesis's, -1/2 what Golatkar's public code does."""
     max_std: float | None = None
     """Cap on the per-weight noise std (> 0), or None."""
-    law: str = "absolute"
-    """``"absolute"`` or ``"relative"`` (see :func:`scrub_`)."""
+    law: str = "relative"
+    """``"relative"`` (the default) or ``"absolute"`` (see :func:`scrub_`)."""
     floor: float = 1e-3
     """Relative law: lower bound on ``grads_sq / mean``, >= 0."""
-    samples: float = 1e6
+    samples: float = 1e7
     """Relative law: the mean Fisher counts as that of this many samples, > 0."""
 
     def __post_init__(self) -> None:
@@ -294,11 +315,13 @@ def scrub_(
     ``params += min(c * x**power, max_std) * e`` with ``c = (lam * sigma**2)**0.25`` and
     ``e ~ N(0, I)``, where ``x`` is, by ``law``:
 
-    - ``"absolute"`` (the thesis's formula, Golatkar et al. 2020): ``x = grads_sq + damping``;
-    - ``"relative"``: ``x = samples * max(grads_sq / mean, floor)``, ``mean`` the mean Fisher of
-      the weight's segment (e.g. its layer). The Fisher then only shapes the noise: a weight of
-      mean Fisher gets std ``c * samples**power``, one at or below the floor
-      ``c * (samples * floor)**power``, whatever the task's Fisher magnitude.
+    - ``"relative"`` (the default): ``x = samples * max(grads_sq / mean, floor)``, ``mean`` the
+      mean Fisher of the weight's segment (e.g. its layer). The Fisher then only shapes the
+      noise: a weight of mean Fisher gets std ``c * samples**power``, one at or below the floor
+      ``c * (samples * floor)**power``, whatever the task's Fisher magnitude;
+    - ``"absolute"`` (the thesis's formula, Golatkar et al. 2020): ``x = grads_sq + damping``,
+      whose noise grows as the Fisher shrinks: at λ 5e-7 on a squared-gradient Fisher it gives
+      a median std near 1.4 a weight, enough to swamp a network.
 
     Args:
         params: float32 weights of any contiguous shape, changed in place (CPU tensor, numpy
@@ -332,6 +355,7 @@ def scrub_(
     trace, raw = _native.scrub_(
         as_numpy(params), as_numpy(grads_sq), lam, *options.native(), ends, stream, stats
     )
+    mark_written(params)
     return _stats(trace, _numel(grads_sq), raw) if stats else trace
 
 
@@ -387,6 +411,7 @@ def scrub_rows_(
     out = _native.scrub_rows_(
         as_numpy(params), as_numpy(grads_sq), lams, *options.native(), ends, streams, True
     )
+    mark_written(params)
     width = params.shape[1]
     return [_stats(trace, width, raw) for trace, raw in out]
 

@@ -43,7 +43,14 @@ from torch import nn
 from fgsf import _native
 from fgsf.fisher import LayerGrad
 from fgsf.flat import parameter_offsets
-from fgsf.kernels import LawKeywords, ScrubOptions, as_numpy, batch_weight, check_buffers
+from fgsf.kernels import (
+    LawKeywords,
+    ScrubOptions,
+    as_numpy,
+    batch_weight,
+    check_buffers,
+    mark_written,
+)
 
 __all__ = ["KroneckerFisher"]
 
@@ -171,7 +178,8 @@ class KroneckerFisher:
                 m, floor = factor.cpu().numpy(), 0.0
                 if relative is not None:
                     rel_floor, samples = relative
-                    m = m * (math.sqrt(samples) / mean if mean > 0 else 0.0)
+                    # A factor of no positive mean stays as it is: zero, or refused as not PSD.
+                    m = m * (math.sqrt(samples) / mean) if mean > 0 else m
                     gamma, floor = 0.0, math.sqrt(samples * rel_floor)
                 try:
                     root = _native.kfac_root(m, gamma, cap, floor)
@@ -243,6 +251,7 @@ class KroneckerFisher:
                     c,
                     int(s),
                 )
+            mark_written(params)
         else:
             self._scrub_torch(params, c, seeds)
         return self.trace()

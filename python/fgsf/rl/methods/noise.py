@@ -28,12 +28,9 @@ from fgsf.rl.sac import Agent, FisherRequest, UpdateResult
 
 __all__ = ["NoiseOptions", "PeriodicNoise"]
 
-# The noise law and its constants, chosen by the calibration in README.md ("Choosing the noise
-# law"); the absolute law's damping is Golatkar et al.'s.
-DEFAULT_LAW = "relative"
-DEFAULT_FLOOR = 1e-3
-DEFAULT_SAMPLES = 1e7
-DEFAULT_DAMPING = 1e-8
+# The noise law and its constants are the kernel's defaults (fgsf.ScrubOptions), the law the
+# research notes chose; the absolute law's damping is Golatkar et al.'s.
+_KERNEL = ScrubOptions()
 _FIGURES = ("capped", "std_p10", "std_p50", "std_p90")
 
 
@@ -49,23 +46,23 @@ class NoiseOptions(Options):
     lam: float = setting(5e-7, "forgetting strength lambda")
     sigma: float = setting(1.0, "sigma of the scrub, enters as (lam sigma^2)^(1/4)")
     law: str = setting(
-        DEFAULT_LAW,
+        _KERNEL.law,
         "noise law: relative, std = c (samples max(F / layer mean of F, floor))^(-1/4), or "
         "absolute, the thesis's c (F + damping)^(-1/4); c = (lam sigma^2)^(1/4)",
         choices=LAWS,
     )
     floor: float = setting(
-        DEFAULT_FLOOR,
+        _KERNEL.floor,
         "law relative: lower bound on F / (the layer's mean F); the largest std is "
         "floor^(-1/4) times that at mean F",
     )
     samples: float = setting(
-        DEFAULT_SAMPLES,
+        _KERNEL.samples,
         "law relative: the layer-mean Fisher counts as that of this many samples: a weight of "
         "mean F gets std c samples^(-1/4)",
     )
     damping: float = setting(
-        DEFAULT_DAMPING,
+        _KERNEL.damping,
         "law absolute: added to every Fisher entry (kfac: split between the two factors)",
     )
     max_std: float | None = setting(
