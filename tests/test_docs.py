@@ -98,6 +98,24 @@ def test_the_own_loop_example_runs() -> None:
     assert result.stdout.count("median noise std") == 4
 
 
+@pytest.mark.slow
+def test_the_gymnasium_sac_example_runs_with_fgsf_in_five_lines() -> None:
+    """docs/examples/sac_pendulum.py: five lines carry FGSF, and it trains (a few hundred
+    steps, scrubbing both networks every 10 updates)."""
+    path = ROOT / "docs" / "examples" / "sac_pendulum.py"
+    marked = [ln for ln in path.read_text().splitlines() if ln.rstrip().endswith("# FGSF")]
+    assert len(marked) == 5
+    result = subprocess.run(
+        [sys.executable, str(path), "--steps", "1000", "--learning-starts", "800"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    assert "step 1000: mean return of the last 5 episodes" in result.stdout
+    assert result.stderr == ""
+
+
 def test_the_generated_pages_hold_every_method_setting_study_and_column() -> None:
     from fgsf.rl import methods
     from fgsf.rl.config import TrainConfig

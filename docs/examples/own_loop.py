@@ -1,5 +1,5 @@
 """FGSF in a training loop of your own: a Q-network fitted by regression, scrubbed every 10
-steps with noise shaped by the diagonal Fisher of the step's batch (the relative law).
+steps with noise shaped by the diagonal Fisher of the step's batch (the default, relative law).
 
 Run it with ``python docs/examples/own_loop.py``; ``tests/test_docs.py`` does.
 """
@@ -15,7 +15,7 @@ fgsf.manual_seed(0)  # the kernel's noise stream, for a reproducible run
 critic = nn.Sequential(nn.Linear(8, 64), nn.ReLU(), nn.Linear(64, 64), nn.ReLU(), nn.Linear(64, 1))
 flat = fgsf.flatten_parameters(critic)  # every parameter and .grad a view of one buffer
 optimiser = torch.optim.Adam(critic.parameters(), lr=3e-4)
-law = {"law": "relative", "floor": 1e-3, "samples": 1e7, "segments": flat.segments()}
+law = {"segments": flat.segments()}  # the recommended law, per parameter tensor
 inputs = torch.randn(1024, 8)
 targets = inputs[:, :1].sin()
 

@@ -218,7 +218,12 @@ class ScrubOptions:
     recommended law, the one the harness uses: relative, floor 1e-3, samples 1e7 (chosen in
     ``docs/research/notes.md``); the thesis's formula is ``law="absolute"``, whose strength
     depends on the Fisher's scale and which diverges on a squared-gradient Fisher at the
-    thesis's λ (fgsf 0.2.0 and before defaulted to it)."""
+    thesis's λ (fgsf 0.2.0 and before defaulted to it).
+
+    Fields (each documented below): ``law`` ``"relative"`` or ``"absolute"``; ``sigma`` (the
+    strength is (λσ²)^(1/4)); ``power`` (-1/4); ``max_std`` (a cap, or None); ``floor`` and
+    ``samples`` (relative law); ``damping`` (absolute law).
+    """
 
     sigma: float = 1.0
     """Uncertainty of the quadratic approximation, >= 0; the strength is (λσ²)^(1/4)."""
