@@ -8,7 +8,8 @@ by run.
 
 A run is the same when its ``config.json`` is byte-identical, its ``metrics.csv`` is in every
 column but the ``time_*`` ones (compared as the text written), its ``summary.json`` is but for
-its times, and its last checkpoint holds equal values but for the loop's timers. ``compare``
+its times, and its last checkpoint holds equal values in every key both hold but for the
+loop's timers (a new checkpoint format adds keys: the portable state's in format 6). ``compare``
 prints one line per run and exits 1 when any differs.
 """
 
@@ -106,7 +107,9 @@ def differences(before: Path, after: Path) -> list[str]:
         found.append("metrics.csv")
     if _summary(before / "summary.json") != _summary(after / "summary.json"):
         found.append("summary.json")
-    if not _same(_last_checkpoint(before), _last_checkpoint(after)):
+    old, new = _last_checkpoint(before), _last_checkpoint(after)
+    shared = (old.keys() & new.keys()) - {"format"}  # a new format adds keys, not values
+    if not _same({k: old[k] for k in shared}, {k: new[k] for k in shared}):
         found.append("checkpoint")
     return found
 
