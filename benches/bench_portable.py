@@ -39,7 +39,7 @@ def actions_of(run: Path | None, count: int, act_dim: int) -> tuple[np.ndarray, 
         return actions, {"format": checkpoint.FORMAT, "agent": agent.state_dict()}
     payload = checkpoint.load(run, accept=(checkpoint.FORMAT, "fgsf-train-5"))
     held = payload.pop("replay")["action"].numpy()
-    return np.resize(held, (count, act_dim)), payload
+    return np.resize(held, (count, act_dim)), {**payload, "format": checkpoint.FORMAT}
 
 
 def simulate(actions: np.ndarray, folder: Path, payload: dict, every: int) -> tuple[float, int]:
