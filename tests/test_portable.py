@@ -7,8 +7,11 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import os
 import re
 import shutil
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -19,6 +22,7 @@ import torch
 from conftest import TINY, run_cli
 from fgsf.rl import checkpoint, portable
 from fgsf.rl.config import TrainConfig
+from fgsf.rl.envs import DMCEnv, Episode
 from fgsf.rl.process import STOPPED_ON_TIME, Deadline, parse_stop_at
 from fgsf.rl.train import Trainer
 from test_train_cli import assert_same_metrics
@@ -325,3 +329,82 @@ def test_the_portable_state_loads_without_unpickling(tmp_path):
     (folder / "index.json").write_text(json.dumps(index))
     with pytest.raises(portable.PortableError, match="state.pt cannot be read"):
         portable.load(tmp_path / "run", 100, "cartpole-balance", 0)
+
+
+@pytest.mark.slow
+def test_a_reset_that_comes_out_other_here_is_started_from_its_stored_physics(
+    tmp_path, monkeypatch
+):
+    """Another CPU's BLAS kernel can turn the task's random start into other bits: here every
+    reset is nudged by one ULP, as such a kernel would. The rebuild sees each start differ,
+    sets the stored one, and gives back the replay bit for bit."""
+    cfg = config(tmp_path, steps=2_300)
+    (replay,) = train_to([cfg], 2_300)
+    carry(cfg.run_dir())
+    reset = DMCEnv.reset
+
+    def nudged(self: DMCEnv) -> np.ndarray:
+        reset(self)
+        physics = self.physics_state()
+        physics[0] = np.nextafter(physics[0], np.inf)
+        return self.restart_from(physics)
+
+    monkeypatch.setattr(DMCEnv, "reset", nudged)
+    payload, rebuilt = portable.load(cfg.run_dir(), cfg.buffer_size, cfg.task, cfg.seed)
+    assert rebuilt.starts_set == rebuilt.episodes == 3
+    assert same(payload["replay"], replay)
+
+
+REBUILD = """
+import hashlib, json, sys
+from pathlib import Path
+from fgsf.rl import portable
+state, rebuilt = portable.load(Path(sys.argv[1]), 4000, "quadruped-walk", 0, progress=False)
+replay = state["replay"]
+fields = sorted(k for k in replay if k != "size")
+digest = hashlib.sha256(b"".join(replay[k].numpy().tobytes() for k in fields))
+print(json.dumps({"replay": digest.hexdigest(), **rebuilt.as_provenance()}))
+"""
+
+
+@pytest.mark.slow
+def test_a_rebuild_under_another_blas_kernel_gives_back_the_same_replay(tmp_path):
+    """The quadruped's reset normalises a random quaternion through OpenBLAS, whose kernel is
+    chosen at run time (OPENBLAS_CORETYPE forces one): four episodes of random actions, written
+    under one kernel and rebuilt under others. Where a reset comes out other, the stored start
+    is set; the physics, observations and rewards then agree bit for bit. (On the AMD EPYC with
+    AVX-512 here, Prescott's and SkylakeX's kernels moved 2 of 6 starts written under
+    Haswell's.)"""
+    env = DMCEnv("quadruped-walk", 0)
+    experience = portable.Experience(env.act_dim, len(env.physics_state()))
+    episode = Episode(env)
+    actions = np.random.default_rng(0).uniform(-1, 1, (4_000, env.act_dim)).astype(np.float32)
+    for t, action in enumerate(actions, start=1):
+        episode.step(action)
+        experience.actions.append(action)
+        if len(episode.actions) == env.episode_length:
+            experience.ended(episode, t)
+            episode.start()
+    experience.flush(tmp_path / portable.DIR)
+    state = {
+        "format": checkpoint.FORMAT,
+        "config": {"task": "quadruped-walk", "seed": 0},
+        "step": 4_000,
+        **episode.state_dict(),
+        "experience": experience.state_dict(),
+    }
+    portable.write(tmp_path, state)
+    results = {}
+    for kernel in ("Haswell", "Prescott", "SkylakeX"):
+        env_vars = {**os.environ, "OPENBLAS_CORETYPE": kernel}
+        done = subprocess.run(
+            [sys.executable, "-c", REBUILD, str(tmp_path)],
+            capture_output=True,
+            text=True,
+            env=env_vars,
+            timeout=300,
+        )
+        assert done.returncode == 0, done.stderr
+        results[kernel] = json.loads(done.stdout)
+    assert len({r["replay"] for r in results.values()}) == 1, results
+    assert all(r["differed"] == {"obs": 0, "reward": 0} for r in results.values())
