@@ -408,3 +408,21 @@ def test_a_rebuild_under_another_blas_kernel_gives_back_the_same_replay(tmp_path
         results[kernel] = json.loads(done.stdout)
     assert len({r["replay"] for r in results.values()}) == 1, results
     assert all(r["differed"] == {"obs": 0, "reward": 0} for r in results.values())
+
+
+@pytest.mark.slow
+def test_a_finished_run_drops_its_portable_state_and_an_extension_says_how_to_remake_it(
+    tmp_path,
+):
+    cfg = config(tmp_path, steps=1_300)
+    Trainer(cfg).run()
+    assert not (cfg.run_dir() / portable.DIR).exists()
+    extended = run_cli("train", "--resume", str(cfg.run_dir()), "--steps", "1600")
+    assert extended.returncode == 0, extended.stderr
+    assert f"writes none as it goes on; make one with fgsf portable {cfg.run_dir()}" in (
+        extended.stderr
+    )
+    assert not (cfg.run_dir() / portable.DIR).exists()
+    made = run_cli("portable", str(cfg.run_dir()), "--no-progress")
+    assert made.returncode == 0, made.stderr
+    assert portable.step_of(cfg.run_dir()) == 1_600

@@ -172,6 +172,11 @@ class Experience:
             del self.actions[: self.chunk_steps]
             self.episodes = self.episodes[len(done) :]
 
+    def chunks_in(self, folder: Path) -> bool:
+        """Whether every chunk written so far is still in ``folder`` (a finished run's are
+        removed with its portable state)."""
+        return all((folder / str(c["file"])).exists() for c in self.chunks)
+
     def state_dict(self) -> dict[str, Any]:
         """What a checkpoint keeps of it (tensors and plain values: ``weights_only`` loads)."""
         columns = _stack(self.episodes, self.physics_dims)

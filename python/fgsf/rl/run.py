@@ -22,6 +22,7 @@ import dataclasses
 import json
 import math
 import random
+import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -167,6 +168,7 @@ class Run:
         self.dose = DoseMeter()
         self.target_every = max(1, round(cfg.replay_ratio))
         self.state = LoopState()
+        self.portable = True  # whether its checkpoints write the portable state beside them
         if saved is None:
             self._start()
         else:
@@ -207,6 +209,14 @@ class Run:
         rebuilt = saved.pop("rebuilt", None)  # from a portable state: what its rebuild found
         self.agent.load_state_dict(saved["agent"])
         self.experience.load_state_dict(saved["experience"])
+        self.portable = self.experience.chunks_in(self.run_dir / portable.DIR)
+        if not self.portable:
+            print(
+                f"fgsf: {self.run_dir}: the chunks of its portable state were removed when it "
+                "finished, so it writes none as it goes on; make one with "
+                f"fgsf portable {self.run_dir}",
+                file=sys.stderr,
+            )
         self.intervention.load_state_dict(saved.get("intervention", {}))
         self.dose.load_state_dict(saved.get("dose", {}))
         self.buffer.load_state_dict(saved["replay"])
@@ -253,10 +263,12 @@ class Run:
         """Saves a checkpoint of the current step (``primed``: of that many priming updates),
         and the portable state of the same step beside it."""
         with self.generators:
-            self.experience.flush(self.run_dir / portable.DIR)
+            if self.portable:
+                self.experience.flush(self.run_dir / portable.DIR)
             payload = self._payload()
             checkpoint.save(self.run_dir, self.state.step, payload, primed=primed)
-            portable.write(self.run_dir, payload)
+            if self.portable:
+                portable.write(self.run_dir, payload)
 
     def checkpoint_due(self) -> bool:
         return self.state.step % self.cfg.checkpoint_every == 0
