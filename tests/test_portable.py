@@ -250,8 +250,9 @@ def test_a_run_checkpointed_before_portable_states_gets_one_and_resumes_exactly(
 @pytest.mark.slow
 def test_a_study_stopped_on_time_goes_on_from_its_portable_states_alone(tmp_path):
     """Stopped by --stop-at (exit 75) part way, its checkpoints left behind, the study's rerun
-    resumes both runs from their portable states and finishes them; nothing goes to lost/.
-    The runs train 12,000 steps, several times what either CPU here reaches before the stop."""
+    resumes both runs from their portable states, goes on and stops on time again; nothing goes
+    to lost/ and no row is lost or repeated. The runs are of 10^6 steps, which no CPU here
+    finishes in the half minute each stop leaves them (a study starts stopping 90 s early)."""
     out, toml = tmp_path / "study", tmp_path / "tiny.toml"
     settings = {**TINY, "checkpoint_every": 6_000, "log_every": 500, "eval_every": 3_000}
     overrides = "\n".join(
@@ -261,26 +262,26 @@ def test_a_study_stopped_on_time_goes_on_from_its_portable_states_alone(tmp_path
     )
     toml.write_text(
         'name = "tiny"\nmethods = ["sac"]\ntasks = ["cartpole-balance"]\nseeds = 2\n'
-        f"steps = 12000\n[overrides]\n{overrides}\n"
+        f"steps = 1000000\n[overrides]\n{overrides}\n"
     )
     flags = ["study", str(toml), "--out", str(out), "--workers", "2", "--no-progress"]
-    t0 = time.monotonic()
-    stopped = run_cli(*flags, "--stop-at", "+110s", timeout=600)
-    assert stopped.returncode == STOPPED_ON_TIME, stopped.stderr
-    assert time.monotonic() - t0 < 110
-    runs = sorted(p.parent for p in out.rglob("seed*/config.json"))
-    assert len(runs) == 2
-    for run_dir in runs:
-        assert not (run_dir / "summary.json").exists()
-        assert portable.step_of(run_dir) == checkpoint.latest_step(run_dir) > 0
-        carry(run_dir)
-    again = run_cli(*flags, timeout=900)
-    assert again.returncode == 0, again.stderr
-    assert "lost" not in again.stderr and not (out / "lost").exists()
-    for run_dir in runs:
-        assert json.loads((run_dir / "summary.json").read_text())["steps"] == 12_000
-        steps = np.loadtxt(run_dir / "metrics.csv", delimiter=",", skiprows=1, usecols=0)
-        assert steps.tolist() == list(range(500, 12_001, 500))  # no row lost or repeated
+    reached = {}
+    for attempt in (1, 2):
+        t0 = time.monotonic()
+        stopped = run_cli(*flags, "--stop-at", "+120s", timeout=600)
+        assert stopped.returncode == STOPPED_ON_TIME, stopped.stderr
+        assert time.monotonic() - t0 < 120 and "stopped on time" in stopped.stderr
+        runs = sorted(p.parent for p in out.rglob("seed*/config.json"))
+        assert len(runs) == 2 and not (out / "lost").exists()
+        for run_dir in runs:
+            step = portable.step_of(run_dir)
+            assert step == checkpoint.latest_step(run_dir) > reached.get(run_dir, 0)
+            reached[run_dir] = step
+            steps = np.loadtxt(run_dir / "metrics.csv", delimiter=",", skiprows=1, usecols=0)
+            assert steps.tolist() == list(range(500, step // 500 * 500 + 1, 500))
+            last = json.loads((run_dir / "provenance.json").read_text())[-1]
+            assert ("rebuilt_from_portable" in last) == (attempt == 2)
+            carry(run_dir)  # to the next machine: no full checkpoints
 
 
 def test_stop_at_reads_offsets_clock_times_and_dates_and_refuses_the_past():
