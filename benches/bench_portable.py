@@ -50,11 +50,7 @@ def simulate(actions: np.ndarray, folder: Path, payload: dict, every: int) -> tu
     episode = Episode(env)
     writes = []
     for t, action in enumerate(actions, start=1):
-        result = episode.step(action)
-        experience.actions.append(action)
-        if result.truncated or result.terminated:
-            experience.ended(episode, t)
-            episode.start()
+        experience.step(episode, action, t)
         if t % every == 0 or t == len(actions):
             t0 = time.perf_counter()
             experience.flush(folder / portable.DIR)

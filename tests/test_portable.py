@@ -381,11 +381,7 @@ def test_a_rebuild_under_another_blas_kernel_gives_back_the_same_replay(tmp_path
     episode = Episode(env)
     actions = np.random.default_rng(0).uniform(-1, 1, (4_000, env.act_dim)).astype(np.float32)
     for t, action in enumerate(actions, start=1):
-        episode.step(action)
-        experience.actions.append(action)
-        if len(episode.actions) == env.episode_length:
-            experience.ended(episode, t)
-            episode.start()
+        experience.step(episode, action, t)
     experience.flush(tmp_path / portable.DIR)
     state = {
         "format": checkpoint.FORMAT,

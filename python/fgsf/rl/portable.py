@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 from fgsf.rl import checkpoint
-from fgsf.rl.envs import MARK_EVERY, DMCEnv, Episode
+from fgsf.rl.envs import MARK_EVERY, DMCEnv, Episode, Step
 from fgsf.rl.replay import ReplayBuffer
 
 __all__ = [
@@ -146,9 +146,16 @@ class Experience:
         """The first step not in a chunk."""
         return len(self.chunks) * self.chunk_steps
 
-    def ended(self, episode: Episode, step: int) -> None:
-        """Books ``episode``, which ended at ``step`` (its actions are booked one by one)."""
-        self.episodes.append(_record(episode, step - len(episode.actions)))
+    def step(self, episode: Episode, action: np.ndarray, step: int) -> Step:
+        """Takes ``action`` in ``episode`` as the run's step ``step`` (counted from 1) and books
+        it; an episode that ends is booked and a new one started. Returns the step's result
+        (its ``obs`` the episode's last where it ended)."""
+        result = episode.step(action)
+        self.actions.append(action)
+        if result.terminated or result.truncated:
+            self.episodes.append(_record(episode, step - len(episode.actions)))
+            episode.start()
+        return result
 
     def flush(self, folder: Path) -> None:
         """Writes every full chunk not yet written to ``folder`` and drops it from memory."""
@@ -315,10 +322,10 @@ def _parted(record: Record, episode: Episode, start: int, done: int) -> Portable
 
 def _episodes(
     folder: Path, index: dict[str, Any], experience: dict[str, Any], act_dim: int, end: int
-) -> tuple[list[Record], np.ndarray]:
-    """Every finished episode's record and every action since step 0 (or since the oldest
-    chunk kept), checked to follow on from each other without a gap up to ``end``, where the
-    episode in progress began."""
+) -> tuple[int, list[Record], np.ndarray]:
+    """The first step held (0, or the oldest chunk kept's), every finished episode's record
+    and every action since, the episodes checked to follow on from each other without a gap
+    up to ``end``, where the episode in progress began."""
     records, actions = [], []
     for entry in index["chunks"]:
         data = _chunk(folder, entry, act_dim)
@@ -329,7 +336,7 @@ def _episodes(
     records += _unstack(
         {k: v.numpy().astype(_COLUMNS[k]) for k, v in experience["episodes"].items()}
     )
-    at = int(index["chunks"][0]["first"]) if index["chunks"] else 0
+    first = at = int(index["chunks"][0]["first"]) if index["chunks"] else 0
     for start, length in [*((int(r["start"]), int(r["length"])) for r in records), (end, 0)]:
         if start != at:
             raise PortableError(
@@ -337,7 +344,7 @@ def _episodes(
                 f"(the next one starts at {start:,})"
             )
         at += length
-    return records, np.concatenate(actions)
+    return first, records, np.concatenate(actions)
 
 
 def load(
@@ -370,15 +377,13 @@ def load(
         raise PortableError(f"{folder}: its index is of step {index['step']}, its state of {step}")
     env = DMCEnv(task, seed)
     in_progress = state["episode_actions"].numpy()
-    records, actions = _episodes(
+    first, records, actions = _episodes(
         folder, index, state["experience"], env.act_dim, step - len(in_progress)
     )
-    held = int(sum(int(r["length"]) for r in records)) + len(in_progress)
-    first = int(index["chunks"][0]["first"]) if index["chunks"] else 0
-    if first + held != step or len(actions) != held:
+    if len(actions) != step - first:  # the episodes, checked there, cover them exactly
         raise PortableError(
-            f"{folder}: its episodes and actions cover {held:,} steps from {first:,}, not the "
-            f"{step:,} of its state"
+            f"{folder}: its actions cover {len(actions):,} steps from {first:,}, not the "
+            f"{step - first:,} to the {step:,} of its state"
         )
     buffer = ReplayBuffer(capacity, env.obs_dim, env.act_dim)
     window = step - min(step, capacity)  # the first step the buffer holds
@@ -458,8 +463,7 @@ def from_checkpoint(run_dir: Path, progress: bool | None = None) -> int:
     )
     for t in bar:
         before = episode.obs
-        result = episode.step(actions[t])
-        experience.actions.append(actions[t])
+        result = experience.step(episode, actions[t], t + 1)
         if not (
             np.array_equal(before, obs[t])
             and np.array_equal(result.obs, next_obs[t])
@@ -469,9 +473,6 @@ def from_checkpoint(run_dir: Path, progress: bool | None = None) -> int:
                 f"{run_dir}: re-simulating step {t:,} did not give back the transition its "
                 "replay holds; make the portable state on the machine that trained the run"
             )
-        if result.terminated or result.truncated:
-            experience.ended(episode, t + 1)
-            episode.start()
     if not np.array_equal(np.array(episode.actions).reshape(in_progress.shape), in_progress):
         raise PortableError(f"{run_dir}: the episode in progress is not the replay's last one")
     experience.flush(run_dir / DIR)

@@ -293,15 +293,12 @@ class Run:
             else:
                 action = self.agent.act(self.episode.obs, deterministic=False)
             obs = self.episode.obs
-            result = self.episode.step(action)
-            self.experience.actions.append(action)
+            result = self.experience.step(self.episode, action, st.step + 1)
             self.buffer.add(obs, action, result.reward, result.obs, result.terminated)
             st.episode_return += result.reward
             st.step += 1
             if result.terminated or result.truncated:
                 st.last_return, st.episode_return = st.episode_return, 0.0
-                self.experience.ended(self.episode, st.step)
-                self.episode.start()
 
     def updates_due(self) -> list[bool]:
         """One item per update the replay ratio owes after this step: whether a metrics row
