@@ -42,9 +42,12 @@ def actions_of(run: Path | None, count: int, act_dim: int) -> tuple[np.ndarray, 
     return np.resize(held, (count, act_dim)), {**payload, "format": checkpoint.FORMAT}
 
 
-def simulate(actions: np.ndarray, folder: Path, payload: dict, every: int) -> tuple[float, int]:
+def simulate(
+    actions: np.ndarray, folder: Path, payload: dict, every: int
+) -> tuple[float, int, int]:
     """Runs the task on ``actions`` as a run would, writing the portable state every ``every``
-    steps; returns the median seconds a write took and the state's bytes at the end."""
+    steps; returns the median seconds a write took, the state's bytes at the end and its state
+    file's (what each stop commits anew)."""
     env = DMCEnv(TASK, SEED)
     experience = portable.Experience(env.act_dim, len(env.physics_state()))
     episode = Episode(env)
@@ -63,8 +66,8 @@ def simulate(actions: np.ndarray, folder: Path, payload: dict, every: int) -> tu
             }
             portable.write(folder, state)
             writes.append(time.perf_counter() - t0)
-    size = sum(p.stat().st_size for p in (folder / portable.DIR).iterdir())
-    return float(np.median(writes)), size
+    files = {p.name: p.stat().st_size for p in (folder / portable.DIR).iterdir()}
+    return float(np.median(writes)), sum(files.values()), files[portable.STATE]
 
 
 def main() -> None:
@@ -84,7 +87,7 @@ def main() -> None:
         with tempfile.TemporaryDirectory(dir=Path.cwd()) as tmp:
             folder = Path(tmp)
             t0 = time.perf_counter()
-            write, size = simulate(actions, folder, payload, args.every)
+            write, size, state_file = simulate(actions, folder, payload, args.every)
             simulated = time.perf_counter() - t0
             t0 = time.perf_counter()
             state, rebuilt = portable.load(folder, count, TASK, SEED, progress=False)
@@ -92,7 +95,8 @@ def main() -> None:
         assert state["replay"]["size"] == count and rebuilt.differed == {"obs": 0, "reward": 0}
         print(
             f"{count:>9,} transitions: portable {size / 1e6:6.1f} MB (replay alone "
-            f"{count * full / 1e6:,.0f} MB, {count * full / size:.1f}x), a write "
+            f"{count * full / 1e6:,.0f} MB, {count * full / size:.1f}x; its state file "
+            f"{state_file / 1e6:.1f} MB), a write "
             f"{write * 1e3:.0f} ms (median), rebuild {rebuild:.0f} s "
             f"({count / rebuild:,.0f} steps/s; simulating with the log took {simulated:.0f} s)"
         )

@@ -7,6 +7,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import lzma
 import os
 import re
 import shutil
@@ -28,7 +29,8 @@ from fgsf.rl.train import Trainer
 from test_train_cli import assert_same_metrics
 
 # Cartpole's episodes are 1,000 steps; chunks of 500 make runs of 2,600 steps hold full chunks
-# (the second holding the first episode's record), a tail and an episode in progress.
+# (the second holding the first episode's record), one cut short by a stop and an episode in
+# progress.
 CHUNK = 500
 STEPS = 2_600
 
@@ -43,10 +45,12 @@ def config(out: Path, **overrides: object) -> TrainConfig:
     return TrainConfig(**{**TINY, **base, "out": str(out), **overrides})
 
 
-def train_to(cfgs: list[TrainConfig], step: int) -> list[dict[str, torch.Tensor]]:
-    """Trains ``cfgs`` together to ``step``, checkpoints, stops as a machine's end would; returns
-    each run's replay as it stood."""
-    trainer = Trainer(cfgs)
+def train_to(
+    cfgs: list[TrainConfig], step: int, resume: bool = False
+) -> list[dict[str, torch.Tensor]]:
+    """Trains (or resumes) ``cfgs`` together to ``step``, checkpoints, stops as a machine's end
+    would; returns each run's replay as it stood."""
+    trainer = Trainer(cfgs, resume=resume)
     while trainer.live[0].state.step < step:
         trainer.step()
     trainer._checkpoint()
@@ -73,17 +77,24 @@ def same(a: object, b: object) -> bool:
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    ("method", "stop"), [("sac", 1_300), ("fgsf", 2_000)], ids=["sac-mid-episode", "fgsf-at-end"]
+    ("method", "stop", "firsts"),
+    [("sac", 1_300, [0, 500, 1_000]), ("fgsf", 2_000, [0, 500, 1_000, 1_300, 1_500])],
+    ids=["sac-mid-episode", "fgsf-at-end"],
 )
 def test_a_run_resumed_from_its_portable_state_alone_is_the_run_never_stopped(
-    tmp_path, method, stop
+    tmp_path, method, stop, firsts
 ):
+    """Every step is in one chunk: one ends at each multiple of CHUNK and at each checkpoint
+    (1,300 and the stop), and nothing else holds actions."""
     straight = config(tmp_path / "straight", method=method)
     Trainer(straight).run()
     cfg = config(tmp_path / "stopped", method=method)
     (replay,) = train_to([cfg], stop)
-    chunks = sorted(p.name for p in (cfg.run_dir() / portable.DIR).glob("chunk_*.npz"))
-    assert chunks == [f"chunk_{i:06d}.npz" for i in range(stop // CHUNK)]
+    folder = cfg.run_dir() / portable.DIR
+    files = sorted(p.name for p in folder.iterdir())
+    assert files == [*(f"chunk_{i:09d}.xz" for i in firsts), "index.json", "state.pt.xz"]
+    state, _ = portable.load(cfg.run_dir(), 1, cfg.task, cfg.seed)
+    assert state["experience"]["actions"].numel() == 0
     carry(cfg.run_dir())
     payload, rebuilt = portable.load(cfg.run_dir(), cfg.buffer_size, cfg.task, cfg.seed)
     assert same(payload["replay"], replay)  # the rebuilt buffer, bit for bit
@@ -138,30 +149,35 @@ def digest_of(run_dir: Path) -> dict[str, str]:
     }
 
 
+def entry(folder: Path, number: int) -> dict:
+    """The index's entry of chunk ``number`` (``"state"``: of the state file)."""
+    index = json.loads((folder / "index.json").read_text())
+    return index["state"] if number == "state" else index["chunks"][number]
+
+
 def rewrite_chunk(folder: Path, number: int, change) -> None:
     """Rewrites chunk ``number`` through ``change(arrays)`` and its hash in the index, so that
     only the rebuild's own checks can find what changed."""
-    path = folder / f"chunk_{number:06d}.npz"
-    with np.load(path) as z:
-        data = {k: z[k] for k in z.files}
+    name = entry(folder, number)["file"]
+    data = portable._unpack(name, (folder / name).read_bytes())
     change(data)
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **data)
-    path.write_bytes(buf.getvalue())
+    blob = portable._pack(data)
+    (folder / name).write_bytes(blob)
     index = json.loads((folder / "index.json").read_text())
-    index["chunks"][number]["sha256"] = hashlib.sha256(buf.getvalue()).hexdigest()
+    index["chunks"][number]["sha256"] = hashlib.sha256(blob).hexdigest()
     (folder / "index.json").write_text(json.dumps(index))
 
 
 def truncate(folder: Path) -> None:
-    path = folder / "chunk_000001.npz"
+    path = folder / entry(folder, 1)["file"]
     path.write_bytes(path.read_bytes()[:-100])
 
 
 def flip(folder: Path) -> None:
-    data = bytearray((folder / "state.pt").read_bytes())
+    path = folder / entry(folder, "state")["file"]
+    data = bytearray(path.read_bytes())
     data[len(data) // 2] ^= 0x01
-    (folder / "state.pt").write_bytes(bytes(data))
+    path.write_bytes(bytes(data))
 
 
 def drop_first_episode(folder: Path) -> None:
@@ -197,15 +213,21 @@ def other_run(folder: Path) -> None:
 @pytest.mark.parametrize(
     ("damage", "message"),
     [
-        (truncate, r"chunk_000001.npz: the chunk of steps 500\+ is damaged or truncated"),
-        (flip, r"state.pt: the state file is damaged or truncated"),
-        (lambda f: (f / "chunk_000000.npz").unlink(), r"chunk_000000.npz: the chunk .* missing"),
+        (truncate, r"chunk_000000500.xz: the chunk of steps 500\+ is damaged or truncated"),
+        (flip, r"state.pt.xz: the state file is damaged or truncated"),
+        (
+            lambda f: (f / "chunk_000000000.xz").unlink(),
+            r"chunk_000000000.xz: the chunk .* missing",
+        ),
         (
             drop_first_episode,
             r"the episode that starts at step 0 is missing \(the next one starts at 1,000\)",
         ),
         (nudge_an_action, r"episode that starts at step 0 parts from its record by step 300"),
-        (other_format, r"format 'fgsf-portable-0'; this fgsf reads 'fgsf-portable-1'"),
+        (
+            other_format,
+            r"format 'fgsf-portable-0'; this fgsf reads 'fgsf-portable-1' and 'fgsf-portable-2'",
+        ),
         (other_run, r"portable state of cartpole-balance seed 0, not of this run"),
     ],
     ids=["truncated", "flipped", "missing-chunk", "missing-start", "physics", "format", "run"],
@@ -242,6 +264,80 @@ def test_a_run_checkpointed_before_portable_states_gets_one_and_resumes_exactly(
     made = run_cli("portable", str(cfg.run_dir()), "--no-progress")
     assert made.returncode == 0 and "portable state of step 1,300 written" in made.stdout
     carry(cfg.run_dir())
+    resumed = run_cli("train", "--resume", str(cfg.run_dir()), "--no-progress")
+    assert resumed.returncode == 0, resumed.stderr
+    assert_same_metrics(straight.run_dir(), cfg.run_dir())
+
+
+def as_format_1(folder: Path) -> None:
+    """Rewrites a portable state as fgsf 0.3.0 wrote it: chunks of exactly CHUNK steps,
+    ``chunk_NNNNNN.npz`` by zlib, and the steps since them (the chunk a stop cut short) in the
+    experience of an uncompressed ``state.pt``."""
+    index = json.loads((folder / "index.json").read_text())
+    state = torch.load(
+        io.BytesIO(lzma.decompress((folder / index["state"]["file"]).read_bytes())),
+        weights_only=True,
+    )
+    *full, cut = index["chunks"]
+    written = list(folder.iterdir())
+    assert all(c["steps"] == CHUNK for c in full) and cut["steps"] < CHUNK
+    chunks = []
+    for number, c in enumerate(full):
+        buf = io.BytesIO()
+        np.savez_compressed(buf, **portable._unpack(c["file"], (folder / c["file"]).read_bytes()))
+        name = f"chunk_{number:06d}.npz"
+        (folder / name).write_bytes(buf.getvalue())
+        chunks.append({**c, "file": name, "sha256": hashlib.sha256(buf.getvalue()).hexdigest()})
+    tail = portable._unpack(cut["file"], (folder / cut["file"]).read_bytes())
+    state["experience"] = {
+        **state["experience"],
+        "chunks": chunks,
+        "actions": torch.from_numpy(tail.pop("actions")),
+        "episodes": {
+            k: torch.from_numpy(v.astype(np.int64) if v.dtype == np.uint32 else v)
+            for k, v in tail.items()
+        },
+    }
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    for path in written:
+        path.unlink()
+    (folder / "state.pt").write_bytes(buf.getvalue())
+    index = {
+        "format": "fgsf-portable-1",
+        "step": index["step"],
+        "state": {"file": "state.pt", "sha256": hashlib.sha256(buf.getvalue()).hexdigest()},
+        "chunks": chunks,
+    }
+    (folder / "index.json").write_text(json.dumps(index))
+
+
+@pytest.mark.slow
+def test_a_portable_state_of_format_1_resumes_exactly_and_goes_on_in_format_2(tmp_path):
+    """The states committed before format 2 (the headline's runs) still resume: a run stopped
+    at 1,300, rewritten in format 1, rebuilds its replay bit for bit; it goes on to 2,000, where
+    it writes format 2 beside its old chunks and drops the old state file; stopped again and
+    carried, it finishes as the run never stopped."""
+    straight = config(tmp_path / "straight")
+    Trainer(straight).run()
+    cfg = config(tmp_path / "old")
+    (replay,) = train_to([cfg], 1_300)
+    carry(cfg.run_dir())
+    folder = cfg.run_dir() / portable.DIR
+    as_format_1(folder)
+    assert same(
+        portable.load(cfg.run_dir(), cfg.buffer_size, cfg.task, cfg.seed)[0]["replay"], replay
+    )
+    train_to([cfg], 2_000, resume=True)
+    carry(cfg.run_dir())
+    assert json.loads((folder / "index.json").read_text())["format"] == "fgsf-portable-2"
+    assert sorted(p.name for p in folder.iterdir()) == [
+        "chunk_000000.npz",
+        "chunk_000001.npz",
+        *(f"chunk_{i:09d}.xz" for i in (1_000, 1_500)),  # the old tail in the first
+        "index.json",
+        "state.pt.xz",
+    ]
     resumed = run_cli("train", "--resume", str(cfg.run_dir()), "--no-progress")
     assert resumed.returncode == 0, resumed.stderr
     assert_same_metrics(straight.run_dir(), cfg.run_dir())
@@ -310,7 +406,8 @@ def test_a_stop_at_that_has_passed_is_refused_before_any_work(tmp_path):
 
 
 def test_the_portable_state_loads_without_unpickling(tmp_path):
-    """state.pt is read with weights_only: an object that would run code is refused by name."""
+    """The state file is read with weights_only: an object that would run code is refused by
+    name."""
 
     class Evil:
         def __reduce__(self):
@@ -320,15 +417,16 @@ def test_the_portable_state_loads_without_unpickling(tmp_path):
     folder.mkdir(parents=True)
     buf = io.BytesIO()
     torch.save({"format": checkpoint.FORMAT, "evil": Evil()}, buf)
-    (folder / "state.pt").write_bytes(buf.getvalue())
+    blob = lzma.compress(buf.getvalue())
+    (folder / "state.pt.xz").write_bytes(blob)
     index = {
         "format": portable.FORMAT,
         "step": 0,
-        "state": {"file": "state.pt", "sha256": hashlib.sha256(buf.getvalue()).hexdigest()},
+        "state": {"file": "state.pt.xz", "sha256": hashlib.sha256(blob).hexdigest()},
         "chunks": [],
     }
     (folder / "index.json").write_text(json.dumps(index))
-    with pytest.raises(portable.PortableError, match="state.pt cannot be read"):
+    with pytest.raises(portable.PortableError, match="state.pt.xz cannot be read"):
         portable.load(tmp_path / "run", 100, "cartpole-balance", 0)
 
 

@@ -4,13 +4,18 @@ A full checkpoint is mostly its replay buffer (652 MiB of a quadruped's 10^6 tra
 which the run can make again: the buffer is a function of the actions it took and of where
 each episode started. So beside its checkpoints a run keeps ``RUN/portable/``:
 
-- ``chunk_NNNNNN.npz``: the actions of ``chunk_steps`` consecutive steps and the record of
-  every episode that ended among them (its first step and length, the task's random state at
-  its reset, the physics state that reset produced, running digests of every step's physics,
-  observation and reward, and its physics every :data:`~fgsf.rl.envs.MARK_EVERY` steps).
-  Once written a chunk never changes, so committing a growing run adds only its new chunks.
-- ``state.pt``: the checkpoint without its replay (agent, Adam, streams, loop and method
-  state, the episode in progress, the actions and episodes since the last chunk).
+- ``chunk_NNNNNNNNN.xz`` (the number its first step): the actions of up to ``chunk_steps``
+  consecutive steps and the record of every episode that ended among them (its first step and
+  length, the task's random state at its reset, the physics state that reset produced, running
+  digests of every step's physics, observation and reward, and its physics every
+  :data:`~fgsf.rl.envs.MARK_EVERY` steps). Each checkpoint writes every step since the last
+  chunk, and a chunk never changes once written, so committing a growing run adds each step
+  once. The arrays' bytes are stored plane by plane (every value's first byte, then every
+  second, ...), an uncompressed npz compressed by xz: a trained policy's float32 actions have
+  two bytes of noise in their mantissa, which no compressor removes, and two that this way
+  compress (1.94 MB for a quadruped's 50,000 steps, 2.18 by zlib as they come).
+- ``state.pt.xz``: the checkpoint without its replay (agent, Adam, streams, loop and method
+  state, the episode in progress), xz-compressed.
 - ``index.json``: the step, and the SHA-256 of every file above, written last.
 
 :func:`load` verifies all of it before anything in the run directory changes, then rebuilds
@@ -21,7 +26,9 @@ the physics agrees and only observations or rewards differ (the observation func
 numerics on another CPU, such as numpy's AVX-512 ``arcsinh``), the rebuild goes on with the
 bits of this machine and :attr:`Rebuilt.differed` says how many episodes differed, which the
 run records in its provenance. Everything loads without running code (npz without pickle,
-``torch.load(weights_only=True)``).
+``torch.load(weights_only=True)``). States of format ``fgsf-portable-1`` (``chunk_NNNNNN.npz``
+of exactly ``chunk_steps`` steps compressed by zlib, ``state.pt`` holding the actions since the
+last of them) are read as well, and a run resumed from one goes on in this format.
 """
 
 from __future__ import annotations
@@ -30,6 +37,7 @@ import dataclasses
 import hashlib
 import io
 import json
+import lzma
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -48,6 +56,7 @@ __all__ = [
     "Experience",
     "PortableError",
     "Rebuilt",
+    "STATE",
     "exists",
     "load",
     "remove",
@@ -55,10 +64,12 @@ __all__ = [
     "write",
 ]
 
-FORMAT = "fgsf-portable-1"
+FORMAT = "fgsf-portable-2"
+_READ = ("fgsf-portable-1", FORMAT)  # the formats this fgsf resumes from
 DIR = "portable"
-_STATE, _INDEX = "state.pt", "index.json"
-# 2.4 MB of a quadruped's actions (12 float32 a step): twenty files at 10^6 steps.
+STATE, _INDEX = "state.pt.xz", "index.json"
+# 1.9 MB of a quadruped's actions (12 float32 a step): twenty files at 10^6 steps, more where
+# checkpoints or stops fall between.
 CHUNK_STEPS = 50_000
 
 # An episode record's columns and their dtypes, as a chunk stores them one row an episode.
@@ -74,6 +85,8 @@ _COLUMNS = {
     "marks": np.float64,  # [length // MARK_EVERY, physics dims]
 }
 
+
+_DTYPES = {"actions": np.float32, **_COLUMNS}  # every array a chunk holds
 
 Record = dict[str, Any]  # one episode's row (or a chunk's columns), by _COLUMNS' names
 
@@ -128,6 +141,34 @@ def _unstack(columns: Record) -> list[Record]:
     return rows
 
 
+def _pack(arrays: dict[str, np.ndarray]) -> bytes:
+    """A chunk's bytes: each array as its byte planes (first bytes of every value, then the
+    second, ...) in an uncompressed npz, all of it compressed by xz."""
+    planes = {}
+    for name, a in arrays.items():
+        a = np.ascontiguousarray(a, dtype=_DTYPES[name])
+        width = a.dtype.itemsize
+        planes[name] = (
+            a.reshape(-1).view(np.uint8).reshape(a.size, width).T.reshape(width, *a.shape)
+        )
+    buf = io.BytesIO()
+    np.savez(buf, **planes)
+    return lzma.compress(buf.getvalue())
+
+
+def _unpack(name: str, blob: bytes) -> dict[str, np.ndarray]:
+    """The arrays of chunk file ``name``: of this format (``.xz``) or of format 1 (an npz)."""
+    if not name.endswith(".xz"):
+        with np.load(io.BytesIO(blob), allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    with np.load(io.BytesIO(lzma.decompress(blob)), allow_pickle=False) as z:
+        planes = {k: z[k] for k in z.files}
+    return {
+        k: p.reshape(p.shape[0], -1).T.copy().view(_DTYPES[k]).reshape(p.shape[1:])
+        for k, p in planes.items()
+    }
+
+
 @dataclass
 class Experience:
     """Everything a run did in its environment, as the portable state keeps it: the chunks
@@ -144,7 +185,7 @@ class Experience:
     @property
     def first(self) -> int:
         """The first step not in a chunk."""
-        return len(self.chunks) * self.chunk_steps
+        return int(self.chunks[-1]["first"]) + int(self.chunks[-1]["steps"]) if self.chunks else 0
 
     def step(self, episode: Episode, action: np.ndarray, step: int) -> Step:
         """Takes ``action`` in ``episode`` as the run's step ``step`` (counted from 1) and books
@@ -158,25 +199,24 @@ class Experience:
         return result
 
     def flush(self, folder: Path) -> None:
-        """Writes every full chunk not yet written to ``folder`` and drops it from memory."""
-        while len(self.actions) >= self.chunk_steps:
-            end = self.first + self.chunk_steps
+        """Writes every step not yet in a chunk to ``folder`` and drops it from memory: a chunk
+        ends at a multiple of ``chunk_steps`` or at the last step taken, and the next one goes
+        on from there, so a stop between them stores no step twice."""
+        while self.actions:
+            first = self.first
+            end = min(first + len(self.actions), (first // self.chunk_steps + 1) * self.chunk_steps)
             done = [r for r in self.episodes if int(r["start"] + r["length"]) <= end]
-            data: dict[str, Any] = {
-                "actions": np.array(self.actions[: self.chunk_steps], dtype=np.float32),
+            data = {
+                "actions": np.array(self.actions[: end - first], dtype=np.float32),
                 **_stack(done, self.physics_dims),
             }
-            name = f"chunk_{len(self.chunks):06d}.npz"
-            buf = io.BytesIO()
-            np.savez_compressed(buf, **data)
-            blob = buf.getvalue()
+            name = f"chunk_{first:09d}.xz"
+            blob = _pack(data)
             folder.mkdir(parents=True, exist_ok=True)
             checkpoint.write_atomically(folder / name, lambda f: f.write(blob))
             sha = hashlib.sha256(blob).hexdigest()
-            self.chunks.append(
-                {"file": name, "sha256": sha, "first": self.first, "steps": self.chunk_steps}
-            )
-            del self.actions[: self.chunk_steps]
+            self.chunks.append({"file": name, "sha256": sha, "first": first, "steps": end - first})
+            del self.actions[: end - first]
             self.episodes = self.episodes[len(done) :]
 
     def chunks_in(self, folder: Path) -> bool:
@@ -222,10 +262,10 @@ def _index(run_dir: Path) -> dict[str, Any]:
         assert isinstance(index, dict) and {"format", "step", "state", "chunks"} <= set(index)
     except (OSError, ValueError, AssertionError) as e:
         raise PortableError(f"{path} is not a portable state's index ({e})") from None
-    if index["format"] != FORMAT:
+    if index["format"] not in _READ:
         raise PortableError(
             f"{path} is a portable state of format {index['format']!r}; this fgsf reads "
-            f"{FORMAT!r}: resume it with the version that wrote it"
+            f"{' and '.join(map(repr, _READ))}: resume it with the version that wrote it"
         )
     return index
 
@@ -237,23 +277,28 @@ def step_of(run_dir: Path) -> int:
 
 def write(run_dir: Path, payload: dict[str, Any]) -> None:
     """Writes the run's portable state of ``payload`` (a checkpoint's, its experience flushed
-    to chunks first: :meth:`Experience.flush`): ``state.pt``, then ``index.json``, each
-    atomically, so a stop at any moment leaves the previous state or the new one whole."""
+    to chunks first: :meth:`Experience.flush`): the state file, then ``index.json``, each
+    atomically, so a stop at any moment leaves the previous state or the new one whole; then
+    removes what the index no longer names (the files of an older format or a later step)."""
     folder = _folder(run_dir)
     folder.mkdir(parents=True, exist_ok=True)
     state = {k: v for k, v in payload.items() if k != "replay"}
     buf = io.BytesIO()
     torch.save(state, buf)
-    blob = buf.getvalue()
-    checkpoint.write_atomically(folder / _STATE, lambda f: f.write(blob))
+    blob = lzma.compress(buf.getvalue())
+    checkpoint.write_atomically(folder / STATE, lambda f: f.write(blob))
     index = {
         "format": FORMAT,
         "step": int(payload["step"]),
-        "state": {"file": _STATE, "sha256": hashlib.sha256(blob).hexdigest()},
+        "state": {"file": STATE, "sha256": hashlib.sha256(blob).hexdigest()},
         "chunks": payload["experience"]["chunks"],
     }
     text = json.dumps(index, indent=1).encode()
     checkpoint.write_atomically(folder / _INDEX, lambda f: f.write(text))
+    named = {_INDEX, STATE, *(str(c["file"]) for c in index["chunks"])}
+    for path in folder.iterdir():
+        if path.name not in named:
+            path.unlink()
 
 
 def remove(run_dir: Path) -> None:
@@ -279,8 +324,7 @@ def _read(folder: Path, entry: dict[str, Any], what: str) -> bytes:
 def _chunk(folder: Path, entry: dict[str, Any], act_dim: int) -> Record:
     blob = _read(folder, entry, f"the chunk of steps {entry['first']:,}+")
     try:
-        with np.load(io.BytesIO(blob), allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
+        data = _unpack(str(entry["file"]), blob)
     except Exception as e:
         raise PortableError(f"{folder / entry['file']} cannot be read: {e}") from None
     if data.get("actions", np.empty(0)).shape != (entry["steps"], act_dim):
@@ -356,14 +400,16 @@ def load(
 
     folder = _folder(run_dir)
     index = _index(run_dir)
+    name = str(index["state"]["file"])
     blob = _read(folder, index["state"], "the state file")
     try:
-        state = torch.load(io.BytesIO(blob), map_location="cpu", weights_only=True)
+        raw = lzma.decompress(blob) if name.endswith(".xz") else blob
+        state = torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
     except Exception as e:
-        raise PortableError(f"{folder / _STATE} cannot be read: {e}") from None
+        raise PortableError(f"{folder / name} cannot be read: {e}") from None
     if state.get("format") != checkpoint.FORMAT:
         raise PortableError(
-            f"{folder / _STATE} holds a checkpoint of format {state.get('format')!r}; this "
+            f"{folder / name} holds a checkpoint of format {state.get('format')!r}; this "
             f"fgsf reads {checkpoint.FORMAT!r}"
         )
     config = state["config"]
