@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -35,15 +36,36 @@ def test_interval_brackets_the_iqm_and_is_reproducible():
 
 
 def test_interval_covers_the_centre_about_as_often_as_it_claims():
-    # 400 samples of 10 standard normals (seeded): the percentile bootstrap of a trimmed mean
-    # under-covers a little at n = 10 (measured: 89.8% here for a nominal 95%); the binomial
-    # standard error over 400 trials is 1.5%, so [0.85, 0.99] fails only if the interval is wrong.
+    # 400 samples of 10 standard normals (seeded), each bootstrapped exactly: the percentile
+    # bootstrap of a trimmed mean under-covers a little at n = 10 (measured: 89.8% here for a
+    # nominal 95%); the binomial standard error over 400 trials is 1.5%, so [0.85, 0.99] fails
+    # only if the interval is wrong.
     rng = np.random.default_rng(11)
-    covered = [
-        bootstrap_interval(list(rng.standard_normal(10)), reps=2000, seed=i) for i in range(400)
-    ]
+    covered = [bootstrap_interval(list(rng.standard_normal(10))) for _ in range(400)]
     rate = np.mean([c["low"] <= 0.0 <= c["high"] for c in covered])
     assert 0.85 <= rate <= 0.99, rate
+
+
+def test_the_exact_bootstrap_is_every_ordered_resample_and_needs_no_generator():
+    values = [412.0, 388.5, 530.25, 301.0]
+    rows = np.array(list(itertools.product(range(4), repeat=4)))  # all 256, equally likely
+    stats = np.sort(iqm(np.array(values)[rows], axis=1))
+    low, high = (stats[math.ceil(q * 256) - 1] for q in (0.025, 0.975))
+    got = [bootstrap_interval(values, seed=s) for s in range(5)]
+    assert all(g == {"n": 4, "iqm": iqm(np.array(values)), "low": low, "high": high} for g in got)
+    poi = [probability_of_improvement([1.0, 2.0, 4.0], [1.5, 0.0, 3.0], seed=s) for s in range(5)]
+    assert all(p == poi[0] for p in poi)
+
+
+@pytest.mark.parametrize("n", [11, 20])
+def test_a_sampled_bootstrap_holds_still_to_one_percent_of_its_width(n):
+    """Beyond the exact sizes, five generator seeds move neither end by 1% of the width (at 11
+    and 20 seeds measured 0.44% and 0.57% at most)."""
+    values = list(np.random.default_rng(1).standard_normal(n))
+    got = [bootstrap_interval(values, seed=s) for s in range(5)]
+    width = np.mean([g["high"] - g["low"] for g in got])
+    for end in ("low", "high"):
+        assert np.ptp([g[end] for g in got]) < 0.01 * width
 
 
 # --- what a few seeds can say ---------------------------------------------------------------

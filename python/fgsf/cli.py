@@ -471,6 +471,12 @@ def _results_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "into report_at_STEP.md and .json beside the full report",
     )
     _lost_argument(p, "into STUDY_DIR/lost/report_at_STEP.md")
+    p.add_argument(
+        "--check",
+        action="store_true",
+        help="write nothing; exit 1 naming every block of STUDY_DIR/README.md that differs from "
+        "what the report renders now (each block reads its own --at and --lost)",
+    )
     p.set_defaults(run=_report)
     p = sub.add_parser(
         "plot",
@@ -514,10 +520,31 @@ def _step(text: str) -> int:
 
 
 def _report(args: argparse.Namespace) -> int:
-    from fgsf.study.report import write_report
+    """Writes the report and the README's blocks (``fgsf.study.readme``), or checks them."""
+    from fgsf.study import readme
+    from fgsf.study.report import build_report, write_report
 
+    def build(at: int | None, lost: bool) -> dict[str, Any]:
+        return build_report(args.study_dir, at, lost=lost)
+
+    path = args.study_dir / readme.README
     try:
+        if args.check:
+            if args.at is not None or args.lost:
+                raise ValueError(
+                    "--check reads what each block names; give neither --at nor --lost"
+                )
+            stale = readme.check(path, build) if path.exists() else []
+            for line in stale:
+                print(f"fgsf report: {line}", file=sys.stderr)
+            if stale:
+                print(
+                    f"fgsf report: rewrite them with fgsf report {args.study_dir}", file=sys.stderr
+                )
+            return 1 if stale else 0
         print(write_report(args.study_dir, args.at, lost=args.lost))
+        if path.exists() and (changed := readme.update(path, build)):
+            print(f"{path}: {changed} block{'s' * (changed > 1)} rewritten")
     except ValueError as e:
         print(f"fgsf report: error: {e}", file=sys.stderr)
         return 2

@@ -2,15 +2,21 @@
 
 **Summaries** (:func:`seed_interval`), as Agarwal et al. (2021, rliable) advise for few-run
 deep RL: from :data:`MIN_BOOTSTRAP` seeds the interquartile mean (IQM, the mean of the middle
-50%, ``scipy.stats.trim_mean(x, 0.25)``) and its percentile bootstrap interval over seeds
-(``REPS`` resamples from a fixed generator, so a report is the same every time it is built).
+50%, ``scipy.stats.trim_mean(x, 0.25)``) and its percentile bootstrap interval over seeds. Up
+to :data:`EXACT_BOOTSTRAP_SEEDS` seeds the bootstrap distribution is computed exactly, over
+every multiset of the seeds with its multinomial weight (126 of them at 5 seeds), so its ends
+depend on no generator; beyond, from ``REPS`` resamples. A few seeds' bootstrap distribution is
+a handful of atoms, and a sampled quantile of it jumps between them: at 5 seeds and 10,000
+resamples the upper end of an interval moved by 10% of its width from one generator seed to
+the next.
 Below that, the mean and the seeds' range, called what they are: with 3 seeds the bootstrap's
 "95% interval" *is* the range (a resample of one seed three times has probability 1/27 > 2.5%).
 
 **Comparisons.** :func:`permutation_test` gives the one-sided p that one arm's mean exceeds
 another's, exact over every split of the pooled seeds (Monte Carlo beyond
 :data:`EXACT_SPLITS`); at 3 seeds against 3 the smallest p is 1/20 = 0.05, at 5 against 5
-1/252. :func:`probability_of_improvement` is rliable's P(X > Y). :func:`verdict` is the
+1/252. :func:`probability_of_improvement` is rliable's P(X > Y), its interval bootstrapped the
+same way (a report prints it only from :data:`MIN_BOOTSTRAP` seeds an arm). :func:`verdict` is the
 project's one rule for what a comparison says (docs/harness.md, "Verdicts"):
 
 - *differs* (above or below) only where p ≤ :data:`ALPHA`, p one-sided in the direction of
@@ -25,6 +31,7 @@ project's one rule for what a comparison says (docs/harness.md, "Verdicts"):
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from collections.abc import Sequence
@@ -35,6 +42,7 @@ import numpy as np
 __all__ = [
     "ALPHA",
     "CONFIDENCE",
+    "EXACT_BOOTSTRAP_SEEDS",
     "EXACT_SPLITS",
     "MIN_BOOTSTRAP",
     "REPS",
@@ -49,7 +57,11 @@ __all__ = [
     "verdict",
 ]
 
-REPS = 10_000  # the percentile interval's end points move by < 1% of its width between seeds
+# Bootstraps over at most this many seeds are exact: C(2n - 1, n) multisets, 92,378 at 10.
+EXACT_BOOTSTRAP_SEEDS = 10
+# Beyond: resamples, whose interval ends move by under 1% of its width between generator seeds
+# (tested at 11 and 20 seeds; at 9, 10^5 resamples moved them by 1.2%).
+REPS = 200_000
 CONFIDENCE = 0.95
 SEED = 0
 MIN_BOOTSTRAP = 5  # seeds from which a summary is the IQM and its bootstrap interval
@@ -68,19 +80,53 @@ def iqm(values: np.ndarray, axis: int | None = None) -> np.ndarray | float:
     return trim_mean(values, 0.25, axis=axis)
 
 
+def _resamples(n: int, reps: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Bootstrap resamples of ``n`` seeds as rows of indices, and each row's probability: every
+    multiset with its multinomial weight up to :data:`EXACT_BOOTSTRAP_SEEDS` seeds, else
+    ``reps`` uniform draws of equal weight."""
+    if n > EXACT_BOOTSTRAP_SEEDS:
+        return rng.integers(0, n, size=(reps, n)), np.full(reps, 1.0 / reps)
+    return _multisets(n)
+
+
+@functools.cache
+def _multisets(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every multiset of ``n`` of ``n`` indices, sorted, and its probability under resampling."""
+    rows = np.array(list(itertools.combinations_with_replacement(range(n), n)))
+    counts = np.stack([(rows == i).sum(axis=1) for i in range(n)], axis=1)
+    factorials = np.array([math.factorial(c) for c in range(n + 1)], float)
+    ways = math.factorial(n) / factorials[counts].prod(axis=1)
+    rows.setflags(write=False)
+    return rows, ways / n**n
+
+
+def _quantiles(stats: np.ndarray, weights: np.ndarray, qs: Sequence[float]) -> list[float]:
+    """The ``qs`` quantiles of the distribution of atoms ``stats`` with ``weights``: the least
+    value whose cumulative weight reaches q (numpy's "inverted_cdf" where weights are equal)."""
+    order = np.argsort(stats, kind="stable")
+    cumulative = np.cumsum(weights[order])
+    at = np.searchsorted(cumulative, np.asarray(qs) * cumulative[-1] * (1 - 1e-12))
+    return [float(x) for x in stats[order][np.minimum(at, len(stats) - 1)]]
+
+
+def _ends(confidence: float) -> tuple[float, float]:
+    tail = (1 - confidence) / 2
+    return tail, 1 - tail
+
+
 def bootstrap_interval(
     values: list[float], *, reps: int = REPS, confidence: float = CONFIDENCE, seed: int = SEED
 ) -> dict[str, float]:
     """The IQM of the finite ``values`` and its percentile bootstrap interval over them:
-    ``{"n", "iqm", "low", "high"}`` (NaN without values; one value gives a zero-width one)."""
+    ``{"n", "iqm", "low", "high"}`` (NaN without values; one value gives a zero-width one);
+    exact up to :data:`EXACT_BOOTSTRAP_SEEDS` values, else from ``reps`` resamples of generator
+    ``seed``."""
     v = np.array([x for x in values if math.isfinite(x)], float)
     if not len(v):
         return {"n": 0, "iqm": math.nan, "low": math.nan, "high": math.nan}
-    resamples = v[np.random.default_rng(seed).integers(0, len(v), size=(reps, len(v)))]
-    stats = iqm(resamples, axis=1)
-    tail = (1 - confidence) / 2
-    low, high = np.quantile(stats, [tail, 1 - tail])
-    return {"n": int(len(v)), "iqm": float(iqm(v)), "low": float(low), "high": float(high)}
+    rows, weights = _resamples(len(v), reps, np.random.default_rng(seed))
+    low, high = _quantiles(iqm(v[rows], axis=1), weights, _ends(confidence))
+    return {"n": int(len(v)), "iqm": float(iqm(v)), "low": low, "high": high}
 
 
 def _finite(values: Values) -> np.ndarray:
@@ -157,16 +203,22 @@ def probability_of_improvement(
 ) -> dict[str, float]:
     """P(X > Y) over every pair of a run X of ``a`` and a run Y of ``b``, ties counting ½
     (Agarwal et al. 2021), with its percentile bootstrap interval (each arm's seeds resampled
-    on their own): ``{"p", "low", "high"}``, NaN where an arm has no finite value."""
+    on their own, every pair of their multisets where both are exact): ``{"p", "low",
+    "high"}``, NaN where an arm has no finite value."""
     x, y = _finite(a), _finite(b)
     if not len(x) or not len(y):
         return {"p": math.nan, "low": math.nan, "high": math.nan}
     rng = np.random.default_rng(seed)
-    xs = x[rng.integers(0, len(x), size=(reps, len(x)))]
-    ys = y[rng.integers(0, len(y), size=(reps, len(y)))]
-    tail = (1 - confidence) / 2
-    low, high = np.quantile(_improvement(xs, ys), [tail, 1 - tail])
-    return {"p": float(_improvement(x, y)), "low": float(low), "high": float(high)}
+    (rx, wx), (ry, wy) = _resamples(len(x), reps, rng), _resamples(len(y), reps, rng)
+    if len(wx) == reps or len(wy) == reps:  # sampled: pair the draws one to one
+        rx, ry = (r if len(r) == reps else r[rng.choice(len(r), reps, p=w)]
+                  for r, w in ((rx, wx), (ry, wy)))  # fmt: skip
+        weights = np.full(reps, 1.0 / reps)
+    else:  # exact: every pair of multisets
+        rx, ry = np.repeat(rx, len(ry), axis=0), np.tile(ry, (len(rx), 1))
+        weights = np.outer(wx, wy).ravel()
+    low, high = _quantiles(_improvement(x[rx], y[ry]), weights, _ends(confidence))
+    return {"p": float(_improvement(x, y)), "low": low, "high": high}
 
 
 @dataclass(frozen=True)

@@ -66,8 +66,8 @@ from fgsf.rl.metrics import NETWORKS, scrub_summary, segment_phases
 from fgsf.study.intervals import (
     ALPHA,
     CONFIDENCE,
+    EXACT_BOOTSTRAP_SEEDS,
     MIN_BOOTSTRAP,
-    REPS,
     probability_of_improvement,
     seed_interval,
     verdict,
@@ -456,8 +456,15 @@ def _interval(s: dict[str, Any]) -> str:
     return "–" if not s["n"] else f"{s['centre']:.1f} [{s['low']:.1f}, {s['high']:.1f}]"
 
 
-def _improvement(s: dict[str, float]) -> str:
-    return "–" if math.isnan(s["p"]) else f"{s['p']:.2f} [{s['low']:.2f}, {s['high']:.2f}]"
+def _improvement(c: dict[str, Any]) -> str:
+    """P(arm > ref): with its interval from MIN_BOOTSTRAP seeds an arm, below that the point
+    value and the seeds it is over (an interval over 3 v 3 is the range of a few atoms)."""
+    s = c["improvement"]
+    if math.isnan(s["p"]):
+        return "–"
+    if min(c["n"], c["m"]) < MIN_BOOTSTRAP:
+        return f"{s['p']:.2f} ({c['n']} v {c['m']})"
+    return f"{s['p']:.2f} [{s['low']:.2f}, {s['high']:.2f}]"
 
 
 def _steps(s: dict[str, float]) -> str:
@@ -513,6 +520,29 @@ def _table(header: list[str], rows: list[list[str]]) -> list[str]:
         *("| " + " | ".join(row) + " |" for row in rows),
         "",
     ]
+
+
+def comparison_table(comparisons: list[dict[str, Any]]) -> list[str]:
+    """The table of :func:`comparisons`, a row each: the report's, and a README block's."""
+    header = ["task", "arm", "reference", "metric", "n", "difference", "p", "smallest p"]
+    return _table(
+        [*header, "P(arm > ref)", "verdict"],
+        [
+            [
+                c["task"],
+                c["arm"],
+                c["reference"],
+                c["metric"].replace("_", " "),
+                f"{c['n']} v {c['m']}",
+                f"{c['difference']:+.1f}",
+                f"{c['p']:.3g}",
+                f"{c['smallest_p']:.3g}",
+                _improvement(c),
+                c["text"],
+            ]
+            for c in comparisons
+        ],
+    )
 
 
 def render(report: dict[str, Any]) -> str:
@@ -605,8 +635,9 @@ def render(report: dict[str, Any]) -> str:
         "",
         "The final return and the area under the learning curve (the mean evaluation return "
         f"over training) over seeds: from {MIN_BOOTSTRAP} seeds the interquartile mean with its "
-        f"{CONFIDENCE:.0%} percentile bootstrap interval ({REPS:,} resamples; Agarwal et al. "
-        f"2021), marked *IQM*; below {MIN_BOOTSTRAP} the mean and the seeds' range, marked "
+        f"{CONFIDENCE:.0%} percentile bootstrap interval (exact, over every resample of the "
+        f"seeds, up to {EXACT_BOOTSTRAP_SEEDS} seeds; Agarwal et al. 2021), marked *IQM*; "
+        f"below {MIN_BOOTSTRAP} the mean and the seeds' range, marked "
         "*range* (there a bootstrap interval is the range). Whether two arms differ is read in "
         "Comparisons below, not from these.",
         "",
@@ -631,42 +662,15 @@ def render(report: dict[str, Any]) -> str:
             "Each arm against its reference on the same task: the difference of means, the "
             "one-sided p of an exact permutation test over the seeds (in the direction of the "
             "difference), the smallest p those seeds allow, the probability of improvement "
-            "P(arm > reference) over pairs of runs with its 95% bootstrap interval, and the "
+            "P(arm > reference) over pairs of runs (with its 95% bootstrap interval from "
+            f"{MIN_BOOTSTRAP} seeds an arm; below, the point value and its seeds), and the "
             f"verdict by one rule (fgsf.study.intervals): *differs* only where p ≤ {ALPHA}; "
             "*cannot be told* otherwise; *cannot be told at this scale* where the reference's "
             "final return is below its first evaluation (unless it is primed, which puts it "
             "there by design); a claim's own difference is tested where the study names one.",
             "",
         ]
-        out += _table(
-            [
-                "task",
-                "arm",
-                "reference",
-                "metric",
-                "n",
-                "difference",
-                "p",
-                "smallest p",
-                "P(arm > ref) [95% CI]",
-                "verdict",
-            ],  # fmt: skip
-            [
-                [
-                    c["task"],
-                    c["arm"],
-                    c["reference"],
-                    c["metric"].replace("_", " "),
-                    f"{c['n']} v {c['m']}",
-                    f"{c['difference']:+.1f}",
-                    f"{c['p']:.3g}",
-                    f"{c['smallest_p']:.3g}",
-                    _improvement(c["improvement"]),
-                    c["text"],
-                ]  # fmt: skip
-                for c in report["comparisons"]
-            ],
-        )
+        out += comparison_table(report["comparisons"])
     out += [
         "## Steps to 90% of final return, and to SAC's level",
         "",
