@@ -421,6 +421,10 @@ DOSE = [
 
 
 def test_the_dose_figure_draws_a_line_per_method_and_knob_four_a_panel_labels_apart() -> None:
+    """At most four lines a panel (a line over a knob, or a reference's band), the points of
+    controls and of methods that act once beside them, each control labelled by what it
+    changes; labels apart from each other and inside the panel; areas from 0; the two
+    references in colours of their own."""
     groups = _study(DOSE)
     figure = _dose_plot(groups, ["cartpole-balance"], "t")
     assert figure is not None
@@ -431,8 +435,11 @@ def test_the_dose_figure_draws_a_line_per_method_and_knob_four_a_panel_labels_ap
     for ax in axes:
         arms = [c for c in ax.containers if not c.get_label().startswith("_")]
         bands = _arm_lines(ax)  # SAC's, across
-        assert len(arms) + len(bands) <= MAX_ARMS, ax.get_title()
+        over_knobs = [c for c in arms if len(c.lines[0].get_xdata()) > 1]
+        assert len(over_knobs) + len(bands) <= MAX_ARMS, ax.get_title()
         assert len(bands) == 2 and "min–max" in bands[0].get_label()
+        assert bands[0].get_color() != bands[1].get_color()
+        assert ax.get_ylim()[0] == 0
         assert ax.get_shared_y_axes().get_siblings(ax) == [ax]
         assert "marker:" in ax.get_ylabel() and "bar:" in ax.get_ylabel()
         styles = [str(c.lines[0].get_linestyle()) for c in arms if len(c.lines[0].get_xdata()) > 1]
@@ -450,11 +457,30 @@ def test_the_dose_figure_draws_a_line_per_method_and_knob_four_a_panel_labels_ap
     assert lines.pop("shrink-perturb across α, p") == [3]
     assert lines.pop("redo across τ") == [2]
     # fisher-sp's own selection is a line over (α, p), beside each other selection (a point).
-    assert lines.pop("fisher-sp across α, p") == [2, 2]
+    assert lines.pop("fisher-sp across α, p") == [2]
     assert lines.pop("fisher-sp, fsp=0.4,0.1,shuffled") == [1]
     assert lines.pop("fisher-sp, fsp=0.4,0.1,inverse") == [1]
     assert lines.pop("reset") == [1]
     assert lines == {}
     knobs = {t.get_text() for ax in axes for t in ax.texts}
-    assert {"λ=5e-09", "λ=0.005", "α=0.8, p=0.2", "τ=0.025"} <= knobs
+    assert {"λ=5e-09", "λ=0.005", "α=0.8, p=0.2", "τ=0.025", "inverse", "shuffled"} <= knobs
+    matplotlib.pyplot.close(figure)
+
+
+def test_a_dose_panel_of_one_point_has_no_dose_axis_and_starts_at_zero() -> None:
+    """One FGSF setting against SAC (the 10^6 study's reading): no log axis of one value, the
+    point's dose written beside it, the areas from 0, not cut to the gap between them."""
+    groups = _study(
+        [
+            ("default", "sac", "cartpole-balance", {"area": 240.0}),
+            ("default", "fgsf", "cartpole-balance", {"dose": (6.4e-5, 20), "area": 180.0}),
+        ],
+        seeds=2,
+    )
+    figure = _dose_plot(groups, ["cartpole-balance"], "t")
+    assert figure is not None
+    (ax,) = [ax for ax in figure.axes if ax.get_visible()]
+    assert ax.get_xscale() == "linear" and list(ax.get_xticks()) == []
+    assert "no dose axis" in ax.get_xlabel() and ax.get_ylim()[0] == 0
+    assert [t.get_text() for t in ax.texts] == ["dose 6.4e-05 a scrub"]
     matplotlib.pyplot.close(figure)

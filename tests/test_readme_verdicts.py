@@ -11,7 +11,6 @@ import pytest
 
 from conftest import run_cli
 from fgsf.study import readme
-from fgsf.study.report import build_report
 
 REPO = Path(__file__).resolve().parents[1]
 STUDIES = sorted(p.parent for p in (REPO / "results").glob("*/README.md"))
@@ -123,15 +122,14 @@ def test_no_committed_readme_compares_where_its_p_does_not_allow_it(path: Path) 
 def test_every_committed_readme_block_is_what_the_report_renders(study: Path) -> None:
     text = (study / readme.README).read_text()
     assert readme.blocks(text), f"{study}: no generated block of verdicts"
-    stale = readme.check(study / readme.README, lambda at, lost: build_report(study, at, lost=lost))
-    assert stale == []
+    assert readme.check(study / readme.README) == []
 
 
 def test_report_writes_the_block_and_check_fails_on_an_edit(tmp_path: Path) -> None:
     """On a copy of a committed study: an edit inside a block fails --check by name, writing
     nothing; fgsf report writes it back; a block left open is refused."""
-    study = tmp_path / "priming-lam"
-    shutil.copytree(REPO / "results" / "priming-lam", study)
+    study = tmp_path / "priming"
+    shutil.copytree(REPO / "results" / "priming", study)
     path = study / readme.README
     text = path.read_text()
     b = readme.blocks(text)[0]

@@ -513,6 +513,7 @@ def test_the_documented_toml_study_loads_with_its_reference_claims_and_arm_seeds
     (tmp_path / "my.toml").write_text(example)
     study = load_study(str(tmp_path / "my.toml"))
     assert (study.reference, study.claims) == ("sac", {"default/fgsf/final_return": 200.0})
+    assert study.compare == (("matched/gaussian", "default/sac"),)
     matched = [r for r in study.runs(tmp_path) if r.variant == "matched"]
     assert sorted({r.config.seed for r in matched}) == [0, 1]
 

@@ -522,28 +522,23 @@ def _step(text: str) -> int:
 def _report(args: argparse.Namespace) -> int:
     """Writes the report and the README's blocks (``fgsf.study.readme``), or checks them."""
     from fgsf.study import readme
-    from fgsf.study.report import build_report, write_report
-
-    def build(at: int | None, lost: bool) -> dict[str, Any]:
-        return build_report(args.study_dir, at, lost=lost)
+    from fgsf.study.report import write_report
 
     path = args.study_dir / readme.README
     try:
         if args.check:
             if args.at is not None or args.lost:
-                raise ValueError(
-                    "--check reads what each block names; give neither --at nor --lost"
-                )
-            stale = readme.check(path, build) if path.exists() else []
+                raise ValueError("--check reads what each block names: give no --at or --lost")
+            stale = readme.check(path) if path.exists() else []
             for line in stale:
                 print(f"fgsf report: {line}", file=sys.stderr)
             if stale:
-                print(
-                    f"fgsf report: rewrite them with fgsf report {args.study_dir}", file=sys.stderr
-                )
+                print(f"fgsf report: write them with fgsf report {args.study_dir}", file=sys.stderr)
             return 1 if stale else 0
-        print(write_report(args.study_dir, args.at, lost=args.lost))
-        if path.exists() and (changed := readme.update(path, build)):
+        # A folder of studies read together (results/priming-lam) has blocks and no report.
+        if (args.study_dir / "runs").is_dir() or not path.exists():
+            print(write_report(args.study_dir, args.at, lost=args.lost))
+        if path.exists() and (changed := readme.update(path)):
             print(f"{path}: {changed} block{'s' * (changed > 1)} rewritten")
     except ValueError as e:
         print(f"fgsf report: error: {e}", file=sys.stderr)

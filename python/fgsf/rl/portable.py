@@ -144,7 +144,7 @@ def _unstack(columns: Record) -> list[Record]:
 def _pack(arrays: dict[str, np.ndarray]) -> bytes:
     """A chunk's bytes: each array as its byte planes (first bytes of every value, then the
     second, ...) in an uncompressed npz, all of it compressed by xz."""
-    planes = {}
+    planes: dict[str, Any] = {}
     for name, a in arrays.items():
         a = np.ascontiguousarray(a, dtype=_DTYPES[name])
         width = a.dtype.itemsize

@@ -125,7 +125,7 @@ def bootstrap_interval(
     if not len(v):
         return {"n": 0, "iqm": math.nan, "low": math.nan, "high": math.nan}
     rows, weights = _resamples(len(v), reps, np.random.default_rng(seed))
-    low, high = _quantiles(iqm(v[rows], axis=1), weights, _ends(confidence))
+    low, high = _quantiles(np.asarray(iqm(v[rows], axis=1)), weights, _ends(confidence))
     return {"n": int(len(v)), "iqm": float(iqm(v)), "low": low, "high": high}
 
 

@@ -46,6 +46,7 @@ from typing import TYPE_CHECKING, Any, Callable, TypeVar
 import numpy as np
 
 from fgsf.rl.methods import colour_of, width_of
+from fgsf.study.controls import control_target, default_options, is_control, top_level
 from fgsf.study.intervals import MIN_BOOTSTRAP, seed_interval
 from fgsf.study.results import (
     Group,
@@ -74,7 +75,10 @@ MAX_REFERENCES = 2  # SAC arms drawn in every panel of their task
 MAX_COLUMNS = 4
 ARM_STYLES = ("-", "--", "-.", ":")
 REFERENCE_STYLES = (":", "-.")
-MARKERS = ("o", "s", "^", "D")
+# A panel's second reference (primed beside unprimed SAC, say) in a colour of its own, not a
+# shade of the first's: slate, which no method has.
+SECOND_REFERENCE = "#4d5d6b"
+MARKERS = ("o", "s", "^", "D", "v", "P")
 LEARNING_STARTS, RESET, RANDOM = "learning starts", "reset", "random policy"
 MARKER_LABELS = (LEARNING_STARTS, RESET, RANDOM)
 # How far above the references an arm's curve rises before it gets a panel of its own.
@@ -266,59 +270,10 @@ def _random_return(runs: list[RunRecord]) -> float:
 # Which arms share a panel
 
 
-# Fields of a run's configuration that do not make it another arm.
-NOT_SETTINGS = {"seed", "out", "device", "torch_threads", "tensorboard", "options", "method"}
-
-
-def _top_level(cfg: Any) -> dict[str, Any]:
-    return {k: v for k, v in vars(cfg).items() if k not in NOT_SETTINGS and not k.startswith("_")}
-
-
 def _setting(method: str, cfg: Any, options: dict[str, Any], drop: Sequence[str] = ()) -> str:
     """A comparable key of a method at a configuration's settings (less the ``drop`` options)."""
     opts = {k: v for k, v in options.items() if k not in drop}
-    return json.dumps([method, _top_level(cfg), opts], sort_keys=True, default=str)
-
-
-def _default_options(method: str) -> dict[str, Any]:
-    from fgsf.rl.config import TrainConfig
-
-    try:
-        return dict(TrainConfig(method=method).options)
-    except (ValueError, KeyError, TypeError):
-        return {}
-
-
-def _control_target(cfg: Any) -> tuple[str, dict[str, Any], dict[str, Any]] | None:
-    """(method, settings, options) of the arm that a run with configuration ``cfg`` is a
-    control of: the Gaussian with noise matched to method m is read against m at the same
-    settings; a fisher-sp that selects other than by the Fisher against fisher-sp's own
-    selection. None for any other run."""
-    opts = dict(cfg.options)
-    match, select = opts.get("noise_match"), opts.get("sp_select")
-    if cfg.method == "gaussian" and match not in (None, "none"):
-        keys = _default_options(str(match))
-        return str(match), _top_level(cfg), {k: v for k, v in opts.items() if k in keys}
-    if select not in (None, "fisher"):
-        return cfg.method, _top_level(cfg), {**opts, "sp_select": "fisher"}
-    return None
-
-
-def _is_control(control: Any, arm: Any, drop: Sequence[str] = ()) -> bool:
-    """Whether a run of configuration ``control`` is a control of one of ``arm``
-    (:func:`_control_target`): the arm's method at the control's settings, where the arm has
-    options the control does not name, at their defaults (less the ``drop`` options)."""
-    target = _control_target(control)
-    if target is None or arm.method != target[0] or _top_level(arm) != target[1]:
-        return False
-    defaults = _default_options(arm.method)
-    for key, value in arm.options.items():
-        if key in drop:
-            continue
-        expected = target[2][key] if key in target[2] else defaults.get(key, value)
-        if expected != value:
-            return False
-    return True
+    return json.dumps([method, top_level(cfg), opts], sort_keys=True, default=str)
 
 
 def _units(arms: list[T], is_control: Callable[[T, T], bool]) -> list[list[T]]:
@@ -338,18 +293,27 @@ def _units(arms: list[T], is_control: Callable[[T, T], bool]) -> list[list[T]]:
     return [heads[i] for i in sorted(heads)]
 
 
-def _pack(units: list[list[T]], capacity: int, alone: set[T] | None = None) -> list[list[T]]:
-    """Units into panels of at most ``capacity`` arms, each unit whole where it fits (first
-    fit, in order); a unit too large for one panel goes over several, its first arm in each;
-    an arm of ``alone`` gets a panel of its own."""
+def _pack(
+    units: list[list[T]],
+    capacity: int,
+    alone: set[T] | None = None,
+    weight: Callable[[T], float] = lambda _: 1.0,
+) -> list[list[T]]:
+    """Units into panels of at most ``capacity`` arms (each of ``weight``), each unit whole
+    where it fits (first fit, in order); a unit too large for one panel goes over several,
+    its first arm in each; an arm of ``alone`` gets a panel of its own."""
     alone = alone or set()
     capacity = max(1, capacity)
+
+    def size(arms: list[T]) -> float:
+        return sum(map(weight, arms))
+
     pieces: list[tuple[list[T], bool]] = []
     for unit in units:
         solo = [a for a in unit if a in alone]
         rest = [a for a in unit if a not in alone]
         pieces += [([a], True) for a in solo]
-        if len(rest) <= capacity:
+        if size(rest) <= capacity:
             pieces += [(rest, False)] if rest else []
         elif capacity == 1:
             pieces += [([a], False) for a in rest]
@@ -367,7 +331,7 @@ def _pack(units: list[list[T]], capacity: int, alone: set[T] | None = None) -> l
             closed.append(True)
             continue
         for i, panel in enumerate(panels):
-            if not closed[i] and len(panel) + len(piece) <= capacity:
+            if not closed[i] and size(panel) + size(piece) <= capacity:
                 panel.extend(piece)
                 break
         else:
@@ -406,7 +370,7 @@ def _task_panels(
     arms = sorted((g for g in here if g not in references), key=lambda g: g.variant != base)
     if not arms:
         return [(references, [])]
-    units = _units(arms, lambda a, b: _is_control(here[a][0].config, here[b][0].config))
+    units = _units(arms, lambda a, b: is_control(here[a][0].config, here[b][0].config))
     return [(p, references) for p in _pack(units, MAX_ARMS - len(references), alone)]
 
 
@@ -579,7 +543,8 @@ def _curve_panel(
     ]
     drawn += [(g, ls, None) for g, ls in zip(references, ref_styles)]
     for i, (g, ls, marker) in enumerate(drawn):
-        _draw(ax, g, curves[g], _colour(g, variants), ls, marker, _arm_name(g, len(variants)), i)
+        colour = SECOND_REFERENCE if g in references[1:2] else _colour(g, variants)
+        _draw(ax, g, curves[g], colour, ls, marker, _arm_name(g, len(variants)), i)
     here = [g for g, _, _ in drawn]
     everyone = [r for g in here for r in runs[g]]
     _markers(ax, everyone)
@@ -675,14 +640,17 @@ def _curve_plot(
     return figure
 
 
-def _save(figure: MplFigure, out: Path, name: str) -> list[Path]:
+def _save(figure: MplFigure, out: Path, name: str, *, tight: bool = False) -> list[Path]:
+    """Writes ``figure`` as PNG and PDF; ``tight``: cropped to what is drawn (a figure whose
+    layout was fixed before its legends grew)."""
     import matplotlib.pyplot as plt
 
     paths = []
     for ext in ("png", "pdf"):
         path = out / f"{name}.{ext}"
         # No creation date in a PDF: the same runs give the same file.
-        figure.savefig(path, dpi=130, metadata={"CreationDate": None} if ext == "pdf" else None)
+        metadata = {"CreationDate": None} if ext == "pdf" else None
+        figure.savefig(path, dpi=130, metadata=metadata, bbox_inches="tight" if tight else None)
         paths.append(path)
     plt.close(figure)
     return paths
@@ -972,6 +940,16 @@ class DoseItem:
     group: Group
     points: list[DosePoint] = field(default_factory=list)
     seeds: set[int] = field(default_factory=set)
+    control: str = ""  # what makes it a control of another arm ("inverse", "matched to fgsf")
+
+
+def _control_text(cfg: Any) -> str:
+    """The settings that make a run of ``cfg`` a control (:func:`control_target`), as its
+    line labels name them; empty for any other run."""
+    if control_target(cfg) is None:
+        return ""
+    named = (LINE_SETTINGS[k](cfg.options.get(k)) for k in ("sp_select", "noise_match"))
+    return ", ".join(t for t in named if t)
 
 
 def _dose_items(
@@ -1013,14 +991,17 @@ def _dose_items(
                     setting,
                     cfg,
                     g,
-                ),
+                    control=_control_text(cfg),
+                ),  # fmt: skip
             )
             item.points.append(point)
             item.seeds.add(len(runs))
         else:
             name = _arm_name(g, variants)
             kind = "once" if math.isfinite(x) and x > 0 else "band"
-            item = DoseItem(kind, g.method, name, setting, cfg, g, [point], {len(runs)})
+            item = DoseItem(
+                kind, g.method, name, setting, cfg, g, [point], {len(runs)}, _control_text(cfg)
+            )
             (bands if kind == "band" else once).append(item)
 
     # Settings beside the knob that differ between the task's lines (of one method, for its
@@ -1034,7 +1015,7 @@ def _dose_items(
     for key, item in lines.items():
         mine = [p[2] for p in parsed.values() if p[0] == item.method]
         top, opts = parsed[key][1], parsed[key][2]
-        defaults = _default_options(item.method)
+        defaults = default_options(item.method)
         named = [f"{k}={top[k]}" for k in tops] + [
             f"{k}={opts.get(k)}"
             for k in varying(mine)
@@ -1065,15 +1046,16 @@ def _labels_apart(ax: Axes, labels: list[tuple[float, float, str, Any]]) -> list
     renderer = figure.canvas.get_renderer()  # type: ignore[attr-defined]
     frame = ax.get_window_extent(renderer)
     pad = 2.0
-    m = 5.0 * figure.dpi / 72.0  # half a marker's or an error bar's cap's width
+    scale = figure.dpi / 72.0
+    m = 5.0 * scale  # half a marker's or an error bar's cap's width
     obstacles: list[Bbox] = []
     for line in ax.get_lines():
-        xy = line.get_xydata()
-        if line.get_marker() in (None, "None", "", " ") or not len(xy):  # type: ignore[arg-type]
-            continue
-        for px, py in ax.transData.transform(np.asarray(xy)):
-            if np.isfinite(px) and np.isfinite(py):
-                obstacles.append(Bbox.from_extents(px - m, py - m, px + m, py + m))
+        xy = line.get_transform().transform(np.asarray(line.get_xydata(), float))
+        xy = xy[np.isfinite(xy).all(axis=1)]
+        if line.get_marker() not in (None, "None", "", " "):  # type: ignore[arg-type]
+            obstacles += [Bbox.from_extents(px - m, py - m, px + m, py + m) for px, py in xy]
+        if line.get_linestyle() not in ("None", "", " ") and len(xy) > 1:
+            obstacles += _along(xy, step=3.0 * scale)
     for collection in ax.collections:  # error bars
         for seg in getattr(collection, "get_segments", lambda: [])():
             (x0, y0), (x1, y1) = ax.transData.transform(np.asarray(seg))
@@ -1081,10 +1063,9 @@ def _labels_apart(ax: Axes, labels: list[tuple[float, float, str, Any]]) -> list
                                                max(y0, y1)))  # fmt: skip
     placed: list[Bbox] = []
     out = []
-    scale = figure.dpi / 72.0
     offsets = [
         (dx * k, dy * k, ha, va)
-        for k in (1.0, 2.2, 3.6, 5.0)
+        for k in (1.0, 2.2, 3.6, 5.0, 7.0)
         for dx, dy, ha, va in (
             (5, 3, "left", "bottom"),
             (5, -3, "left", "top"),
@@ -1092,6 +1073,8 @@ def _labels_apart(ax: Axes, labels: list[tuple[float, float, str, Any]]) -> list
             (-5, -3, "right", "top"),
             (0, 6, "center", "bottom"),
             (0, -6, "center", "top"),
+            (6, 0, "left", "center"),
+            (-6, 0, "right", "center"),
         )
     ]
     for x, y, text, colour in labels:
@@ -1116,6 +1099,20 @@ def _labels_apart(ax: Axes, labels: list[tuple[float, float, str, Any]]) -> list
         placed.append(best[2])
         out.append(best[1])
     return out
+
+
+def _along(xy: np.ndarray, step: float) -> list[Any]:
+    """Small boxes every ``step`` display units along the polyline ``xy``: where a label
+    would sit on a line."""
+    from matplotlib.transforms import Bbox
+
+    boxes = []
+    for (x0, y0), (x1, y1) in zip(xy[:-1], xy[1:]):
+        n = max(1, int(math.hypot(x1 - x0, y1 - y0) / step))
+        for t in np.linspace(0.0, 1.0, n + 1):
+            x, y = x0 + t * (x1 - x0), y0 + t * (y1 - y0)
+            boxes.append(Bbox.from_extents(x - 1.5, y - 1.5, x + 1.5, y + 1.5))
+    return boxes
 
 
 def _area(a: Any, b: Any) -> float:
@@ -1145,8 +1142,11 @@ def _dose_plot(
         if items is None:
             continue
         references, arms = items
-        units = _units(arms, lambda a, b: _is_control(a.config, b.config, KNOBS.get(b.method, ())))
-        layout.append((task, references, arms, _pack(units, MAX_ARMS - len(references))))
+        units = _units(arms, lambda a, b: is_control(a.config, b.config, KNOBS.get(b.method, ())))
+        # A line over a knob takes a panel's room; a point (a control, a method acting once)
+        # sits beside the lines it is read against.
+        panels = _pack(units, MAX_ARMS - len(references), weight=lambda i: len(i.points) > 1)
+        layout.append((task, references, arms, panels))
     if not layout:
         return None
     figure, axes = _grid([len(p) for *_, p in layout], 2, 5.4, 4.7)
@@ -1159,14 +1159,16 @@ def _dose_plot(
         lows = [v for v in lows if math.isfinite(v)] or [0.0]
         highs = [v for v in highs if math.isfinite(v)] or [1000.0]
         finite_x = [x for x in xs if math.isfinite(x) and x > 0]
-        span = (max(highs) - min(lows)) or 1.0
-        ylim = (min(lows) - 0.08 * span, max(highs) + 0.08 * span)
+        # From 0, on the returns' own scale: a panel zoomed to its points' range would make a
+        # gap of a few seeds look like a finding.
+        ylim = (0.0, max(max(highs), 0.0) * 1.08 or 1000.0)
         xlim = (min(finite_x) / 2.0, max(finite_x) * 2.0) if finite_x else None
         for i, (ax, panel) in enumerate(zip(row, panels)):
-            labels = _dose_panel(ax, panel, references)
+            one = sum(len(item.points) for item in panel if item.kind != "band") == 1
+            labels = _dose_panel(ax, panel, references, one_point=one)
             annotations.append((ax, labels))
             ax.set_ylim(*ylim)
-            if xlim is not None:
+            if xlim is not None and not one:
                 ax.set_xlim(*xlim)
             methods = ", ".join(dict.fromkeys(item.method for item in panel))
             ax.set_title(task if len(panels) == 1 else f"{task} ({i + 1}/{len(panels)}): "
@@ -1181,25 +1183,29 @@ def _dose_plot(
 
 
 def _dose_panel(
-    ax: Axes, panel: list[DoseItem], references: list[DoseItem]
+    ax: Axes, panel: list[DoseItem], references: list[DoseItem], *, one_point: bool = False
 ) -> list[tuple[float, float, str, Any]]:
-    """One dose panel's arms and references; the labels of its points, to place."""
-    arm_styles, ref_styles = _panel_styles(len(panel), len(references))
+    """One dose panel's arms and references; the labels of its points, to place. With
+    ``one_point`` (a single arm's single point) there is no dose axis: the point stands alone,
+    its dose written beside it."""
+    lines = [item for item in panel if item.kind != "band" and len(item.points) > 1]
+    line_styles, ref_styles = _panel_styles(len(lines), len(references))
+    style = dict(zip(map(id, lines), line_styles))
     labels = []
     kinds = _interval_text([*panel, *references])
     band = "min–max" if kinds <= {"range"} else "95% CI"
-    for item, ls in zip(references, ref_styles):
+    for i, (item, ls) in enumerate(zip(references, ref_styles)):
         s = item.points[0].summary
-        colour = colour_of(item.method)
+        colour = SECOND_REFERENCE if i == 1 else colour_of(item.method)
         ax.axhspan(float(s["low"]), float(s["high"]), color=colour, alpha=0.16, lw=0, zorder=0)
         ax.axhline(float(s["centre"]), color=colour, lw=1.6, ls=ls, zorder=1,
                    label=_with_seeds(f"{item.label} (band: {band})", item.seeds))  # fmt: skip
-    for k, (item, ls) in enumerate(zip(panel, arm_styles)):
+    for k, item in enumerate(panel):
         colour = colour_of(item.method)
         if item.kind == "band":
             s = item.points[0].summary
             ax.axhspan(float(s["low"]), float(s["high"]), color=colour, alpha=0.16, lw=0)
-            ax.axhline(float(s["centre"]), color=colour, lw=1.4, ls=ls,
+            ax.axhline(float(s["centre"]), color=colour, lw=1.4, ls="--",
                        label=_with_seeds(f"{item.label} (band: {band})", item.seeds))  # fmt: skip
             continue
         pts = item.points
@@ -1215,21 +1221,32 @@ def _dose_panel(
             [c - float(p.summary["low"]) for c, p in zip(centre, pts)],
             [float(p.summary["high"]) - c for c, p in zip(centre, pts)],
         ]
+        xs = [1.0] if one_point else [p.x for p in pts]
         ax.errorbar(
-            [p.x for p in pts],
+            xs,
             centre,
             yerr=err,
             color=colour,
-            marker=MARKERS[k],
+            marker=MARKERS[k % len(MARKERS)],
             ms=5,
             lw=1.5,
             capsize=3,
-            ls=ls if len(pts) > 1 else "none",
+            ls=style.get(id(item), "none"),
             label=_with_seeds(name, item.seeds),
         )
-        labels += [(p.x, c, p.knob, colour) for p, c in zip(pts, centre) if p.knob]
-    ax.set_xscale("log")
-    ax.set_xlabel("critic's dose per application, Σ‖Δθ‖² / ‖θ‖² (mean over seeds)", fontsize=8)
+        if one_point:
+            labels.append((1.0, centre[0], f"dose {pts[0].x:.2g} a scrub", colour))
+        elif len(pts) > 1:
+            labels += [(p.x, c, p.knob, colour) for p, c in zip(pts, centre) if p.knob]
+        elif item.control:  # a control beside its arm's line says which it is
+            labels.append((pts[0].x, centre[0], item.control, colour))
+    if one_point:
+        ax.set_xlim(0.0, 2.0)
+        ax.set_xticks([])
+        ax.set_xlabel("one setting, so no dose axis", fontsize=8)
+    else:
+        ax.set_xscale("log")
+        ax.set_xlabel("critic's dose per application, Σ‖Δθ‖² / ‖θ‖² (mean over seeds)", fontsize=8)
     ax.set_ylabel(
         "curve area (mean return over training)\n" + _note(kinds, line="marker", band="bar"),
         fontsize=7.5,
@@ -1242,7 +1259,7 @@ def _dose_figure(
     groups: dict[Group, list[RunRecord]], tasks: list[str], study: str, out: Path
 ) -> list[Path]:
     figure = _dose_plot(groups, tasks, study)
-    return [] if figure is None else _save(figure, out, "dose_response")
+    return [] if figure is None else _save(figure, out, "dose_response", tight=True)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +64,7 @@ import numpy as np
 
 from fgsf.rl import provenance
 from fgsf.rl.metrics import NETWORKS, scrub_summary, segment_phases
+from fgsf.study.controls import is_control
 from fgsf.study.intervals import (
     ALPHA,
     CONFIDENCE,
@@ -303,7 +305,7 @@ def build_report(root: Path, at: int | None = None, *, lost: bool = False) -> di
             }
         )
     _sac_level(groups, rows)
-    _kept(groups, rows, _reference_and_claims(study)[0])
+    _kept(groups, rows, _reading(study)[0])
     for measure, ratio_name in (
         ("time_total", "time_vs_sac"),
         ("time_update", "update_time_vs_sac"),
@@ -319,7 +321,7 @@ def build_report(root: Path, at: int | None = None, *, lost: bool = False) -> di
         "tasks": tasks,
         "dimensions": _dimensions(tasks),
         "groups": rows,
-        "comparisons": comparisons(groups, *_reference_and_claims(study)),
+        "comparisons": comparisons(groups, *_reading(study)),
         "in_progress": [
             {"run": _name(r), "step": r.last_step, "steps": r.config.steps}
             for r in records
@@ -352,58 +354,105 @@ def _reference_of(g: Group, groups: dict[Group, list[RunRecord]], reference: str
     return next((c for c in candidates if c in groups and c != g), None)
 
 
-def _reference_and_claims(study: dict[str, Any]) -> tuple[str, dict[str, float]]:
-    """The study's reference and claims: its ``study.json``'s, or, for a built-in study
-    recorded before they were (committed results), the built-in's."""
+def _reading(study: dict[str, Any]) -> tuple[str, dict[str, float], list[tuple[str, str]]]:
+    """The study's reference, claims and pairs compared beside them: its ``study.json``'s, or,
+    for a built-in study recorded before it kept them (committed results), the built-in's."""
     from fgsf.study.spec import BUILTIN
 
     builtin = BUILTIN.get(str(study.get("name")))
     reference = study.get("reference") or (builtin.reference if builtin else "sac")
     claims = study.get("claims") or (builtin.claims if builtin else {})
-    return str(reference), dict(claims)
+    pairs = study.get("compare") or (builtin.compare if builtin else ())
+    return str(reference), dict(claims), [(str(a), str(b)) for a, b in pairs]
 
 
 def comparisons(
-    groups: dict[Group, list[RunRecord]], reference: str, claims: dict[str, float]
+    groups: dict[Group, list[RunRecord]],
+    reference: str,
+    claims: dict[str, float],
+    pairs: Sequence[tuple[str, str]] = (),
 ) -> list[dict[str, Any]]:
-    """Every group against its reference (:func:`_reference_of`), metric by metric, with the
-    verdict of :func:`fgsf.study.intervals.verdict`; ``claims`` maps VARIANT/METHOD/METRIC to the
-    difference over the reference a claim names. The reference has learned where its runs' mean
-    final return is at least their mean first evaluation; a primed reference is not asked to
-    (priming puts it below its start by design, and undoing that is what its arms are for)."""
-    out = []
-    for g, runs in groups.items():
+    """Every group against its reference (:func:`_reference_of`), then every control against
+    the arm it controls (:mod:`fgsf.study.controls`), then each of ``pairs`` (VARIANT/METHOD
+    of an arm and of what it is read against, on each task that has both), metric by metric,
+    with the verdict of :func:`fgsf.study.intervals.verdict`; ``claims`` maps
+    VARIANT/METHOD/METRIC to the difference over the reference a claim names."""
+    read: list[tuple[Group, Group, bool]] = []  # (arm, what it is read against, claims apply)
+    for g in groups:
         ref = _reference_of(g, groups, reference)
-        if ref is None:
-            continue
-        base = groups[ref]
-        primed = any(r.config.prime_updates for r in base)
-        learned = primed or _mean([final_return(r) for r in base]) >= _mean(
-            [first_return(r) for r in base]
+        if ref is not None:
+            read.append((g, ref, True))
+    for g, runs in groups.items():
+        read += [
+            (g, h, False)
+            for h, others in groups.items()
+            if h.task == g.task and h != g and is_control(runs[0].config, others[0].config)
+        ]
+    for arm, against in pairs:
+        for task in dict.fromkeys(g.task for g in groups):
+            a, b = _group(arm, task), _group(against, task)
+            if a in groups and b in groups:
+                read.append((a, b, False))
+    out = []
+    for g, ref, claimed in dict.fromkeys(read):
+        # Whether the task can be read at this scale is the study's reference's to say (its
+        # SAC has learned, or is primed), whatever the row is read against.
+        scale = ref if claimed else (_reference_of(g, groups, reference) or ref)
+        learned = _learned(groups[scale])
+        out += _compared(groups[g], groups[ref], g, ref, claims if claimed else {}, learned)
+    return out
+
+
+def _learned(base: list[RunRecord]) -> bool:
+    """Whether a reference's runs learned: their mean final return at least their mean first
+    evaluation; a primed reference is not asked to (priming puts it below its start by design,
+    and undoing that is what its arms are for)."""
+    primed = any(r.config.prime_updates for r in base)
+    return primed or _mean([final_return(r) for r in base]) >= _mean(
+        [first_return(r) for r in base]
+    )
+
+
+def _group(name: str, task: str) -> Group:
+    """The group ``name`` (VARIANT/METHOD, or METHOD of the default variant) on ``task``."""
+    variant, _, method = name.rpartition("/")
+    return Group(variant or "default", task, method)
+
+
+def _compared(
+    runs: list[RunRecord],
+    base: list[RunRecord],
+    g: Group,
+    ref: Group,
+    claims: dict[str, float],
+    learned: bool,
+) -> list[dict[str, Any]]:
+    """``runs`` (group ``g``) against ``base`` (group ``ref``), a row per metric; ``learned``:
+    whether the study's reference learned on this task (:func:`_learned`)."""
+    out = []
+    for metric, measure in METRICS.items():
+        a, b = [measure(r) for r in runs], [measure(r) for r in base]
+        claimed = claims.get(f"{g.variant}/{g.method}/{metric}")
+        v = verdict(a, b, learned=learned, claimed=claimed)
+        out.append(
+            {
+                "task": g.task,
+                "arm": f"{g.variant}/{g.method}",
+                "reference": f"{ref.variant}/{ref.method}",
+                "metric": metric,
+                "n": v.n,
+                "m": v.m,
+                "difference": v.difference,
+                "p": v.p,
+                "smallest_p": v.smallest_p,
+                "improvement": probability_of_improvement(a, b),
+                "reference_learned": learned,
+                "claimed": claimed,
+                "claim_p": v.claim_p,
+                "verdict": v.kind,
+                "text": v.text,
+            }
         )
-        for metric, measure in METRICS.items():
-            a, b = [measure(r) for r in runs], [measure(r) for r in base]
-            claimed = claims.get(f"{g.variant}/{g.method}/{metric}")
-            v = verdict(a, b, learned=learned, claimed=claimed)
-            out.append(
-                {
-                    "task": g.task,
-                    "arm": f"{g.variant}/{g.method}",
-                    "reference": f"{ref.variant}/{ref.method}",
-                    "metric": metric,
-                    "n": v.n,
-                    "m": v.m,
-                    "difference": v.difference,
-                    "p": v.p,
-                    "smallest_p": v.smallest_p,
-                    "improvement": probability_of_improvement(a, b),
-                    "reference_learned": learned,
-                    "claimed": claimed,
-                    "claim_p": v.claim_p,
-                    "verdict": v.kind,
-                    "text": v.text,
-                }
-            )
     return out
 
 

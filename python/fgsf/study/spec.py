@@ -9,6 +9,7 @@ structure; a custom one is a TOML file with the same axes::
     seeds = 3                 # or a list: [0, 1, 2]
     steps = 100000
     reference = "sac"         # what fgsf report reads each arm against (or VARIANT/METHOD)
+    compare = [["matched/gaussian", "default/sac"]]  # more pairs to test: [ARM, AGAINST]
 
     [overrides]               # any `fgsf train` setting, for every run
     learning_starts = 2000
@@ -263,6 +264,9 @@ class Study:
     # by VARIANT/METHOD/METRIC (final_return, curve_area), each tested beside the comparison.
     reference: str = "sac"
     claims: dict[str, float] = field(default_factory=dict)
+    # Pairs (VARIANT/METHOD of an arm, VARIANT/METHOD of what it is read against) that fgsf
+    # report compares beside the reference and every control against its arm.
+    compare: tuple[tuple[str, str], ...] = ()
 
     def validate(self) -> None:
         """Raises ``ValueError`` naming every bad axis (values are checked per run later)."""
@@ -400,7 +404,12 @@ def identity(cfg: TrainConfig) -> dict[str, Any]:
     return d
 
 
-def _primed_study(name: str, arms: tuple[Arm, ...], description: str) -> Study:
+UNPRIMED_SAC = "prime_updates=0/sac"  # what undoing priming is measured up to
+
+
+def _primed_study(
+    name: str, arms: tuple[Arm, ...], description: str, compare: tuple[tuple[str, str], ...]
+) -> Study:
     """A study on the dose study's protocol: primed SAC on cartpole-balance as the grid, the
     priming protocol, 15,000 steps, 3 seeds, and ``arms`` beside it."""
     return Study(
@@ -414,6 +423,7 @@ def _primed_study(name: str, arms: tuple[Arm, ...], description: str) -> Study:
         overrides=PRIMING,
         arms=arms,
         description=description,
+        compare=compare,
     )
 
 
@@ -553,6 +563,9 @@ BUILTIN: dict[str, Study] = {
         f"priming, scaled down): {PRIME_UPDATES} updates on the first 100 transitions "
         "right after learning starts, then SAC, a reset, FGSF and FGSF-matched "
         "Gaussian noise, against unprimed SAC; sized for two cores",
+        compare=tuple(
+            (f"prime_updates={PRIME_UPDATES}/{m}", UNPRIMED_SAC) for m in ("reset", "fgsf")
+        ),
     ),
     "dose": _primed_study(
         "dose",
@@ -562,6 +575,11 @@ BUILTIN: dict[str, Study] = {
         "isotropic noise of its energy, and both with --scrub-shrink at three; Shrink & "
         "Perturb at three (α, p); ReDo at τ 0.025 and 0.1; a reset; primed and unprimed SAC; "
         "in two parts (the shrink arms second)",
+        (
+            ("reset/reset", UNPRIMED_SAC),
+            ("sp=0.4,0.1/shrink-perturb", UNPRIMED_SAC),
+            ("reset/reset", "sp=0.4,0.1/shrink-perturb"),
+        ),
     ),
     "selective": _primed_study(
         "selective",
@@ -570,6 +588,14 @@ BUILTIN: dict[str, Study] = {
         "(0.4, 0.1) and (0.8, 0.2) on primed agents (the dose study's protocol), with the "
         "inverse and shuffled selections as controls; primed and unprimed SAC and a reset "
         "as anchors",
+        # Each Fisher selection against uniform S&P of its dose (the shuffled's and the
+        # inverse's matched to theirs), as the study was designed to read them.
+        (
+            ("fsp=0.4,0.1/fisher-sp", "sp=0.4,0.1/shrink-perturb"),
+            ("fsp=0.8,0.2/fisher-sp", "sp=0.77,0.2/shrink-perturb"),
+            ("fsp=0.4,0.1,shuffled/fisher-sp", "sp=0.31,0.1/shrink-perturb"),
+            ("fsp=0.4,0.1,inverse/fisher-sp", "sp=0.18,0.1/shrink-perturb"),
+        ),
     ),
     "thesis-pilot": Study(
         "thesis-pilot",
@@ -644,6 +670,7 @@ BUILTIN: dict[str, Study] = {
             "reset_every": PRIMING["learning_starts"] + HIGH_RR_ACT // round(HIGH_RR),
         },
         arms=_high_rr_arms(),
+        reference=f"replay_ratio={HIGH_RR}/sac",  # every arm runs at the high replay ratio
         description="the dose study's methods at their best doses in a second setting: "
         f"replay ratio {HIGH_RR:g} over {HIGH_RR_STEPS:,} steps, no priming; SAC at replay "
         "ratio 1 as the learner without the cause of the bias",
@@ -685,6 +712,7 @@ def load_study(name_or_path: str) -> Study:
         "parts",
         "reference",
         "claims",
+        "compare",
     }
     unknown = sorted(set(data) - allowed)
     if unknown:
@@ -733,4 +761,14 @@ def load_study(name_or_path: str) -> Study:
         parts=tuple(tuple(p) for p in parts),
         reference=str(data.get("reference", "sac")),
         claims={str(k): float(v) for k, v in data.get("claims", {}).items()},
+        compare=tuple((str(a), str(b)) for a, b in _pairs(data.get("compare", []), path)),
     )
+
+
+def _pairs(value: Any, path: Path) -> list[list[Any]]:
+    if not isinstance(value, list) or not all(
+        isinstance(p, list) and len(p) == 2 and all(isinstance(x, str) and x for x in p)
+        for p in value
+    ):
+        raise ValueError(f"{path}: compare is a list of [ARM, AGAINST] pairs of VARIANT/METHOD")
+    return value

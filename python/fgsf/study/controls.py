@@ -1,0 +1,59 @@
+"""Which arm of a study is a control of which: the Gaussian whose noise is matched to a
+method's is read against that method at the same settings, a fisher-sp that selects other
+than by the Fisher (shuffled, inverse) against fisher-sp's own selection. The report tests
+each control against its arm, and the figures draw them side by side."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+__all__ = ["control_target", "default_options", "is_control", "top_level"]
+
+# Fields of a run's configuration that do not make it another arm.
+NOT_SETTINGS = {"seed", "out", "device", "torch_threads", "tensorboard", "options", "method"}
+
+
+def top_level(cfg: Any) -> dict[str, Any]:
+    return {k: v for k, v in vars(cfg).items() if k not in NOT_SETTINGS and not k.startswith("_")}
+
+
+def default_options(method: str) -> dict[str, Any]:
+    from fgsf.rl.config import TrainConfig
+
+    try:
+        return dict(TrainConfig(method=method).options)
+    except (ValueError, KeyError, TypeError):
+        return {}
+
+
+def control_target(cfg: Any) -> tuple[str, dict[str, Any], dict[str, Any]] | None:
+    """(method, settings, options) of the arm that a run with configuration ``cfg`` is a
+    control of: the Gaussian with noise matched to method m is read against m at the same
+    settings; a fisher-sp that selects other than by the Fisher against fisher-sp's own
+    selection. None for any other run."""
+    opts = dict(cfg.options)
+    match, select = opts.get("noise_match"), opts.get("sp_select")
+    if cfg.method == "gaussian" and match not in (None, "none"):
+        keys = default_options(str(match))
+        return str(match), top_level(cfg), {k: v for k, v in opts.items() if k in keys}
+    if select not in (None, "fisher"):
+        return cfg.method, top_level(cfg), {**opts, "sp_select": "fisher"}
+    return None
+
+
+def is_control(control: Any, arm: Any, drop: Sequence[str] = ()) -> bool:
+    """Whether a run of configuration ``control`` is a control of one of ``arm``
+    (:func:`control_target`): the arm's method at the control's settings, where the arm has
+    options the control does not name, at their defaults (less the ``drop`` options)."""
+    target = control_target(control)
+    if target is None or arm.method != target[0] or top_level(arm) != target[1]:
+        return False
+    defaults = default_options(arm.method)
+    for key, value in arm.options.items():
+        if key in drop:
+            continue
+        expected = target[2][key] if key in target[2] else defaults.get(key, value)
+        if expected != value:
+            return False
+    return True
