@@ -39,7 +39,7 @@ if TYPE_CHECKING:
     from fgsf.study.results import RunRecord
 
 IMPLS = ("fgsf", "sb3")
-LABELS = {"fgsf": "fgsf SAC", "sb3": "Stable-Baselines3 SAC"}
+LABELS = {"fgsf": "fgsf SAC", "sb3": "Stable-Baselines3 SAC (its clip log σ head)"}
 Curve = list[tuple[int, float]]
 
 
@@ -122,16 +122,11 @@ SHARED = ("steps", "learning_starts", "eval_every", "eval_episodes", "replay_rat
           "gamma", "tau", "batch_size", "hidden", "buffer_size")  # fmt: skip
 
 
-def _impl(variant: str) -> str:
-    """The column of a study's SAC variant: ``fgsf`` for its own (``default``)."""
-    return "fgsf" if variant == "default" else f"fgsf {variant}"
-
-
 def _from_study(args: argparse.Namespace) -> dict[str, dict[str, list[Curve]]]:
-    """fgsf's curves, task by task and variant by variant (:func:`_impl`), from the study's
-    finished SAC runs, each checked to have been trained as SB3's were (:data:`SHARED`: this
-    script's protocol, fgsf's defaults otherwise). A variant other than ``default`` with no run
-    on a task is left out of that task."""
+    """fgsf's curves, task by task and variant by variant (each named by its log σ head), from
+    the study's finished SAC runs, each checked to have been trained as SB3's were
+    (:data:`SHARED`: this script's protocol, fgsf's defaults otherwise). A variant other than
+    ``default`` with no run on a task is left out of that task."""
     from fgsf.rl.config import TrainConfig
     from fgsf.study.results import load_study_dir
 
@@ -163,7 +158,8 @@ def _from_study(args: argparse.Namespace) -> dict[str, dict[str, list[Curve]]]:
                     sys.exit(f"--fgsf-study: {variant}/{task}/sac/seed{seed} differs from "
                              "SB3's: " + "; ".join(differ))  # fmt: skip
             runs_of = [finished[(variant, task, s)] for s in args.seeds]
-            curves[task][_impl(variant)] = [_record_curve(r) for r in runs_of]
+            head = f"fgsf SAC, {runs_of[0].config.log_std} log σ head"
+            curves[task][head] = [_record_curve(r) for r in runs_of]
     if missing:
         sys.exit(
             f"--fgsf-study {args.fgsf_study}: not finished yet: {', '.join(missing)}; "
@@ -181,7 +177,7 @@ def _summary(task: str, curves: dict[str, list[Curve]], args: argparse.Namespace
         return f"{i['iqm']:.0f} [{i['low']:.0f}, {i['high']:.0f}]"
 
     print(f"\n# {task}, {args.steps} steps, seeds {args.seeds}: evaluation return per seed (mean)")
-    print("| step | " + " | ".join(curves) + " |")
+    print("| step | " + " | ".join(LABELS.get(impl, impl) for impl in curves) + " |")
     print("|---|" + "---|" * len(curves))
     for i, (step, _) in enumerate(next(iter(curves.values()))[0]):
         cells = []
@@ -194,7 +190,8 @@ def _summary(task: str, curves: dict[str, list[Curve]], args: argparse.Namespace
     for impl in curves:
         arrays = [np.array(c, float).T for c in curves[impl]]
         final = interval([float(r[-1]) for _, r in arrays])
-        print(f"| {impl} | {final} | {interval([area_per_step(s, r) for s, r in arrays])} |")
+        area = interval([area_per_step(s, r) for s, r in arrays])
+        print(f"| {LABELS.get(impl, impl)} | {final} | {area} |")
 
 
 def _figure(curves: dict[str, dict[str, list[Curve]]], out: Path) -> Path:
@@ -205,18 +202,21 @@ def _figure(curves: dict[str, dict[str, list[Curve]]], out: Path) -> Path:
 
     from fgsf.rl.methods import colour_of
 
-    colours = {"fgsf": colour_of("sac"), "sb3": "#1f4e9e"}
-    others = iter(("#d9822b", "#7a3e9d", "#2a9d8f"))  # the study's other SAC variants, in order
+    # Told apart without colour too: a line style and a marker each.
+    looks = iter([(colour_of("sac"), "-", "o"), ("#d9822b", "--", "^"), ("#7a3e9d", ":", "D")])
+    style = {"sb3": ("#1f4e9e", "-.", "s")}
     figure, axes = plt.subplots(1, len(curves), figsize=(5.0 * len(curves), 3.6), squeeze=False)
     for ax, (task, by_impl) in zip(axes.flat, curves.items()):
         for impl, runs in by_impl.items():
-            if impl not in colours:
-                colours[impl] = next(others)
+            if impl not in style:
+                style[impl] = next(looks)
+            colour, ls, marker = style[impl]
             steps = np.array([s for s, _ in runs[0]])
             ys = np.array([[r for _, r in c] for c in runs])
-            ax.fill_between(steps, ys.min(0), ys.max(0), color=colours[impl], alpha=0.2, lw=0)
-            label = f"{LABELS.get(impl, 'fgsf SAC, ' + impl.removeprefix('fgsf '))} ({len(runs)})"
-            ax.plot(steps, ys.mean(0), color=colours[impl], lw=1.6, label=label)
+            ax.fill_between(steps, ys.min(0), ys.max(0), color=colour, alpha=0.15, lw=0)
+            label = f"{LABELS.get(impl, impl)} ({len(runs)} seeds)"
+            ax.plot(steps, ys.mean(0), color=colour, ls=ls, marker=marker, ms=4, markevery=2,
+                    lw=1.6, label=label)  # fmt: skip
         ax.set_title(task, fontsize=10)
         ax.set_xlabel("environment steps")
         ax.set_ylabel("evaluation return (mean over seeds, min–max)")

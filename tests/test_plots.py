@@ -196,6 +196,33 @@ def test_every_panel_holds_at_most_four_arms_of_one_task_each_its_own_y_axis_and
     matplotlib.pyplot.close(figure)
 
 
+def test_a_task_whose_curves_swap_order_at_every_other_point_gets_one_arm_a_panel() -> None:
+    # cheetah-run's three arms rise apart (never crossing); quadruped-walk's five are the
+    # same return plus independent noise (fixed seed), which swaps their order about every
+    # other evaluation: far above TANGLED (1/3), as the thesis's 10^5-step quadruped did (0.39).
+    cells = [(v, m, "quadruped-walk", {}) for v, m in
+             [("default", "sac"), ("default", "fgsf"), ("default", "reset"),
+              ("lam=5e-08", "fgsf"), ("default", "gaussian")]]  # fmt: skip
+    cells += [("default", m, "cheetah-run", {"area": 50.0 * i})
+              for i, m in enumerate(("sac", "fgsf", "gaussian"))]  # fmt: skip
+    groups = _study(cells)
+    noise = np.random.default_rng(0)
+    for g, runs in groups.items():
+        if g.task == "quadruped-walk":
+            for r in runs:
+                r.metrics["eval_return"] = 150 + 60 * noise.standard_normal(10)
+    figure = _curve_plot(groups, TASKS, _variants(groups), LEARNING, "t")
+    _check_panels(figure, TASKS)
+    by_task = {t: [ax for ax in figure.axes if ax.get_visible() and ax.get_title().startswith(t)]
+               for t in TASKS}  # fmt: skip
+    assert len(by_task["quadruped-walk"]) == 4  # four arms, each beside SAC
+    for ax in by_task["quadruped-walk"]:
+        labels = [line.get_label() for line in _arm_lines(ax)]
+        assert len(labels) == 2 and labels[1].startswith("sac, default"), labels
+    assert len(by_task["cheetah-run"]) == 1  # ordered curves share a panel
+    matplotlib.pyplot.close(figure)
+
+
 def test_sac_with_another_head_differs_from_sac_by_line_style_not_colour_alone() -> None:
     groups = _study(THESIS)
     figure = _curve_plot(groups, TASKS, _variants(groups), LEARNING, "t")

@@ -16,6 +16,9 @@ Every figure keeps to the same rules, so that it reads at a glance:
   dash-dotted with a marker each. Arms of one panel so differ by line style, and by marker,
   as well as by colour (a method's, from :mod:`fgsf.rl.methods`: SAC gold, reset teal, FGSF
   red, Gaussian purple; a grid axis's larger values lighter).
+  A task whose curves swap order at a third of their evaluations or more (:data:`TANGLED`:
+  quadruped-walk at 10⁵ steps, where no arm has learned) gets one arm a panel beside the
+  references, since lines that cross at every other point cannot be followed.
 - **Every y label says what its line and band are**: over fewer than
   :data:`~fgsf.study.intervals.MIN_BOOTSTRAP` seeds the mean and the seeds' min–max, from
   there the IQM and its 95% bootstrap interval (:func:`fgsf.study.intervals.seed_interval`).
@@ -83,6 +86,10 @@ LEARNING_STARTS, RESET, RANDOM = "learning starts", "reset", "random policy"
 MARKER_LABELS = (LEARNING_STARTS, RESET, RANDOM)
 # How far above the references an arm's curve rises before it gets a panel of its own.
 DIVERGES_LINEAR, DIVERGES_LOG = 100.0, 1000.0
+# Curves whose order flips at this share of their evaluations or more (independent noise
+# around one mean flips at half) cannot be followed through one another: such a task's
+# figure gets one arm a panel beside its references.
+TANGLED = 1 / 3
 # The panel legends' font size, and how many characters of it a line holds.
 LEGEND_SIZE, LEGEND_WRAP = 7, 34
 
@@ -362,16 +369,39 @@ def _diverging(curves: dict[Group, Curve], references: list[Group], log: bool) -
     return {g for g, p in peaks.items() if g not in references and p > limit}
 
 
+def _crossing_rate(a: Curve, b: Curve) -> float:
+    """The share of consecutive common evaluations between which ``a`` and ``b`` swap order
+    (NaN under three common points)."""
+    _, ia, ib = np.intersect1d(a.steps, b.steps, return_indices=True)
+    gap = a.centre[ia] - b.centre[ib]
+    sign = np.sign(gap[np.isfinite(gap) & (gap != 0)])
+    return float(np.mean(sign[1:] != sign[:-1])) if sign.size >= 3 else math.nan
+
+
+def _tangled(curves: list[Curve]) -> bool:
+    """Whether the median pair of ``curves`` swaps order at :data:`TANGLED` of its
+    evaluations or more."""
+    rates = [_crossing_rate(a, b) for i, a in enumerate(curves) for b in curves[i + 1 :]]
+    finite = [r for r in rates if math.isfinite(r)]
+    return bool(finite) and float(np.median(finite)) >= TANGLED
+
+
 def _task_panels(
-    here: dict[Group, list[RunRecord]], alone: set[Group] | None = None, base: str | None = None
+    here: dict[Group, list[RunRecord]],
+    alone: set[Group] | None = None,
+    base: str | None = None,
+    *,
+    one_each: bool = False,
 ) -> list[tuple[list[Group], list[Group]]]:
-    """(arms, references) of each panel of one task: the base variant's arms first."""
+    """(arms, references) of each panel of one task: the base variant's arms first; with
+    ``one_each``, one arm a panel."""
     references = _references(here, base)
     arms = sorted((g for g in here if g not in references), key=lambda g: g.variant != base)
     if not arms:
         return [(references, [])]
     units = _units(arms, lambda a, b: is_control(here[a][0].config, here[b][0].config))
-    return [(p, references) for p in _pack(units, MAX_ARMS - len(references), alone)]
+    capacity = 1 if one_each else MAX_ARMS - len(references)
+    return [(p, references) for p in _pack(units, capacity, alone)]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -619,7 +649,8 @@ def _curve_plot(
     curves: dict[Group, Curve] | None = None,
 ) -> MplFigure:
     """``fig`` over every task: a row of panels per task, at most :data:`MAX_ARMS` arms
-    each (:func:`_task_panels`), an arm that diverges alone beside the references."""
+    each (:func:`_task_panels`), one where the task's curves tangle (:func:`_tangled`), an
+    arm that diverges alone beside the references."""
     curves = curves if curves is not None else _curves(groups, fig)
     base = _base_variant(variants)
     layout = []
@@ -629,7 +660,8 @@ def _curve_plot(
         alone = (
             set() if fig.returns else _diverging({g: curves[g] for g in here}, references, fig.log)
         )
-        layout.append((task, here, _task_panels(here, alone, base)))
+        one_each = _tangled([curves[g] for g in here])
+        layout.append((task, here, _task_panels(here, alone, base, one_each=one_each)))
     figure, axes = _grid([len(p) for _, _, p in layout], MAX_COLUMNS, 4.4, 4.3)
     for (task, here, panels), row in zip(layout, axes):
         top = _returns_top(curves[g] for g in here)
