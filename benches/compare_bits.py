@@ -2,7 +2,7 @@
 method (and of a composition, of K-FAC, of priming), trained by two interpreters, compared run
 by run.
 
-    python benches/compare_bits.py train /path/to/old/python /tmp/bits/before
+    python benches/compare_bits.py train OLD_PYTHON /tmp/bits/before
     python benches/compare_bits.py train python /tmp/bits/after
     python benches/compare_bits.py compare /tmp/bits/before /tmp/bits/after
 
@@ -10,7 +10,8 @@ A run is the same when its ``config.json`` is byte-identical, its ``metrics.csv`
 column but the ``time_*`` ones (compared as the text written), its ``summary.json`` is but for
 its times, and its last checkpoint holds equal values in every key both hold but for the
 loop's timers (a new checkpoint format adds keys: the portable state's in format 6). ``compare``
-prints one line per run and exits 1 when any differs.
+prints one line per run and exits 1 when any differs. ``OLD_PYTHON`` is an interpreter that
+imports the old code, e.g. a script ``PYTHONPATH=/old/checkout/python exec python "$@"``.
 """
 
 from __future__ import annotations
@@ -78,6 +79,8 @@ def _last_checkpoint(run: Path) -> dict[str, Any]:
 
 
 def _bytes(t: torch.Tensor) -> torch.Tensor:
+    if t.numel() == 0:  # an empty tensor loaded from disk can have stride 0, which view refuses
+        return torch.empty(0, dtype=torch.uint8)
     return t.detach().contiguous().reshape(-1).view(torch.uint8)
 
 

@@ -170,7 +170,7 @@ def test_a_member_starts_and_scrubs_as_the_single_run_of_its_seed(tmp_path):
         }
         for name, net in alone.agent.networks.items():
             assert torch.equal(member.agent.networks[name].flat.params, net.flat.params), name
-        due = cfgs[1].scrub_every
+        due = cfgs[1].options["scrub_every"]
         with member.generators:
             member.intervention.after_update(member.agent, None, dict(fishers), due)
         alone.intervention.after_update(alone.agent, None, dict(fishers), due)

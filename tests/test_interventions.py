@@ -94,9 +94,9 @@ def test_fgsf_noise_is_the_fisher_shaped_scrub():
     fgsf.scrub_(
         twin,
         fishers["critic"],
-        cfg.lam,
+        cfg.options["lam"],
         segments=agent.critic.flat.segments(),
-        **FGSFOptions.parse(cfg.options).law_options(),
+        **cfg.settings["fgsf"].law_options(),
     )
     assert torch.equal(agent.critic.flat.params, twin)
     assert float(delta.abs().max()) <= 0.05 * 6  # capped std: no draw beyond 6 sigma here
@@ -116,7 +116,7 @@ def test_kfac_scrub_is_the_kronecker_fisher_scrub_at_the_scheduled_lambda():
         lam_schedule="adaptive",
         kfac_every=1,
     )
-    twin_kf = KroneckerFisher(agent.critic.module, decay=cfg.kfac_decay)
+    twin_kf = KroneckerFisher(agent.critic.module, decay=cfg.options["kfac_decay"])
     for i in (1, 2):
         result = agent.update(batch(i), update_target=True, fisher=FisherRequest(critic=True))
         before = agent.critic.flat.params.clone()
@@ -126,9 +126,7 @@ def test_kfac_scrub_is_the_kronecker_fisher_scrub_at_the_scheduled_lambda():
         twin = before.clone()
         twin_kf.update_(result.critic.layers)
         fgsf.manual_seed(i)
-        trace = twin_kf.scrub_(
-            twin, intervention.lam, **FGSFOptions.parse(cfg.options).law_options()
-        )
+        trace = twin_kf.scrub_(twin, intervention.lam, **cfg.settings["fgsf"].law_options())
         assert torch.equal(agent.critic.flat.params, twin)
     assert intervention.schedule.seen == 2 and intervention.schedule.history[-1] == math.log10(
         trace

@@ -178,7 +178,13 @@ def test_scrub_metrics_are_the_last_scrubs_figures_and_the_energy_ratio() -> Non
         ("actor", fishers["actor"], agent.actor.flat, 1.0),
     ):
         assert fisher is not None
-        stds = relative_stds(fisher.numpy(), flat.segments(), cfg.lam, cfg.floor, cfg.samples)
+        stds = relative_stds(
+            fisher.numpy(),
+            flat.segments(),
+            cfg.options["lam"],
+            cfg.options["floor"],
+            cfg.options["samples"],
+        )
         assert row[f"scrub_capped_{net}"] == pytest.approx(np.mean(stds >= stds.max() * (1 - 1e-6)))
         for q in (10, 50, 90):
             want = np.percentile(stds, q)
@@ -215,10 +221,10 @@ def test_old_configs_keep_the_absolute_law() -> None:
     new = json.loads(TrainConfig(method="fgsf", max_std=1e-3).to_json())
     old = {**{k: v for k, v in new.items() if k != "options"}, **new["options"]}  # were flat
     del old["law"]
-    assert TrainConfig.from_json(json.dumps(old)).law == "absolute"
-    assert TrainConfig.from_json(json.dumps(old)).max_std == 1e-3
+    assert TrainConfig.from_json(json.dumps(old)).options["law"] == "absolute"
+    assert TrainConfig.from_json(json.dumps(old)).options["max_std"] == 1e-3
     fresh = TrainConfig(method="fgsf")
-    assert fresh.law == "relative" and fresh.max_std is None
+    assert fresh.options["law"] == "relative" and fresh.options["max_std"] is None
 
 
 def test_the_law_keywords_are_one_record() -> None:

@@ -113,7 +113,7 @@ def test_reset_and_fgsf_compose_in_one_run(tiny_config) -> None:
     assert m["resets"][-1] == 1  # the reset's part: at step 450 of 900
     learning = m["step"] > cfg.learning_starts
     assert np.all(m["scrub_energy_critic"][learning] > 0)  # the scrub's part, every row
-    assert np.all(m["lam"] == cfg.lam)
+    assert np.all(m["lam"] == cfg.options["lam"])
 
 
 @pytest.mark.parametrize(

@@ -8,6 +8,7 @@ dose, its labels apart. Also where resets are marked and which points share a do
 
 from __future__ import annotations
 
+import importlib
 import itertools
 from pathlib import Path
 
@@ -491,6 +492,23 @@ def test_the_dose_figure_draws_a_line_per_method_and_knob_four_a_panel_labels_ap
     assert lines == {}
     knobs = {t.get_text() for ax in axes for t in ax.texts}
     assert {"λ=5e-09", "λ=0.005", "α=0.8, p=0.2", "τ=0.025", "inverse", "shuffled"} <= knobs
+    matplotlib.pyplot.close(figure)
+
+
+def test_a_plugin_method_gets_a_dose_line_over_the_knob_its_record_names() -> None:
+    # The docs' plugin (tests/plugins/toy_method.py) registers "shrink" with the knob
+    # "shrink" (labelled "factor"): three factors make one line, as fgsf's λ do.
+    importlib.import_module("plugins.toy_method")
+    cells = [("default", "sac", "cartpole-balance", {})]
+    cells += [(f"shrink={f}", "shrink", "cartpole-balance", {"shrink": f, "dose": (d, 10)})
+              for f, d in ((0.9, 1e-3), (0.8, 4e-3), (0.7, 9e-3))]  # fmt: skip
+    figure = _dose_plot(_study(cells), ["cartpole-balance"], "t")
+    assert figure is not None
+    (ax,) = [ax for ax in figure.axes if ax.get_visible()]
+    (line,) = [c for c in ax.containers if not c.get_label().startswith("_")]
+    assert line.get_label().startswith("shrink across factor")
+    assert len(line.lines[0].get_xdata()) == 3
+    assert {"factor=0.9", "factor=0.7"} <= {t.get_text() for t in ax.texts}
     matplotlib.pyplot.close(figure)
 
 

@@ -36,10 +36,14 @@ def test_the_dose_study_primes_every_arm_but_one_and_sets_each_methods_knob(
     assert unprimed == {f"prime_updates=0/cartpole-balance/sac/seed{s}" for s in range(3)}
     knobs = {
         (r.config.method, r.variant): {
-            "shrink-perturb": lambda c: (c.sp_alpha, c.sp_perturb, c.sp_every),
-            "redo": lambda c: c.redo_tau,
-            "fgsf": lambda c: c.lam,
-            "gaussian": lambda c: (c.lam, c.noise_match),
+            "shrink-perturb": lambda c: (
+                c.options["sp_alpha"],
+                c.options["sp_perturb"],
+                c.options["sp_every"],
+            ),
+            "redo": lambda c: c.options["redo_tau"],
+            "fgsf": lambda c: c.options["lam"],
+            "gaussian": lambda c: (c.options["lam"], c.options["noise_match"]),
         }.get(r.config.method, lambda c: None)(r.config)
         for r in runs
     }
@@ -50,7 +54,9 @@ def test_the_dose_study_primes_every_arm_but_one_and_sets_each_methods_knob(
     plain = sorted(v for (m, arm), v in knobs.items() if m == "fgsf" and "shrink" not in arm)
     assert plain == [5e-9, 5e-7, 5e-5, 5e-3, 1.0]
     shrinking = {
-        (r.config.method, r.config.lam) for r in runs if r.config.options.get("scrub_shrink")
+        (r.config.method, r.config.options["lam"])
+        for r in runs
+        if r.config.options.get("scrub_shrink")
     }
     assert shrinking == {(m, lam) for m in ("fgsf", "gaussian") for lam in (5e-7, 5e-3, 1.0)}
 
@@ -65,13 +71,19 @@ def test_the_high_rr_study_runs_every_method_at_the_high_replay_ratio_but_its_re
     assert {c.prime_updates for c in runs.values()} == {0}
     # The reset and the first shrink act at the same update: 14,000 after learning starts.
     reset, sp = runs[("replay_ratio=10.0", "reset")], runs[("sp=0.4,0.1", "shrink-perturb")]
-    assert (reset.reset_every - reset.learning_starts) * reset.replay_ratio == sp.sp_every == 14_000
+    assert (
+        (reset.options["reset_every"] - reset.learning_starts) * reset.replay_ratio
+        == sp.options["sp_every"]
+        == 14_000
+    )
     # Each method at a dose of the dose study, under the dose study's label for it.
     dose = {(r.variant, r.config.method) for r in BUILTIN["dose"].runs(tmp_path)}
     knobs = {k for k in runs if k[0] not in ("replay_ratio=1", "replay_ratio=10.0")}
     assert knobs <= dose and {m for _, m in knobs} == {"shrink-perturb", "redo", "fgsf", "gaussian"}
     fgsf, gaussian = runs[("lam=0.005", "fgsf")], runs[("lam=0.005", "gaussian")]
-    assert fgsf.lam == gaussian.lam and gaussian.noise_match == "fgsf"
+    assert (
+        fgsf.options["lam"] == gaussian.options["lam"] and gaussian.options["noise_match"] == "fgsf"
+    )
 
 
 def test_the_selective_study_pairs_each_fisher_arm_with_uniform_sp(tmp_path: Path) -> None:
@@ -82,13 +94,17 @@ def test_the_selective_study_pairs_each_fisher_arm_with_uniform_sp(tmp_path: Pat
             runs[(f"fsp={a},{p}", "fisher-sp")],
         )
         for cfg in (uniform, fisher):
-            assert (cfg.sp_alpha, cfg.sp_perturb, cfg.sp_every) == (a, p, 10_000)
+            assert (
+                cfg.options["sp_alpha"],
+                cfg.options["sp_perturb"],
+                cfg.options["sp_every"],
+            ) == (a, p, 10_000)
             assert cfg.prime_updates == 10_000 and cfg.steps == 15_000
-        assert fisher.sp_select == "fisher" and fisher.sp_power == -0.25
+        assert fisher.options["sp_select"] == "fisher" and fisher.options["sp_power"] == -0.25
     for select in ("inverse", "shuffled"):
-        assert runs[(f"fsp=0.4,0.1,{select}", "fisher-sp")].sp_select == select
+        assert runs[(f"fsp=0.4,0.1,{select}", "fisher-sp")].options["sp_select"] == select
     for a, p in ((0.31, 0.1), (0.18, 0.1), (0.77, 0.2)):  # uniform S&P at the selective doses
-        assert runs[(f"sp={a},{p}", "shrink-perturb")].sp_every == 10_000
+        assert runs[(f"sp={a},{p}", "shrink-perturb")].options["sp_every"] == 10_000
     assert runs[("prime_updates=0", "sac")].prime_updates == 0
 
 
@@ -99,13 +115,20 @@ def test_the_thesis_study_keeps_the_thesis_settings_scaled_to_its_horizon(tmp_pa
         c = r.config
         assert (c.steps, c.replay_ratio, c.eval_every, c.eval_episodes) == (100_000, 1.0, 5000, 10)
         if c.method == "reset":  # five segments, as 2×10^5 of the thesis's 10^6
-            assert c.steps // c.reset_every == 5
+            assert c.steps // c.options["reset_every"] == 5
         if c.method == "fgsf" and r.variant == "default":
-            assert (c.lam, c.scrub_every, c.scrub) == (5e-7, 10, "both")
+            assert (c.options["lam"], c.options["scrub_every"], c.options["scrub"]) == (
+                5e-7,
+                10,
+                "both",
+            )
     variants = {(r.variant, r.config.method, r.config.task) for r in runs}
     q = study.tasks[0]
     thesis_noise = next(r.config for r in runs if r.variant == "thesis-noise")
-    assert (thesis_noise.noise_std, thesis_noise.noise_match) == (None, "none")  # N(0, 0.001 μ)
+    assert (thesis_noise.options["noise_std"], thesis_noise.options["noise_match"]) == (
+        None,
+        "none",
+    )  # N(0, 0.001 μ)
     assert {v for v, _, t in variants if t != q} == {"default", "noise_match=fgsf", "log_std=clip"}
     clip = [r.config for r in runs if r.variant == "log_std=clip"]
     assert {(c.method, c.log_std) for c in clip} == {("sac", "clip")}
@@ -134,7 +157,7 @@ def test_the_headline_studies_keep_the_thesis_protocol_at_its_own_scale(tmp_path
         )
         assert (c.eval_every, c.eval_episodes, c.log_std) == (10**4, 10, "clip")
         if c.method == "reset":  # the thesis's: five segments
-            assert c.reset_every == 2 * 10**5
+            assert c.options["reset_every"] == 2 * 10**5
     parts = [sorted(r.name for r in runs if study.part_of(r) == n) for n in range(1, 7)]
     assert [len(p) for p in parts] == [2, 2, 2, 4, 3, 0]
     assert parts[0] == ["default/quadruped-walk/fgsf/seed0", "default/quadruped-walk/sac/seed0"]
@@ -194,14 +217,16 @@ def test_builtin_studies_expand_to_the_thesis_grids(tmp_path: Path) -> None:
     }
     assert len(set(ELEVEN_TASKS)) == 11 and len({t.split("-")[0] for t in ELEVEN_TASKS}) == 11
     lam = BUILTIN["lambda"].runs(tmp_path)
-    assert sorted({r.config.lam for r in lam}) == [5e-9, 5e-8, 5e-7, 5e-6]
+    assert sorted({r.config.options["lam"] for r in lam}) == [5e-9, 5e-8, 5e-7, 5e-6]
     assert {r.variant for r in lam} == {"lam=5e-06", "lam=5e-07", "lam=5e-08", "lam=5e-09"}
     first = lam[0]
     assert first.dir == tmp_path / "runs" / first.variant / first.config.task / "fgsf" / "seed0"
     rr = BUILTIN["replay-ratio"].runs(tmp_path)
     assert {r.config.replay_ratio for r in rr} == {2.0, 4.0}
     structure = BUILTIN["structure"].runs(tmp_path)
-    assert {(r.config.fisher_structure, r.config.lam_schedule) for r in structure} == {
+    assert {
+        (r.config.options["fisher_structure"], r.config.options["lam_schedule"]) for r in structure
+    } == {
         ("diag", "constant"),
         ("diag", "adaptive"),
         ("kfac", "constant"),
@@ -221,7 +246,7 @@ def test_builtin_studies_expand_to_the_thesis_grids(tmp_path: Path) -> None:
     for method in ("sac", "reset", "fgsf"):
         assert priming[("prime_updates=10000", method)].prime_updates == 10_000
     matched_primed = priming[("prime_updates=10000,noise_match=fgsf", "gaussian")]
-    assert (matched_primed.prime_updates, matched_primed.noise_match) == (10_000, "fgsf")
+    assert (matched_primed.prime_updates, matched_primed.options["noise_match"]) == (10_000, "fgsf")
     assert {c.prime_transitions for c in priming.values()} == {100}
 
 
@@ -236,9 +261,9 @@ def test_toml_study_with_a_grid(tmp_path: Path) -> None:
     runs = study.runs(tmp_path / "out")
     assert study.name == "s" and len(runs) == 2 * 2 * 2
     assert {r.config.seed for r in runs} == {3, 7}
-    assert {r.config.hidden for r in runs} == {(16, 16)} and {r.config.max_std for r in runs} == {
-        0.01
-    }
+    assert {r.config.hidden for r in runs} == {(16, 16)} and {
+        r.config.options["max_std"] for r in runs
+    } == {0.01}
     assert "lam=1e-06,scrub=critic" in {r.variant for r in runs}
 
 

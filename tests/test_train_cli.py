@@ -291,7 +291,7 @@ def test_the_probe_is_drawn_afresh_from_the_buffer_at_every_row(tiny_config):
 
     def recording(size, rng, device, first=None):  # type: ignore[no-untyped-def]
         batch = sample(size, rng, device, first)
-        if rng is run.diag_rng and size == cfg.probe_size:
+        if rng is run.diagnostics.rng and size == cfg.probe_size:
             drawn.append(batch.obs.clone())
         return batch
 

@@ -234,7 +234,7 @@ def _ensemble_members(args: argparse.Namespace) -> list[TrainConfig]:
         if not isinstance(listed, list):
             raise ValueError(f"--members {args.members}: expected a JSON list of configs")
         return [TrainConfig.from_json(json.dumps(c)) for c in listed]
-    base = dataclasses.asdict(from_arguments(args))
+    base = from_arguments(args).to_dict()
     chosen = args.methods or [base["method"]]
     _owned(args, chosen)
     given = given_settings(args)  # each member keeps those its method has

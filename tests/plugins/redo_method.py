@@ -13,7 +13,7 @@ from typing import Any
 import torch
 
 from fgsf.rl.methods import Intervention, Method, RunContext, register
-from fgsf.rl.metrics import relu_outputs
+from fgsf.rl.methods.redo import unit_scores  # the built-in's scores, s_i = E|h_i| / mean_k E|h_k|
 from fgsf.rl.options import Options, at_least, in_range, setting
 from fgsf.rl.sac import Agent, UpdateResult
 
@@ -43,10 +43,7 @@ class Recycle(Intervention[RecycleOptions]):
         probe = self.sample(64)
         inputs = {"critic": (probe.obs, probe.action), "actor": (probe.obs,)}
         for name, net in agent.networks.items():
-            hidden = net.hidden_layers()
-            for index, h in zip(hidden, relu_outputs(net.module, *inputs[name]), strict=True):
-                score = h.abs().mean(0)
-                score = score / score.mean().clamp_min(1e-12)
+            for index, score in unit_scores(net, *inputs[name]).items():
                 units = torch.nonzero(score <= self.opts.recycle_tau).flatten()
                 if units.numel():
                     net.reinit_units(index, units)

@@ -65,5 +65,6 @@ register(
         "multiply every weight by --shrink every --shrink-every updates",
         options=ShrinkOptions,
         columns={"shrinks": "shrinks so far"},
+        knobs={"shrink": "factor"},  # the dose figure draws a line over the factor
     )
 )

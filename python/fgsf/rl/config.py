@@ -1,9 +1,11 @@
 """One typed configuration for a training run: the settings every run has, and its method's own.
 
 The shared fields are ``fgsf train`` flags; their help lives in ``metadata["help"]`` and becomes
-the CLI's ``--help``. A method's settings are its record's (:mod:`fgsf.rl.options`), kept by
-name in :attr:`TrainConfig.options` (``config.json``'s ``options``) and readable as attributes
-(``cfg.lam``). ``validate`` refuses bad values before any work starts.
+the CLI's ``--help``. A method's settings are its typed record (:mod:`fgsf.rl.options`), one per
+part of the method, parsed once where the config is made (from flags, a study's values or a
+``config.json``) and handed as that record to the method: ``cfg.settings["fgsf"].lam``.
+:attr:`TrainConfig.options` is their flat view by name, ``config.json``'s ``options``.
+``validate`` refuses bad values before any work starts.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from pathlib import Path
 
 from fgsf.rl import layout, methods
 from fgsf.rl.networks import LOG_STD_RANGES
-from fgsf.rl.options import coerce
+from fgsf.rl.options import Options, coerce, settings_of
 from fgsf.rl.sac import CRITIC_FISHERS, SACConfig
 
 __all__ = [
@@ -31,7 +33,6 @@ __all__ = [
     "unowned",
 ]
 
-FISHER_KINDS = CRITIC_FISHERS
 POSITIVE = (
     "steps",
     "batch_size",
@@ -49,29 +50,41 @@ def _f(default: object, help: str, **kw: object) -> typing.Any:
     return field(default=default, metadata={"help": help, **kw})
 
 
-def _settings_for(method: str, given: dict[str, typing.Any]) -> dict[str, typing.Any]:
-    """``method``'s settings: ``given`` values (coerced) over its record's defaults. Settings of
-    other registered methods are dropped (a study's overrides and an ensemble's flags reach
-    the methods that have them); names no method has are kept, for :meth:`validate` to name."""
+def _values(record: Options) -> dict[str, typing.Any]:
+    """A settings record's values by field name."""
+    return {s.name: getattr(record, s.name) for s in settings_of(type(record))}
+
+
+def _records(
+    method: str, made: dict[str, Options], given: dict[str, typing.Any]
+) -> tuple[dict[str, Options], dict[str, typing.Any]]:
+    """``method``'s settings records, by part: each part's record parsed from ``given`` over
+    the one ``made`` holds for it (a copy's), over its defaults; and the names in ``given`` no
+    registered method has, for :meth:`TrainConfig.validate` to name. Settings of other
+    registered methods are dropped (a study's overrides and an ensemble's flags reach the
+    methods that have them)."""
     try:
-        owned = methods.options_of(method)
+        parts = methods.parts(method)
     except ValueError:
-        return dict(given)  # an unknown method: validate says so
+        return {}, dict(given)  # an unknown method: validate says so
+    records = {}
+    for m in parts:
+        own = {s.name for s in settings_of(m.options)}
+        kept = made.get(m.name)
+        values = _values(kept) if isinstance(kept, m.options) else {}
+        records[m.name] = m.options.parse({**values, **{k: given[k] for k in own & set(given)}})
     known = methods.all_options()
-    out = {
-        name: coerce(s.hint, given[name], name) if name in given else s.default
-        for name, s in owned.items()
-    }
-    out.update({k: v for k, v in given.items() if k not in owned and k not in known})
-    return out
+    return records, {k: v for k, v in given.items() if k not in known}
 
 
 @dataclass(init=False)
 class TrainConfig:
     """Everything that defines a run; written to ``config.json`` in the run directory.
 
-    ``TrainConfig(**values)`` takes the shared fields and any method's settings by name; each
-    value is coerced to its declared type (:func:`fgsf.rl.options.coerce`, the one place).
+    ``TrainConfig(**values)`` takes the shared fields and any method's settings by name
+    (``options``, or keywords), each value coerced to its declared type
+    (:func:`fgsf.rl.options.coerce`, the one place) into the method's records; ``settings``
+    takes records already made (``dataclasses.replace`` passes them).
     """
 
     task: str = _f("cheetah-run", "dm-control suite task as domain-task, e.g. walker-walk")
@@ -105,7 +118,7 @@ class TrainConfig:
         "mc",
         "critic Fisher: mc (sampled Gaussian targets), exact (Gauss-Newton), "
         "empirical (replay TD targets)",
-        choices=FISHER_KINDS,
+        choices=CRITIC_FISHERS,
     )
     log_std: str = _f(
         "clip",
@@ -127,32 +140,28 @@ class TrainConfig:
     device: str = _f("auto", "torch device: auto (cuda when present), cpu, cuda, cuda:1, ...")
     torch_threads: int = _f(2, "torch intra-op threads (the scrub kernel uses as many)")
     tensorboard: bool = _f(True, "also write TensorBoard events")
-    # The method's settings by name, every one of them (its record's defaults filled in).
-    options: dict[str, typing.Any] = field(default_factory=dict, metadata={"help": ""})
+    # The method's settings: each part's record, by the part's name (``fgsf`` of reset+fgsf).
+    settings: dict[str, Options] = field(default_factory=dict, metadata={"help": ""})
 
-    def __init__(self, options: dict[str, typing.Any] | None = None, **values: typing.Any):
+    def __init__(
+        self,
+        options: dict[str, typing.Any] | None = None,
+        settings: dict[str, Options] | None = None,
+        **values: typing.Any,
+    ):
         hints = _hints()
         for f in dataclasses.fields(TrainConfig):
-            if f.name != "options":
+            if f.name != "settings":
                 value = values.pop(f.name) if f.name in values else f.default
                 setattr(self, f.name, coerce(hints[f.name], value, f.name))
-        self.options = _settings_for(self.method, {**(options or {}), **values})
+        given = {**(options or {}), **values}
+        self.settings, self._unowned = _records(self.method, settings or {}, given)
 
-    def __getattr__(self, name: str) -> typing.Any:
-        """A setting of the run's method by attribute: ``cfg.lam``."""
-        options = self.__dict__.get("options", {})
-        if name in options:
-            return options[name]
-        owners = methods.owners(name) if not name.startswith("_") else []
-        detail = f": a setting of {', '.join(owners)}" if owners else ""
-        method = self.__dict__.get("method")
-        raise AttributeError(f"the config of method {method!r} has no {name!r}{detail}")
-
-    def option(self, name: str) -> typing.Any:
-        """A setting of the run's method, by name."""
-        if name not in self.options:
-            raise KeyError(f"method {self.method!r} has no setting {name!r}")
-        return self.options[name]
+    @property
+    def options(self) -> dict[str, typing.Any]:
+        """The method's settings by name, every one of them: a view of :attr:`settings`,
+        ``config.json``'s ``options``."""
+        return {k: v for record in self.settings.values() for k, v in _values(record).items()}
 
     def agent_config(self) -> SACConfig:
         """The agent's own settings."""
@@ -175,7 +184,7 @@ class TrainConfig:
             batch_size=self.batch_size,
             hidden=self.hidden,
         )
-        return methods.make_intervention(self.method, self.options, context)
+        return methods.make_intervention(self.method, self.settings, context)
 
     def run_dir(self) -> Path:
         return layout.run_dir(self.out, self.task, self.method, self.seed)
@@ -200,16 +209,15 @@ class TrainConfig:
         except ValueError as e:
             problems.append(f"--method: {e}")
             parts = []
-        owned = {s for m in parts for s in methods.options_of(m.name)}
-        for name in self.options:
-            if parts and name not in owned:
+        if parts:
+            for name in self._unowned:
                 problems.append(
                     f"--{name.replace('_', '-')} is not an option of --method {self.method}"
                 )
-        if parts and set(self.options) <= owned:
-            for m in parts:
-                problems += m.options.parse(self.options).problems()
-        need(self.fisher in FISHER_KINDS, "fisher", f"must be one of {', '.join(FISHER_KINDS)}")
+        if parts and not self._unowned:
+            for record in self.settings.values():
+                problems += record.problems()
+        need(self.fisher in CRITIC_FISHERS, "fisher", f"must be one of {', '.join(CRITIC_FISHERS)}")
         need(
             self.log_std in LOG_STD_RANGES,
             "log_std",
@@ -253,10 +261,15 @@ class TrainConfig:
         if problems:
             raise ValueError("invalid configuration:\n  " + "\n  ".join(problems))
 
+    def to_dict(self) -> dict[str, typing.Any]:
+        """Every setting as ``config.json`` holds them, ``out`` too: the shared fields and,
+        under ``options``, the method's settings by name."""
+        return {**{name: getattr(self, name) for name in field_names()}, "options": self.options}
+
     def portable(self) -> dict[str, typing.Any]:
         """The settings as a run records them: without ``out``, the machine's path of its
         directory, which the directory's own place gives (:func:`fgsf.rl.layout.out_of`)."""
-        data = dataclasses.asdict(self)
+        data = self.to_dict()
         del data["out"]
         if not data["options"]:
             del data["options"]  # a method without settings: as configs always read
@@ -315,7 +328,7 @@ def add_arguments(parser: argparse._ActionsContainer, *, skip: tuple[str, ...] =
     """
     hints = _hints()
     for f in dataclasses.fields(TrainConfig):
-        if f.name in skip or f.name == "options":
+        if f.name in skip or f.name == "settings":
             continue
         help_text = f"{f.metadata['help']} (default: {f.default})"
         if f.name == "method":  # the registry's methods, plugins included, as registered now
@@ -349,20 +362,20 @@ def from_arguments(args: argparse.Namespace, base: TrainConfig | None = None) ->
     """The config from parsed flags: the ones given override ``base`` (or the defaults)."""
     base = base or TrainConfig()
     given = {name: getattr(args, name) for name in field_names() if hasattr(args, name)}
-    merged = {**dataclasses.asdict(base), **given}
+    merged = {**base.to_dict(), **given}
     merged["options"] = {**base.options, **given_settings(args)}
     return TrainConfig(**merged)
 
 
 def field_names() -> tuple[str, ...]:
     """The settings every run has (a method's own aside)."""
-    return tuple(f.name for f in dataclasses.fields(TrainConfig) if f.name != "options")
+    return tuple(f.name for f in dataclasses.fields(TrainConfig) if f.name != "settings")
 
 
 def to_flags(cfg: TrainConfig) -> list[str]:
     """The ``fgsf train`` flags that recreate ``cfg`` exactly."""
     flags = []
-    settings = dataclasses.asdict(cfg)
+    settings = cfg.to_dict()
     for name, value in [*((k, settings[k]) for k in field_names()), *cfg.options.items()]:
         flag = "--" + name.replace("_", "-")
         if isinstance(value, bool):

@@ -180,10 +180,6 @@ class Run:
         """The run's name on a progress bar."""
         return f"{self.cfg.task} {self.cfg.method} seed{self.cfg.seed}"
 
-    @property
-    def diag_rng(self) -> np.random.Generator:
-        return self.diagnostics.rng
-
     # --- setup and checkpoints ------------------------------------------------------------
 
     def _start(self) -> None:

@@ -341,6 +341,19 @@ class Learner:
             for fits, m in zip(before, self.members, strict=True)
         ]
 
+    def _step(
+        self, network: str, loss: torch.Tensor, measure: bool, step_norms: bool
+    ) -> tuple[list[float], list[float], list[float]]:
+        """One optimiser step of every member's ``network`` on its summed ``loss``: each
+        member's Σ‖Δθ‖² (with ``step_norms``), and with ``measure`` the step's weight KL and
+        the gradient's norm (NaN otherwise)."""
+        net = self.critic if network == "critic" else self.actor
+        (grad,) = torch.autograd.grad(loss.sum(), [net.params])
+        fits = self._fits(network, measure)  # before the step
+        norm = self._grad_norms(grad, measure)
+        sq = net.step(grad, measure=step_norms)
+        return sq, self._kls(network, fits), norm
+
     # --- one update of every member -------------------------------------------------------
 
     def update(
@@ -393,11 +406,7 @@ class Learner:
             grads = critic_output_grads(q, y.unsqueeze(1), cfg.critic_fisher, target_eps)
             critic_layers = self._member_layers("critic", tape.grads([q], [grads]), want_critic)
             fisher_seconds += time.perf_counter() - t0
-        (grad,) = torch.autograd.grad(critic_loss.sum(), [critic.params])
-        fits = self._fits("critic", measure)
-        critic_norm = self._grad_norms(grad, measure)
-        critic_sq = critic.step(grad, measure=step_norms)
-        critic_kl = self._kls("critic", fits)
+        critic_sq, critic_kl, critic_norm = self._step("critic", critic_loss, measure, step_norms)
 
         tape = BatchTape() if any(want_actor) else None
         mean, log_std = self._actor(actor.params, batch.obs, tape)
@@ -412,11 +421,7 @@ class Learner:
             taped = tape.grads([score], [torch.ones_like(score)])
             actor_layers = self._member_layers("actor", taped, want_actor)
             fisher_seconds += time.perf_counter() - t0
-        (grad,) = torch.autograd.grad(actor_loss.sum(), [actor.params])
-        fits = self._fits("actor", measure)
-        actor_norm = self._grad_norms(grad, measure)
-        actor_sq = actor.step(grad, measure=step_norms)
-        actor_kl = self._kls("actor", fits)
+        actor_sq, actor_kl, actor_norm = self._step("actor", actor_loss, measure, step_norms)
 
         alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean(1)
         (grad,) = torch.autograd.grad(alpha_loss.sum(), [self.log_alpha])

@@ -11,11 +11,15 @@ from typing import Any
 __all__ = ["control_target", "default_options", "is_control", "top_level"]
 
 # Fields of a run's configuration that do not make it another arm.
-NOT_SETTINGS = {"seed", "out", "device", "torch_threads", "tensorboard", "options", "method"}
+NOT_SETTINGS = {"seed", "out", "device", "torch_threads", "tensorboard", "method"}
 
 
 def top_level(cfg: Any) -> dict[str, Any]:
-    return {k: v for k, v in vars(cfg).items() if k not in NOT_SETTINGS and not k.startswith("_")}
+    """The shared settings of a run's configuration that make it another arm (its method's
+    own aside)."""
+    from fgsf.rl.config import field_names
+
+    return {k: getattr(cfg, k) for k in field_names() if k not in NOT_SETTINGS}
 
 
 def default_options(method: str) -> dict[str, Any]:

@@ -48,6 +48,7 @@ from typing import TYPE_CHECKING, Any, Callable, TypeVar
 
 import numpy as np
 
+from fgsf.rl import methods
 from fgsf.rl.methods import colour_of, width_of
 from fgsf.study.controls import control_target, default_options, is_control, top_level
 from fgsf.study.intervals import MIN_BOOTSTRAP, seed_interval
@@ -914,30 +915,31 @@ def _plasticity_figure(
 # ---------------------------------------------------------------------------------------------
 # The dose figure
 
-# Each method's knob: its points at other values of these options make one line.
-KNOBS: dict[str, tuple[str, ...]] = {
-    "fgsf": ("lam",),
-    "gaussian": ("lam",),
-    "shrink-perturb": ("sp_alpha", "sp_perturb"),
-    "fisher-sp": ("sp_alpha", "sp_perturb"),
-    "redo": ("redo_tau",),
-}
-KNOB_NAMES = {"lam": "λ", "sp_alpha": "α", "sp_perturb": "p", "redo_tau": "τ"}
-# How a line's label names a setting where it is not the method's default (others: k=v).
-LINE_SETTINGS: dict[str, Callable[[object], str | None]] = {
-    "scrub_shrink": lambda on: "shrink" if on else None,
-    "sp_select": lambda select: None if select in (None, "fisher") else str(select),
-    "noise_match": lambda m: None if m in (None, "none") else f"matched to {m}",
-}
+
+def _method(name: str) -> methods.Method | None:
+    """The registered record of ``name``; None for a composition (``reset+fgsf``)."""
+    return methods.get(name) if name in methods.names() else None
+
+
+def _knobs(method: str) -> dict[str, str]:
+    """The method's dose knobs (:attr:`~fgsf.rl.methods.Method.knobs`): its points at other
+    values of these settings make one line; by setting, the symbol its labels use."""
+    record = _method(method)
+    return dict(record.knobs) if record else {}
+
+
+def _line_names(method: str) -> dict[str, Callable[[Any], str | None]]:
+    record = _method(method)
+    return dict(record.line_names) if record else {}
 
 
 def _line_of(g: Group, runs: list[RunRecord]) -> tuple[str, str]:
     """(method, line label) of a group's point in the dose figure: the method and the
-    settings of :data:`LINE_SETTINGS` it has (FGSF with the shrink; fisher-sp selecting
+    settings its record's ``line_names`` name (FGSF with the shrink; fisher-sp selecting
     otherwise, which is another control, not another dose; the Gaussian matched to FGSF).
     The figure adds any other setting that differs between the method's lines."""
-    options = runs[0].config.options
-    named = [LINE_SETTINGS[k](v) for k, v in options.items() if k in LINE_SETTINGS]
+    options, names = runs[0].config.options, _line_names(g.method)
+    named = [names[k](v) for k, v in options.items() if k in names]
     return g.method, ", ".join([g.method, *(n for n in named if n)])
 
 
@@ -948,7 +950,7 @@ def _arm_name(g: Group, variants: int) -> str:
 
 
 def _knob_text(method: str, options: dict[str, Any]) -> str:
-    return ", ".join(f"{KNOB_NAMES.get(k, k)}={options.get(k)}" for k in KNOBS.get(method, ()))
+    return ", ".join(f"{symbol}={options.get(k)}" for k, symbol in _knobs(method).items())
 
 
 @dataclass
@@ -978,9 +980,10 @@ class DoseItem:
 def _control_text(cfg: Any) -> str:
     """The settings that make a run of ``cfg`` a control (:func:`control_target`), as its
     line labels name them; empty for any other run."""
-    if control_target(cfg) is None:
+    record = _method(cfg.method)
+    if control_target(cfg) is None or record is None:
         return ""
-    named = (LINE_SETTINGS[k](cfg.options.get(k)) for k in ("sp_select", "noise_match"))
+    named = (record.line_names[k](cfg.options.get(k)) for k in record.controls)
     return ", ".join(t for t in named if t)
 
 
@@ -1005,7 +1008,7 @@ def _dose_items(
         x, applications = doses[g]
         cfg = runs[0].config
         summary = seed_interval([curve_area(r) for r in runs])
-        knob = KNOBS.get(g.method, ())
+        knob = tuple(_knobs(g.method))
         point = DosePoint(
             x,
             summary,
@@ -1039,7 +1042,8 @@ def _dose_items(
     # Settings beside the knob that differ between the task's lines (of one method, for its
     # options; where not the method's default) name them.
     def varying(settings: list[dict[str, Any]]) -> list[str]:
-        keys = sorted({k for s in settings for k in s} - set(LINE_SETTINGS))
+        named = {k for m in methods.names() for k in _line_names(m)}
+        keys = sorted({k for s in settings for k in s} - named)
         return [k for k in keys if len({str(s.get(k)) for s in settings}) > 1]
 
     parsed = {key: json.loads(key) for key in lines}
@@ -1058,7 +1062,7 @@ def _dose_items(
         if len(item.points) == 1:  # no line: the arm's own name says its knob
             item.label = _arm_name(item.group, variants)
             item.points[0].knob = ""
-    order = {m: i for i, m in enumerate(KNOBS)}
+    order = {m: i for i, m in enumerate(m for m in methods.names() if _knobs(m))}
     ordered = sorted(
         lines.values(), key=lambda i: (order.get(i.method, len(order)), -len(i.points), i.label)
     )
@@ -1174,7 +1178,7 @@ def _dose_plot(
         if items is None:
             continue
         references, arms = items
-        units = _units(arms, lambda a, b: is_control(a.config, b.config, KNOBS.get(b.method, ())))
+        units = _units(arms, lambda a, b: is_control(a.config, b.config, tuple(_knobs(b.method))))
         # A line over a knob takes a panel's room; a point (a control, a method acting once)
         # sits beside the lines it is read against.
         panels = _pack(units, MAX_ARMS - len(references), weight=lambda i: len(i.points) > 1)
@@ -1241,7 +1245,7 @@ def _dose_panel(
                        label=_with_seeds(f"{item.label} (band: {band})", item.seeds))  # fmt: skip
             continue
         pts = item.points
-        knobs = ", ".join(KNOB_NAMES.get(k, k) for k in KNOBS.get(item.method, ()))
+        knobs = ", ".join(_knobs(item.method).values())
         if item.kind == "once":
             name = f"{item.label} (acts once)"
         elif len(pts) > 1 and knobs:

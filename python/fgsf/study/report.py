@@ -56,7 +56,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -197,115 +197,110 @@ def _dimensions(tasks: list[str]) -> dict[str, dict[str, int]]:
     return out
 
 
-def build_report(root: Path, at: int | None = None, *, lost: bool = False) -> dict[str, Any]:
-    """Every number of the report, from the run directories under ``root``; with ``at``, of
-    every run as it stood at that step, and with ``lost`` also of the records the study kept
-    of runs whose checkpoints were left behind (:func:`fgsf.study.results.load_study_dir`)."""
-    records = load_study_dir(root, at, lost=lost)
-    groups = group_runs(records)
-    study_json = root / "study.json"
-    study = json.loads(study_json.read_text()) if study_json.exists() else {"name": root.name}
-    rows: list[dict[str, Any]] = []
-    for g, runs in groups.items():
-        phases = [segment_phases(r.metrics, r.config.learning_starts) for r in runs]
-        scrubs = [scrub_summary(r.metrics) for r in runs]
-        primacy = {}
-        for net in ("critic", "actor"):
-            segments = [p for run in phases for p in run[net]]
-            present = [p for p in segments if p["present"]]
-            primacy[net] = {
-                "present": len(present),
-                "of": len(segments),
-                "peak_step": _stats([as_float(p["peak_step"]) for p in present]),
-                "peak_trace": _stats([_peak_trace(r, net) for r in runs]),
-                "late_trace": _stats([_late_trace(r, net) for r in runs]),
+def _primacy_of(runs: list[RunRecord]) -> dict[str, Any]:
+    """Per network, the Tr(F) phases over the runs' segments (:func:`segment_phases`), the
+    peak and late traces; and the critic's peak over the actor's."""
+    phases = [segment_phases(r.metrics, r.config.learning_starts) for r in runs]
+    primacy = {}
+    for net in NETWORKS:
+        segments = [p for run in phases for p in run[net]]
+        present = [p for p in segments if p["present"]]
+        primacy[net] = {
+            "present": len(present),
+            "of": len(segments),
+            "peak_step": _stats([as_float(p["peak_step"]) for p in present]),
+            "peak_trace": _stats([_peak_trace(r, net) for r in runs]),
+            "late_trace": _stats([_late_trace(r, net) for r in runs]),
+        }
+    ratio = [_peak_trace(r, "critic") / _peak_trace(r, "actor") for r in runs]
+    return {"primacy": primacy, "peak_trace_ratio": _stats(ratio)}
+
+
+def _diagnostics_of(runs: list[RunRecord]) -> dict[str, Any]:
+    """Per network: update KL, dormant fractions, scrub diagnostics, plasticity, dose and
+    the weights' norms and moves."""
+    update_kls = {net: [update_kl(r, net) for r in runs] for net in NETWORKS}
+    scrubs = [scrub_summary(r.metrics) for r in runs]
+    return {
+        "update_kl": {
+            net: {
+                "median": _stats([median for median, _ in kls]),
+                "spikes": _stats([spikes for _, spikes in kls]),
             }
-        ratio = [_peak_trace(r, "critic") / _peak_trace(r, "actor") for r in runs]
-        update_kls = {net: [update_kl(r, net) for r in runs] for net in NETWORKS}
-        update_time = [
-            float(
-                r.metrics["time_update"][-1]
-                + r.metrics["time_fisher"][-1]
-                + r.metrics["time_scrub"][-1]
-            )
-            for r in runs
-        ]
-        rows.append(
-            {
-                "variant": g.variant,
-                "task": g.task,
-                "method": g.method,
-                "seeds": sorted(r.config.seed for r in runs),
-                "steps": int(max(r.config.steps for r in runs)),
-                "final_return": _stats([final_return(r) for r in runs]),
-                "final_return_normalised": _stats([final_return(r) / MAX_RETURN for r in runs]),
-                "final_return_interval": seed_interval([final_return(r) for r in runs]),
-                "curve_area_interval": seed_interval([curve_area(r) for r in runs]),
-                "steps_to_90": _stats([steps_to_fraction(r) for r in runs]),
-                "above_first": {str(r.config.seed): first_above_first(r) for r in runs},
-                "reset_drop": _stats([_mean(reset_drops(r)) for r in runs]),
-                "primacy": primacy,
-                "peak_trace_ratio": _stats(ratio),
-                "update_kl": {
-                    net: {
-                        "median": _stats([median for median, _ in kls]),
-                        "spikes": _stats([spikes for _, spikes in kls]),
-                    }
-                    for net, kls in update_kls.items()
-                },
-                "dormant": {
-                    net: {
-                        tau: {
-                            str(f): _stats(
-                                [_dormant_at(r, f"dormant_{net}{suffix}", f) for r in runs]
-                            )
-                            for f in FRACTIONS
-                        }
-                        for tau, suffix in TAUS.items()
-                    }
-                    for net in ("critic", "actor")
-                },
-                "scrub": {
-                    net: {
-                        k: _stats([s[net][k] for s in scrubs])
-                        for k in ("capped", "spread", "energy")
-                    }
-                    for net in ("critic", "actor")
-                },
-                "plasticity": {
-                    net: {
-                        k: _stats([last_value(r, f"{k}_{net}") for r in runs]) for k in PLASTICITY
-                    }
-                    for net in NETWORKS
-                },
-                "dose": {
-                    net: {
-                        "per_application": _stats([dose_per_application(r, net)[0] for r in runs]),
-                        "applications": _stats(
-                            [float(dose_per_application(r, net)[1]) for r in runs]
-                        ),
-                    }
-                    for net in NETWORKS
-                },
-                "weights": {
-                    net: {
-                        "norm_sq": [last_value(r, f"weight_norm_{net}") ** 2 for r in runs],
-                        "moved": [moved_energy(r, net) for r in runs],
-                    }
-                    for net in NETWORKS
-                },
-                "time_total": _stats([float(r.metrics["time_total"][-1]) for r in runs]),
-                "time_update": _stats(update_time),
-                "time_fisher_scrub": _stats(
-                    [
-                        float(r.metrics["time_fisher"][-1] + r.metrics["time_scrub"][-1])
-                        for r in runs
-                    ]
-                ),
+            for net, kls in update_kls.items()
+        },
+        "dormant": {
+            net: {
+                tau: {
+                    str(f): _stats([_dormant_at(r, f"dormant_{net}{suffix}", f) for r in runs])
+                    for f in FRACTIONS
+                }
+                for tau, suffix in TAUS.items()
             }
-        )
-    _sac_level(groups, rows)
-    _kept(groups, rows, _reading(study)[0])
+            for net in NETWORKS
+        },
+        "scrub": {
+            net: {k: _stats([s[net][k] for s in scrubs]) for k in ("capped", "spread", "energy")}
+            for net in NETWORKS
+        },
+        "plasticity": {
+            net: {k: _stats([last_value(r, f"{k}_{net}") for r in runs]) for k in PLASTICITY}
+            for net in NETWORKS
+        },
+        "dose": {
+            net: {
+                "per_application": _stats([dose_per_application(r, net)[0] for r in runs]),
+                "applications": _stats([float(dose_per_application(r, net)[1]) for r in runs]),
+            }
+            for net in NETWORKS
+        },
+        "weights": {
+            net: {
+                "norm_sq": [last_value(r, f"weight_norm_{net}") ** 2 for r in runs],
+                "moved": [moved_energy(r, net) for r in runs],
+            }
+            for net in NETWORKS
+        },
+    }
+
+
+def _times_of(runs: list[RunRecord]) -> dict[str, Any]:
+    """The loop's wall time, the update time (SAC's updates, the Fisher and the scrub) and the
+    Fisher and scrub's part, at each run's last row."""
+
+    def last(r: RunRecord, *columns: str) -> float:
+        return float(sum(r.metrics[c][-1] for c in columns))
+
+    return {
+        "time_total": _stats([last(r, "time_total") for r in runs]),
+        "time_update": _stats([last(r, "time_update", "time_fisher", "time_scrub") for r in runs]),
+        "time_fisher_scrub": _stats([last(r, "time_fisher", "time_scrub") for r in runs]),
+    }
+
+
+def _group_row(g: Group, runs: list[RunRecord]) -> dict[str, Any]:
+    """Every number of one group of runs (an arm on a task) but those read against others."""
+    return {
+        "variant": g.variant,
+        "task": g.task,
+        "method": g.method,
+        "seeds": sorted(r.config.seed for r in runs),
+        "steps": int(max(r.config.steps for r in runs)),
+        "final_return": _stats([final_return(r) for r in runs]),
+        "final_return_normalised": _stats([final_return(r) / MAX_RETURN for r in runs]),
+        "final_return_interval": seed_interval([final_return(r) for r in runs]),
+        "curve_area_interval": seed_interval([curve_area(r) for r in runs]),
+        "steps_to_90": _stats([steps_to_fraction(r) for r in runs]),
+        "above_first": {str(r.config.seed): first_above_first(r) for r in runs},
+        "reset_drop": _stats([_mean(reset_drops(r)) for r in runs]),
+        **_primacy_of(runs),
+        **_diagnostics_of(runs),
+        **_times_of(runs),
+    }
+
+
+def _ratios_to_sac(rows: list[dict[str, Any]]) -> None:
+    """Each row's loop and update time over SAC's of its variant and task."""
     for measure, ratio_name in (
         ("time_total", "time_vs_sac"),
         ("time_update", "update_time_vs_sac"),
@@ -314,6 +309,20 @@ def build_report(root: Path, at: int | None = None, *, lost: bool = False) -> di
         for r in rows:
             base = sac.get((r["variant"], r["task"]), math.nan)
             r[ratio_name] = r[measure]["mean"] / base if base else math.nan
+
+
+def build_report(root: Path, at: int | None = None, *, lost: bool = False) -> dict[str, Any]:
+    """Every number of the report, from the run directories under ``root``; with ``at``, of
+    every run as it stood at that step, and with ``lost`` also of the records the study kept
+    of runs whose checkpoints were left behind (:func:`fgsf.study.results.load_study_dir`)."""
+    records = load_study_dir(root, at, lost=lost)
+    groups = group_runs(records)
+    study_json = root / "study.json"
+    study = json.loads(study_json.read_text()) if study_json.exists() else {"name": root.name}
+    rows = [_group_row(g, runs) for g, runs in groups.items()]
+    _sac_level(groups, rows)
+    _kept(groups, rows, _reading(study)[0])
+    _ratios_to_sac(rows)
     tasks = sorted({g.task for g in groups} | {r.config.task for r in records})
     report = {
         "study": study,
@@ -594,25 +603,25 @@ def comparison_table(comparisons: list[dict[str, Any]]) -> list[str]:
     )
 
 
-def render(report: dict[str, Any]) -> str:
-    study, rows = report["study"], report["groups"]
-    variants = sorted({r["variant"] for r in rows})
-    several = len(variants) > 1
-    lead = (["variant"] if several else []) + ["task", "method", "seeds"]
+class _Lead:
+    """The columns every table of the report starts with: the variant (where the study has
+    several), the task, the method and the seeds."""
 
-    def key(r: dict[str, Any]) -> list[str]:
-        return ([r["variant"]] if several else []) + [r["task"], r["method"], str(len(r["seeds"]))]
+    def __init__(self, rows: list[dict[str, Any]]) -> None:
+        self.several = len({r["variant"] for r in rows}) > 1
+        self.header = (["variant"] if self.several else []) + ["task", "method", "seeds"]
 
-    means: dict[tuple[str, str], list[float]] = {}
-    for r in rows:
-        means.setdefault((r["variant"], r["task"]), []).append(r["final_return"]["mean"])
+    def __call__(self, r: dict[str, Any]) -> list[str]:
+        head = [r["variant"]] if self.several else []
+        return head + [r["task"], r["method"], str(len(r["seeds"]))]
 
-    def final(r: dict[str, Any]) -> str:
-        others = sorted(means[(r["variant"], r["task"])], reverse=True)
-        unique_best = len(others) > 1 and r["final_return"]["mean"] == others[0] > others[1]
-        return f"**{_pm(r['final_return'])}**" if unique_best else _pm(r["final_return"])
 
-    at = report.get("at")
+Section = Callable[[dict[str, Any], _Lead], list[str]]
+
+
+def _preamble(report: dict[str, Any], lead: _Lead) -> list[str]:
+    """The title, what the runs are, and the caveats of how they were made."""
+    study, rows, at = report["study"], report["groups"], report.get("at")
     title = f"# Study `{study.get('name', '?')}`: {', '.join(report['tasks'])}"
     out = [title + (f", read at step {at:,}" if at else ""), ""]
     if study.get("description"):
@@ -637,7 +646,23 @@ def render(report: dict[str, Any]) -> str:
             + ".",
             "",
         ]
-    made = report.get("provenance")
+    out += _provenance_warnings(report.get("provenance"))
+    fewest_seeds = min((len(r["seeds"]) for r in rows), default=0)
+    fewest_steps = min((r["steps"] for r in rows), default=0)
+    if rows and (fewest_seeds < 5 or fewest_steps < 100_000):
+        out += [
+            f"**Caveat:** as few as {fewest_seeds} seeds and {fewest_steps:,} steps per run "
+            "(the thesis: 5 seeds, 10⁶ steps). Differences smaller than the seed-to-seed "
+            "spread below say nothing, and without priming the primacy bias builds up over "
+            "hundreds of thousands of steps.",
+            "",
+        ]
+    return out
+
+
+def _provenance_warnings(made: dict[str, Any] | None) -> list[str]:
+    """Where the runs were made by more than one version, or by uncommitted code."""
+    out: list[str] = []
     if made and made["mixed"]:
         words = [f"more than one {PROVENANCE_WORDS[k]}" for k in made["mixed"] if k != "unrecorded"]
         if made["unrecorded"]:
@@ -657,17 +682,21 @@ def render(report: dict[str, Any]) -> str:
             "which the commit they record does not give back (see Provenance below).",
             "",
         ]
-    fewest_seeds = min((len(r["seeds"]) for r in rows), default=0)
-    fewest_steps = min((r["steps"] for r in rows), default=0)
-    if rows and (fewest_seeds < 5 or fewest_steps < 100_000):
-        out += [
-            f"**Caveat:** as few as {fewest_seeds} seeds and {fewest_steps:,} steps per run "
-            "(the thesis: 5 seeds, 10⁶ steps). Differences smaller than the seed-to-seed "
-            "spread below say nothing, and without priming the primacy bias builds up over "
-            "hundreds of thousands of steps.",
-            "",
-        ]
-    out += [
+    return out
+
+
+def _final_return(report: dict[str, Any], lead: _Lead) -> list[str]:
+    rows = report["groups"]
+    means: dict[tuple[str, str], list[float]] = {}
+    for r in rows:
+        means.setdefault((r["variant"], r["task"]), []).append(r["final_return"]["mean"])
+
+    def final(r: dict[str, Any]) -> str:
+        others = sorted(means[(r["variant"], r["task"])], reverse=True)
+        unique_best = len(others) > 1 and r["final_return"]["mean"] == others[0] > others[1]
+        return f"**{_pm(r['final_return'])}**" if unique_best else _pm(r["final_return"])
+
+    out = [
         "## Final return",
         "",
         "Last evaluation of each run (mean return over its evaluation episodes); mean ± sample "
@@ -675,11 +704,14 @@ def render(report: dict[str, Any]) -> str:
         "of 1000 (Fig. 5.1). Bold: the best mean on the task.",
         "",
     ]
-    out += _table(
-        [*lead, "final return", "normalised"],
-        [key(r) + [final(r), _pm(r["final_return_normalised"], 3, spread=False)] for r in rows],
+    return out + _table(
+        [*lead.header, "final return", "normalised"],
+        [lead(r) + [final(r), _pm(r["final_return_normalised"], 3, spread=False)] for r in rows],
     )
-    out += [
+
+
+def _intervals(report: dict[str, Any], lead: _Lead) -> list[str]:
+    out = [
         "## Intervals over seeds",
         "",
         "The final return and the area under the learning curve (the mean evaluation return "
@@ -691,36 +723,43 @@ def render(report: dict[str, Any]) -> str:
         "Comparisons below, not from these.",
         "",
     ]
-    out += _table(
-        [*lead, "final return", "curve area", "interval"],
+    return out + _table(
+        [*lead.header, "final return", "curve area", "interval"],
         [
-            key(r)
+            lead(r)
             + [_interval(r["final_return_interval"]), _interval(r["curve_area_interval"])]
             + [
                 "IQM [95% CI]"
                 if r["final_return_interval"]["interval"] == "bootstrap"
                 else "mean [range]"
             ]  # fmt: skip
-            for r in rows
+            for r in report["groups"]
         ],
     )
-    if report["comparisons"]:
-        out += [
-            "## Comparisons",
-            "",
-            "Each arm against its reference on the same task: the difference of means, the "
-            "one-sided p of an exact permutation test over the seeds (in the direction of the "
-            "difference), the smallest p those seeds allow, the probability of improvement "
-            "P(arm > reference) over pairs of runs (with its 95% bootstrap interval from "
-            f"{MIN_BOOTSTRAP} seeds an arm; below, the point value and its seeds), and the "
-            f"verdict by one rule (fgsf.study.intervals): *differs* only where p ≤ {ALPHA}; "
-            "*cannot be told* otherwise; *cannot be told at this scale* where the reference's "
-            "final return is below its first evaluation (unless it is primed, which puts it "
-            "there by design); a claim's own difference is tested where the study names one.",
-            "",
-        ]
-        out += comparison_table(report["comparisons"])
-    out += [
+
+
+def _comparisons(report: dict[str, Any], lead: _Lead) -> list[str]:
+    if not report["comparisons"]:
+        return []
+    out = [
+        "## Comparisons",
+        "",
+        "Each arm against its reference on the same task: the difference of means, the "
+        "one-sided p of an exact permutation test over the seeds (in the direction of the "
+        "difference), the smallest p those seeds allow, the probability of improvement "
+        "P(arm > reference) over pairs of runs (with its 95% bootstrap interval from "
+        f"{MIN_BOOTSTRAP} seeds an arm; below, the point value and its seeds), and the "
+        f"verdict by one rule (fgsf.study.intervals): *differs* only where p ≤ {ALPHA}; "
+        "*cannot be told* otherwise; *cannot be told at this scale* where the reference's "
+        "final return is below its first evaluation (unless it is primed, which puts it "
+        "there by design); a claim's own difference is tested where the study names one.",
+        "",
+    ]
+    return out + comparison_table(report["comparisons"])
+
+
+def _steps_to(report: dict[str, Any], lead: _Lead) -> list[str]:
+    out = [
         "## Steps to 90% of final return, and to SAC's level",
         "",
         "First evaluation step at which a run reached 90% of its own final return; mean ± std "
@@ -732,26 +771,34 @@ def render(report: dict[str, Any]) -> str:
         "where the untrained policy stands).",
         "",
     ]
-    out += _table(
-        [*lead, "steps to 90% of final", "steps to SAC's level", "above its first, by seed"],
+    return out + _table(
+        [*lead.header, "steps to 90% of final", "steps to SAC's level", "above its first, by seed"],
         [
-            key(r)
+            lead(r)
             + [_steps(r["steps_to_90"]), _reached(r["sac_level"]), _by_seed(r["above_first"])]
-            for r in rows
+            for r in report["groups"]
         ],
     )
-    dropped = [r for r in rows if r["reset_drop"]["n"]]
-    if dropped:
-        out += [
-            "## Drops at resets",
-            "",
-            "Per run, the mean over its resets after learning starts of the evaluation return at "
-            "the reset minus the first evaluation after it (§5.1.1's drops); mean ± std over "
-            "seeds, (min–max).",
-            "",
-        ]
-        out += _table([*lead, "drop"], [key(r) + [_pm(r["reset_drop"])] for r in dropped])
-    out += [
+
+
+def _reset_drops(report: dict[str, Any], lead: _Lead) -> list[str]:
+    dropped = [r for r in report["groups"] if r["reset_drop"]["n"]]
+    if not dropped:
+        return []
+    out = [
+        "## Drops at resets",
+        "",
+        "Per run, the mean over its resets after learning starts of the evaluation return at "
+        "the reset minus the first evaluation after it (§5.1.1's drops); mean ± std over "
+        "seeds, (min–max).",
+        "",
+    ]
+    return out + _table([*lead.header, "drop"], [lead(r) + [_pm(r["reset_drop"])] for r in dropped])
+
+
+def _primacy(report: dict[str, Any], lead: _Lead) -> list[str]:
+    rows = report["groups"]
+    out = [
         "## Primacy-bias characterisation",
         "",
         "Savitzky–Golay analysis of log10 Tr(F) (fgsf.rl.metrics.phase_analysis) on the rows after "
@@ -763,9 +810,9 @@ def render(report: dict[str, Any]) -> str:
         "",
     ]
     out += _table(
-        [*lead, "network", "present", "peak step", "peak Tr(F)", "late Tr(F)"],
+        [*lead.header, "network", "present", "peak step", "peak Tr(F)", "late Tr(F)"],
         [
-            key(r)
+            lead(r)
             + [net, f"{p['present']}/{p['of']}", _steps(p["peak_step"])]
             + [_sci(p["peak_trace"]), _sci(p["late_trace"])]
             for r in rows
@@ -777,10 +824,13 @@ def render(report: dict[str, Any]) -> str:
         "the larger), mean ± std:",
         "",
     ]
-    out += _table(
-        [*lead, "critic / actor"], [key(r) + [_pm(r["peak_trace_ratio"], 2)] for r in rows]
+    return out + _table(
+        [*lead.header, "critic / actor"], [lead(r) + [_pm(r["peak_trace_ratio"], 2)] for r in rows]
     )
-    out += [
+
+
+def _update_kl(report: dict[str, Any], lead: _Lead) -> list[str]:
+    out = [
         "## Update KL",
         "",
         "KL between Gaussian fits of each layer's weights just before and just after an "
@@ -790,25 +840,28 @@ def render(report: dict[str, Any]) -> str:
         "over seeds.",
         "",
     ]
-    out += _table(
-        [*lead, "network", "median", "p95 / median"],
+    return out + _table(
+        [*lead.header, "network", "median", "p95 / median"],
         [
-            key(r) + [net, _sci(kl["median"]), _pm(kl["spikes"], 2, spread=False)]
-            for r in rows
+            lead(r) + [net, _sci(kl["median"]), _pm(kl["spikes"], 2, spread=False)]
+            for r in report["groups"]
             for net, kl in r["update_kl"].items()
         ],
     )
-    out += [
+
+
+def _dormant(report: dict[str, Any], lead: _Lead) -> list[str]:
+    out = [
         "## Dormant neurons",
         "",
         "τ-dormant fraction of the hidden neurons (Sokar et al. 2023) at the last row at or "
         "before each fraction of the run, in %, mean ± std over seeds.",
         "",
     ]
-    out += _table(
-        [*lead, "network", "τ", *(f"{f:.0%} of the run" for f in FRACTIONS)],
+    return out + _table(
+        [*lead.header, "network", "τ", *(f"{f:.0%} of the run" for f in FRACTIONS)],
         [
-            key(r)
+            lead(r)
             + [
                 net,
                 tau,
@@ -817,118 +870,152 @@ def render(report: dict[str, Any]) -> str:
                     for f in FRACTIONS
                 ),
             ]
-            for r in rows
+            for r in report["groups"]
             for net in ("critic", "actor")
             for tau in TAUS
         ],
     )
-    measured = [r for r in rows if r["plasticity"]["critic"]["erank"]["n"]]
-    if measured:
-        out += [
-            "## Plasticity",
-            "",
-            "At the run's last metrics row, per network: the effective rank (Roy & Vetterli) "
-            "and stable rank of the last hidden layer's features on the probe, the weight norm, "
-            "the distance from the weights last built (at the start or by a reset), and the "
-            "norm of the loss gradient at the row's update; mean ± std over seeds.",
-            "",
-        ]
-        out += _table(
-            [*lead, "network", *PLASTICITY.values()],
-            [
-                key(r) + [net, *(_sci(r["plasticity"][net][k]) for k in PLASTICITY)]
-                for r in measured
-                for net in NETWORKS
-            ],
-        )
-    dosed = [r for r in rows if any(r["dose"][net]["per_application"]["n"] for net in NETWORKS)]
-    if dosed:
-        out += [
-            "## Dose",
-            "",
-            "How far the method moved the weights (fgsf.rl.dose): per network, each run's mean "
-            "of Σ‖Δθ‖² / ‖θ‖² over its applications (scrubs, shrinks, recyclings, resets), and "
-            "their number; mean ± std over seeds, beside the curve area (as in Intervals).",
-            "",
-        ]
-        out += _table(
-            [*lead, "critic dose", "actor dose", "applications", "curve area"],
-            [
-                key(r)
-                + [
-                    _sci(r["dose"]["critic"]["per_application"]),
-                    _sci(r["dose"]["actor"]["per_application"]),
-                    f"{r['dose']['critic']['applications']['mean']:.0f}",
-                    _interval(r["curve_area_interval"]),
-                ]
-                for r in dosed
-            ],
-        )
-    out += [
+
+
+def _plasticity(report: dict[str, Any], lead: _Lead) -> list[str]:
+    measured = [r for r in report["groups"] if r["plasticity"]["critic"]["erank"]["n"]]
+    if not measured:
+        return []
+    out = [
+        "## Plasticity",
+        "",
+        "At the run's last metrics row, per network: the effective rank (Roy & Vetterli) "
+        "and stable rank of the last hidden layer's features on the probe, the weight norm, "
+        "the distance from the weights last built (at the start or by a reset), and the "
+        "norm of the loss gradient at the row's update; mean ± std over seeds.",
+        "",
+    ]
+    return out + _table(
+        [*lead.header, "network", *PLASTICITY.values()],
+        [
+            lead(r) + [net, *(_sci(r["plasticity"][net][k]) for k in PLASTICITY)]
+            for r in measured
+            for net in NETWORKS
+        ],
+    )
+
+
+def _dose(report: dict[str, Any], lead: _Lead) -> list[str]:
+    dosed = [
+        r
+        for r in report["groups"]
+        if any(r["dose"][net]["per_application"]["n"] for net in NETWORKS)
+    ]
+    if not dosed:
+        return []
+    out = [
+        "## Dose",
+        "",
+        "How far the method moved the weights (fgsf.rl.dose): per network, each run's mean "
+        "of Σ‖Δθ‖² / ‖θ‖² over its applications (scrubs, shrinks, recyclings, resets), and "
+        "their number; mean ± std over seeds, beside the curve area (as in Intervals).",
+        "",
+    ]
+    return out + _table(
+        [*lead.header, "critic dose", "actor dose", "applications", "curve area"],
+        [
+            lead(r)
+            + [
+                _sci(r["dose"]["critic"]["per_application"]),
+                _sci(r["dose"]["actor"]["per_application"]),
+                f"{r['dose']['critic']['applications']['mean']:.0f}",
+                _interval(r["curve_area_interval"]),
+            ]
+            for r in dosed
+        ],
+    )
+
+
+def _tasks(report: dict[str, Any], lead: _Lead) -> list[str]:
+    out = [
         "## Tasks",
         "",
         "Observation and action dimensions (thesis Table 4.1), from dm-control.",
         "",
     ]
-    out += _table(
+    return out + _table(
         ["task", "observation", "action"],
         [[t, str(d["obs_dim"]), str(d["act_dim"])] for t, d in report["dimensions"].items()],
     )
-    noisy = [r for r in rows if any(r["scrub"][net]["capped"]["n"] for net in ("critic", "actor"))]
-    if noisy:
-        out += [
-            "## Scrub diagnostics",
-            "",
-            "Over the metrics rows after learning starts, per network: the fraction of weights "
-            "whose noise std is the largest the law allows (the cap or the floor; 1 for "
-            "isotropic noise, whose one std is its bound), the p90/p10 spread of the per-weight "
-            "std (1: isotropic), and the noise energy Σ‖noise‖² over the optimiser's Σ‖Δθ‖²; "
-            "mean ± std over seeds.",
-            "",
-        ]
-        out += _table(
-            [*lead, "network", "at bound", "std p90/p10", "energy / steps"],
-            [
-                key(r)
-                + [
-                    net,
-                    _pm(r["scrub"][net]["capped"], 3, spread=False),
-                    _pm(r["scrub"][net]["spread"], 2, spread=False),
-                    _pm(r["scrub"][net]["energy"], 1, spread=False),
-                ]
-                for r in noisy
-                for net in ("critic", "actor")
-                if r["scrub"][net]["capped"]["n"]
-            ],
-        )
-        out += [
-            "## The noise the weights keep",
-            "",
-            "Noise that training does not undo stays in the weights: per network, ‖θ‖ at the "
-            "last row (mean ± std over seeds) beside the reference's mean, the squared distance "
-            "the method's scrubs moved the weights in all (Σ‖Δθ‖², from each row's doses and "
-            "‖θ‖), and the share of it still in ‖θ‖², (‖θ‖² − the reference's mean ‖θ‖²) / "
-            "Σ‖Δθ‖² per run: about 1 where none of the noise was undone, 0 where all of it "
-            "was (mean ± std, and min–max).",
-            "",
-        ]
-        out += _table(
-            [*lead, "network", "‖θ‖", "reference's ‖θ‖", "Σ‖Δθ‖²", "kept"],
-            [
-                key(r)
-                + [
-                    net,
-                    _pm(r["weights"][net]["norm"], 1, spread=False),
-                    _ratio(r["weights"][net]["reference_norm"], 1),
-                    _sci(r["weights"][net]["moved"]),
-                    _pm(r["weights"][net]["kept"], 2),
-                ]
-                for r in noisy
-                for net in ("critic", "actor")
-                if r["weights"][net]["moved"]["n"]
-            ],
-        )
-    out += [
+
+
+def _noisy(report: dict[str, Any]) -> list[dict[str, Any]]:
+    """The groups whose method adds noise (its scrub diagnostics recorded)."""
+    return [r for r in report["groups"] if any(r["scrub"][net]["capped"]["n"] for net in NETWORKS)]
+
+
+def _scrub(report: dict[str, Any], lead: _Lead) -> list[str]:
+    noisy = _noisy(report)
+    if not noisy:
+        return []
+    out = [
+        "## Scrub diagnostics",
+        "",
+        "Over the metrics rows after learning starts, per network: the fraction of weights "
+        "whose noise std is the largest the law allows (the cap or the floor; 1 for "
+        "isotropic noise, whose one std is its bound), the p90/p10 spread of the per-weight "
+        "std (1: isotropic), and the noise energy Σ‖noise‖² over the optimiser's Σ‖Δθ‖²; "
+        "mean ± std over seeds.",
+        "",
+    ]
+    return out + _table(
+        [*lead.header, "network", "at bound", "std p90/p10", "energy / steps"],
+        [
+            lead(r)
+            + [
+                net,
+                _pm(r["scrub"][net]["capped"], 3, spread=False),
+                _pm(r["scrub"][net]["spread"], 2, spread=False),
+                _pm(r["scrub"][net]["energy"], 1, spread=False),
+            ]
+            for r in noisy
+            for net in ("critic", "actor")
+            if r["scrub"][net]["capped"]["n"]
+        ],
+    )
+
+
+def _noise_kept(report: dict[str, Any], lead: _Lead) -> list[str]:
+    noisy = _noisy(report)
+    if not noisy:
+        return []
+    out = [
+        "## The noise the weights keep",
+        "",
+        "Noise that training does not undo stays in the weights: per network, ‖θ‖ at the "
+        "last row (mean ± std over seeds) beside the reference's mean, the squared distance "
+        "the method's scrubs moved the weights in all (Σ‖Δθ‖², from each row's doses and "
+        "‖θ‖), and the share of it still in ‖θ‖², (‖θ‖² − the reference's mean ‖θ‖²) / "
+        "Σ‖Δθ‖² per run: about 1 where none of the noise was undone, 0 where all of it "
+        "was (mean ± std, and min–max).",
+        "",
+    ]
+    return out + _table(
+        [*lead.header, "network", "‖θ‖", "reference's ‖θ‖", "Σ‖Δθ‖²", "kept"],
+        [
+            lead(r)
+            + [
+                net,
+                _pm(r["weights"][net]["norm"], 1, spread=False),
+                _ratio(r["weights"][net]["reference_norm"], 1),
+                _sci(r["weights"][net]["moved"]),
+                _pm(r["weights"][net]["kept"], 2),
+            ]
+            for r in noisy
+            for net in ("critic", "actor")
+            if r["weights"][net]["moved"]["n"]
+        ],
+    )
+
+
+def _time(report: dict[str, Any], lead: _Lead) -> list[str]:
+    rows = report["groups"]
+    out = [
         "## Time overhead",
         "",
         "The cumulative update time (SAC updates, the Fisher and the scrub: the thesis's "
@@ -938,9 +1025,9 @@ def render(report: dict[str, Any]) -> str:
         "",
     ]
     out += _table(
-        [*lead, "update time (s)", "× SAC", "loop time (s)", "× SAC", "Fisher + scrub (s)"],
+        [*lead.header, "update time (s)", "× SAC", "loop time (s)", "× SAC", "Fisher + scrub (s)"],
         [
-            key(r)
+            lead(r)
             + [
                 _pm(r["time_update"], 0, spread=False),
                 _ratio(r["update_time_vs_sac"]),
@@ -956,8 +1043,8 @@ def render(report: dict[str, Any]) -> str:
         for measure in ("update_time_vs_sac", "time_vs_sac"):
             if math.isfinite(r[measure]):
                 per_method.setdefault(r["method"], {}).setdefault(measure, []).append(r[measure])
-    out += ["Per method, over tasks" + (" and variants" if several else "") + ":", ""]
-    out += _table(
+    out += ["Per method, over tasks" + (" and variants" if lead.several else "") + ":", ""]
+    return out + _table(
         ["method", "update time × SAC (mean, range)", "loop time × SAC (mean, range)"],
         [
             [
@@ -970,28 +1057,64 @@ def render(report: dict[str, Any]) -> str:
             for m, v in per_method.items()
         ],
     )
-    if made:
-        out += ["## Provenance", "", "What made the runs (`provenance.json` in each):", ""]
-        out += _table(
-            ["", "runs"],
-            [
-                [f"{PROVENANCE_WORDS[kind]}: {value}", str(n)]
-                for kind in PROVENANCE_WORDS
-                for value, n in made[kind].items()
-            ]
-            + (
-                [[f"no provenance recorded: {', '.join(none)}", str(len(none))]]
-                if (none := made["unrecorded"])
-                else []
-            ),
-        )
-    if report["in_progress"]:
-        out += ["## In progress", ""]
-        out += _table(
-            ["run", "logged step", "steps"],
-            [[p["run"], f"{p['step']:,}", f"{p['steps']:,}"] for p in report["in_progress"]],
-        )
-    return "\n".join(out)
+
+
+def _provenance_table(report: dict[str, Any], lead: _Lead) -> list[str]:
+    made = report.get("provenance")
+    if not made:
+        return []
+    out = ["## Provenance", "", "What made the runs (`provenance.json` in each):", ""]
+    return out + _table(
+        ["", "runs"],
+        [
+            [f"{PROVENANCE_WORDS[kind]}: {value}", str(n)]
+            for kind in PROVENANCE_WORDS
+            for value, n in made[kind].items()
+        ]
+        + (
+            [[f"no provenance recorded: {', '.join(none)}", str(len(none))]]
+            if (none := made["unrecorded"])
+            else []
+        ),
+    )
+
+
+def _in_progress(report: dict[str, Any], lead: _Lead) -> list[str]:
+    if not report["in_progress"]:
+        return []
+    return ["## In progress", ""] + _table(
+        ["run", "logged step", "steps"],
+        [[p["run"], f"{p['step']:,}", f"{p['steps']:,}"] for p in report["in_progress"]],
+    )
+
+
+# The report's sections, in order: each renders its lines from the report (none where it has
+# nothing to show).
+SECTIONS: tuple[Section, ...] = (
+    _preamble,
+    _final_return,
+    _intervals,
+    _comparisons,
+    _steps_to,
+    _reset_drops,
+    _primacy,
+    _update_kl,
+    _dormant,
+    _plasticity,
+    _dose,
+    _tasks,
+    _scrub,
+    _noise_kept,
+    _time,
+    _provenance_table,
+    _in_progress,
+)
+
+
+def render(report: dict[str, Any]) -> str:
+    """``report.md``: each of :data:`SECTIONS` in turn."""
+    lead = _Lead(report["groups"])
+    return "\n".join(line for section in SECTIONS for line in section(report, lead))
 
 
 def write_report(root: Path, at: int | None = None, *, lost: bool = False) -> Path:

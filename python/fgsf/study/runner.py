@@ -245,7 +245,7 @@ def _ensemble_command(job: Pack, root: Path, log: Path) -> list[str]:
             clear(run, root)
     listing = log.with_suffix(".members.json")
     # Whole configs, ``out`` too: a run's config.json leaves it out, a listing says where to train.
-    configs = [dataclasses.asdict(_relative(r.config, root)) for r in members]
+    configs = [_relative(r.config, root).to_dict() for r in members]
     listing.write_text(json.dumps(configs, indent=1))
     where = os.path.relpath(listing, root)
     return [sys.executable, "-m", "fgsf.cli", "ensemble", "--members", where]
@@ -442,6 +442,109 @@ def _sigterm_as_interrupt(_signum: int, _frame: object) -> None:
     raise KeyboardInterrupt
 
 
+class _Schedule:
+    """The jobs of a study as it runs: queued, running, done and failed, counted in runs (a
+    pack of K members counts K), with the step bar that shows them."""
+
+    def __init__(
+        self,
+        runs: list[Job],
+        root: Path,
+        backend: Backend,
+        retries: int,
+        progress: bool | None,
+        say: Callable[[str], None],
+    ) -> None:
+        from tqdm import tqdm
+
+        states = {r.name: inspect(r) for r in runs}  # every conflict is reported before any start
+        self.root, self.backend, self.retries, self.say = root, backend, retries, say
+        self.todo = collections.deque(r for r in runs if states[r.name].status != "done")
+        self.size = {r.name: len(runs_of(r)) for r in runs}
+        self.count = sum(self.size.values())
+        queued = sum(self.size[r.name] for r in self.todo)
+        self.tally = Tally(done=self.count - queued, queued=queued)
+        self.baseline = {
+            r.name: self.size[r.name]
+            * (r.config.steps if states[r.name].status == "done" else states[r.name].step)
+            for r in runs
+        }
+        self.attempts: collections.Counter[str] = collections.Counter()
+        self.running: dict[Any, Job] = {}
+        self.failed: dict[str, Outcome] = {}
+        self.bar = tqdm(
+            total=sum(r.config.steps * self.size[r.name] for r in runs),
+            initial=sum(self.baseline.values()),
+            unit="step",
+            dynamic_ncols=True,
+            disable=None if progress is None else not progress,
+            desc="study",
+        )
+
+    def clear_lost(self) -> None:
+        """Moves the record of each new run that logged steps but holds no checkpoint (another
+        machine's) to ``lost/``, saying so: it starts again from step 0."""
+        for member in (r for job in self.todo for r in runs_of(job) if inspect(r).status == "new"):
+            logged = latest_step(member)
+            moved = clear(member, self.root)
+            if moved is not None:
+                self.say(
+                    f"lost    {member.name}: logged {logged:,} steps but holds no checkpoint "
+                    f"(another machine's?); its record moved to "
+                    f"{os.path.relpath(moved, self.root)}, starting again from step 0"
+                )
+
+    def done(self) -> str:
+        return f"{self.tally.done}/{self.count} runs done"
+
+    def show(self) -> None:
+        now = dict(self.baseline)
+        for run in self.running.values():
+            now[run.name] = max(now[run.name], self.size[run.name] * latest_step(run))
+        self.bar.update(sum(now.values()) - self.bar.n)
+        t = self.tally
+        self.bar.set_postfix_str(
+            f"runs {t.done}/{self.count} done, {t.running} running, "
+            f"{t.failed} failed, {t.queued} queued"
+        )
+
+    def submit(self) -> None:
+        """Queued jobs into the backend's free slots."""
+        while self.todo and len(self.running) < self.backend.slots:
+            run = self.todo.popleft()
+            self.attempts[run.name] += 1
+            self.running[self.backend.submit(run, self.root)] = run
+            self.tally.queued -= self.size[run.name]
+            self.tally.running += self.size[run.name]
+
+    def finished(self, item: Iterable[tuple[Any, Outcome]]) -> None:
+        """Books the jobs that ended: done, interrupted (as they were), queued again while
+        they have retries left, or failed."""
+        for handle, outcome in item:
+            run = self.running.pop(handle)
+            n = self.size[run.name]
+            self.tally.running -= n
+            if outcome.ok:
+                self.tally.done += n
+                self.baseline[run.name] = n * run.config.steps
+                self.say(f"done    {run.name} ({outcome.seconds:.0f} s)")
+                continue
+            if outcome.interrupted:
+                continue
+            _record_failure(self.root, outcome, self.attempts[run.name])
+            if self.attempts[run.name] <= self.retries:
+                self.say(f"retry   {run.name}: exit {outcome.returncode}: {outcome.error}")
+                self.todo.append(run)
+                self.tally.queued += n
+            else:
+                self.tally.failed += n
+                self.failed[run.name] = outcome
+                self.say(
+                    f"FAILED  {run.name}: exit {outcome.returncode}: {outcome.error} "
+                    f"(log: {_log_path(self.root, run)})"
+                )
+
+
 def run_study(
     runs: list[Job],
     root: Path,
@@ -462,106 +565,35 @@ def run_study(
     """
     from tqdm import tqdm
 
-    states = {r.name: inspect(r) for r in runs}  # every conflict is reported before any start
-    todo = collections.deque(r for r in runs if states[r.name].status != "done")
-    size = {r.name: len(runs_of(r)) for r in runs}
-    count = sum(size.values())
-    queued = sum(size[r.name] for r in todo)
-    tally = Tally(done=count - queued, queued=queued)
-    total = sum(r.config.steps * size[r.name] for r in runs)
-    baseline = {
-        r.name: size[r.name]
-        * (r.config.steps if states[r.name].status == "done" else states[r.name].step)
-        for r in runs
-    }
-    attempts: collections.Counter[str] = collections.Counter()
-    running: dict[Any, Job] = {}
-    failed: dict[str, Outcome] = {}
-    bar = tqdm(
-        total=total,
-        initial=sum(baseline.values()),
-        unit="step",
-        dynamic_ncols=True,
-        disable=None if progress is None else not progress,
-        desc="study",
-    )
     say = on_event or (lambda msg: tqdm.write(msg, file=sys.stderr))
-    for member in (r for job in todo for r in runs_of(job) if inspect(r).status == "new"):
-        logged = latest_step(member)
-        moved = clear(member, root)
-        if moved is not None:
-            say(
-                f"lost    {member.name}: logged {logged:,} steps but holds no checkpoint (another "
-                f"machine's?); its record moved to {os.path.relpath(moved, root)}, "
-                "starting again from step 0"
-            )
+    jobs = _Schedule(runs, root, backend, retries, progress, say)
+    jobs.clear_lost()
     previous = signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
-
-    def show() -> None:
-        now = dict(baseline)
-        for run in running.values():
-            now[run.name] = max(now[run.name], size[run.name] * latest_step(run))
-        bar.update(sum(now.values()) - bar.n)
-        bar.set_postfix_str(
-            f"runs {tally.done}/{count} done, {tally.running} running, "
-            f"{tally.failed} failed, {tally.queued} queued"
-        )
-
-    def finished(item: Iterable[tuple[Any, Outcome]]) -> None:
-        for handle, outcome in item:
-            run = running.pop(handle)
-            n = size[run.name]
-            tally.running -= n
-            if outcome.ok:
-                tally.done += n
-                baseline[run.name] = n * run.config.steps
-                say(f"done    {run.name} ({outcome.seconds:.0f} s)")
-                continue
-            if outcome.interrupted:
-                continue
-            _record_failure(root, outcome, attempts[run.name])
-            if attempts[run.name] <= retries:
-                say(f"retry   {run.name}: exit {outcome.returncode}: {outcome.error}")
-                todo.append(run)
-                tally.queued += n
-            else:
-                tally.failed += n
-                failed[run.name] = outcome
-                say(
-                    f"FAILED  {run.name}: exit {outcome.returncode}: {outcome.error} "
-                    f"(log: {_log_path(root, run)})"
-                )
-
     deadline = Deadline(stop_at, margin=90.0)
     try:
-        show()
-        while todo or running:
+        jobs.show()
+        while jobs.todo or jobs.running:
             if deadline.due():
-                say(f"stopping: {len(running)} running runs checkpoint to be done by {deadline}")
-                finished(backend.interrupt())
+                running = len(jobs.running)
+                say(f"stopping: {running} running runs checkpoint to be done by {deadline}")
+                jobs.finished(backend.interrupt())
                 raise StudyStopped(
-                    f"stopped on time with {tally.done}/{count} runs done; rerun the same "
-                    "command to continue"
+                    f"stopped on time with {jobs.done()}; rerun the same command to continue"
                 )
-            while todo and len(running) < backend.slots:
-                run = todo.popleft()
-                attempts[run.name] += 1
-                running[backend.submit(run, root)] = run
-                tally.queued -= size[run.name]
-                tally.running += size[run.name]
-            finished(backend.wait(1.0))
-            show()
+            jobs.submit()
+            jobs.finished(backend.wait(1.0))
+            jobs.show()
     except KeyboardInterrupt:
-        say(f"stopping: checkpointing {len(running)} running runs ...")
-        finished(backend.interrupt())
+        say(f"stopping: checkpointing {len(jobs.running)} running runs ...")
+        jobs.finished(backend.interrupt())
         raise StudyInterrupted(
-            f"stopped with {tally.done}/{count} runs done; rerun the same command to continue"
+            f"stopped with {jobs.done()}; rerun the same command to continue"
         ) from None
     finally:
         signal.signal(signal.SIGTERM, previous)
-        bar.close()
+        jobs.bar.close()
         backend.close()
-    return failed
+    return jobs.failed
 
 
 def _log_path(root: Path, run: Job) -> Path:

@@ -397,7 +397,7 @@ def _config(values: dict[str, Any]) -> TrainConfig:
 
 def identity(cfg: TrainConfig) -> dict[str, Any]:
     """What must match for an existing run directory to be this run (steps may grow)."""
-    d = dataclasses.asdict(cfg)
+    d = cfg.to_dict()
     for k in (*EXECUTION, "steps", "out"):
         d.pop(k)
     d["hidden"] = list(d["hidden"])

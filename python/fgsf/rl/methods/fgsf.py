@@ -22,7 +22,7 @@ from typing import Any
 import fgsf
 from fgsf.kronecker import KroneckerFisher
 from fgsf.rl.methods.base import Fishers, RunContext
-from fgsf.rl.methods.noise import NoiseOptions, PeriodicNoise
+from fgsf.rl.methods.noise import NOISE_LINE_NAMES, NoiseOptions, PeriodicNoise
 from fgsf.rl.methods.registry import Method, register
 from fgsf.rl.metrics import SCRUB_HELP
 from fgsf.rl.networks import Network
@@ -181,5 +181,7 @@ register(
             "lam": "the forgetting strength λ in force (it follows --lam-schedule)",
             **SCRUB_HELP,
         },
+        knobs={"lam": "λ"},
+        line_names=NOISE_LINE_NAMES,
     )
 )

@@ -160,5 +160,8 @@ register(
             "sp_capped": "the fraction of weights whose strength s was clipped to "
             "min(1/(1 - alpha), 1/p), at the last application",
         },
+        knobs={"sp_alpha": "α", "sp_perturb": "p"},
+        line_names={"sp_select": lambda s: None if s in (None, "fisher") else str(s)},
+        controls=("sp_select",),
     )
 )

@@ -15,7 +15,7 @@ import torch
 
 import fgsf
 from fgsf.rl.methods.base import Fishers
-from fgsf.rl.methods.noise import NoiseOptions, PeriodicNoise
+from fgsf.rl.methods.noise import NOISE_LINE_NAMES, NoiseOptions, PeriodicNoise
 from fgsf.rl.methods.registry import Method, register
 from fgsf.rl.metrics import SCRUB_HELP
 from fgsf.rl.options import positive, setting
@@ -92,5 +92,11 @@ register(
         colour="#6a3d9a",
         width=1.2,
         columns=SCRUB_HELP,
+        knobs={"lam": "λ"},
+        line_names={
+            **NOISE_LINE_NAMES,
+            "noise_match": lambda m: None if m in (None, "none") else f"matched to {m}",
+        },
+        controls=("noise_match",),
     )
 )

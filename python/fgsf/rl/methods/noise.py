@@ -26,7 +26,10 @@ from fgsf.rl.networks import Network
 from fgsf.rl.options import Options, at_least, positive, setting
 from fgsf.rl.sac import Agent, FisherRequest, UpdateResult
 
-__all__ = ["NoiseOptions", "PeriodicNoise"]
+__all__ = ["NOISE_LINE_NAMES", "NoiseOptions", "PeriodicNoise"]
+
+# How a dose figure's line names the noise methods' shared settings (Method.line_names).
+NOISE_LINE_NAMES = {"scrub_shrink": lambda on: "shrink" if on else None}
 
 # The noise law and its constants are the kernel's defaults (fgsf.ScrubOptions), the law the
 # research notes chose; the absolute law's damping is Golatkar et al.'s.

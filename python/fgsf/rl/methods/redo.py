@@ -101,5 +101,6 @@ register(
             "redo_recycled": "hidden units recycled so far",
             "redo_fraction": "the fraction of the hidden units recycled at the last recycling",
         },
+        knobs={"redo_tau": "τ"},
     )
 )

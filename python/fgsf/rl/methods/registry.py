@@ -43,6 +43,12 @@ class Method:
     width: float = 1.2  # its line width in fgsf plot; wider curves are drawn first
     # The values its metrics() records, by name, with their meaning.
     columns: dict[str, str] = field(default_factory=dict)
+    # fgsf plot's dose figure: the settings whose values make one line of it, each with the
+    # symbol its labels use (fgsf's λ); how a line's label names another of its settings
+    # (None: not at this value); and which of those make a run a control of another arm.
+    knobs: dict[str, str] = field(default_factory=dict)
+    line_names: dict[str, Callable[[Any], str | None]] = field(default_factory=dict)
+    controls: tuple[str, ...] = ()
 
 
 _REGISTRY: dict[str, Method] = {}
@@ -127,10 +133,11 @@ def options_of(method: str) -> dict[str, Setting]:
 
 
 def make_intervention(
-    method: str, options: dict[str, Any], context: RunContext
+    method: str, settings: dict[str, Options], context: RunContext
 ) -> Intervention[Any]:
-    """The (composed) ``method`` of a run, each part with its own of the settings ``options``."""
-    made = [m.intervention(context, m.options.parse(options)) for m in parts(method)]
+    """The (composed) ``method`` of a run, each part with its own record of ``settings`` (by
+    the part's name)."""
+    made = [m.intervention(context, settings[m.name]) for m in parts(method)]
     return made[0] if len(made) == 1 else Composite(context, made)
 
 

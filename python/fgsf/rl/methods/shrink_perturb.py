@@ -99,5 +99,6 @@ register(
         colour="#e7298a",
         width=1.4,
         columns={"sp_applied": "shrink-and-perturbs so far"},
+        knobs={"sp_alpha": "α", "sp_perturb": "p"},
     )
 )
