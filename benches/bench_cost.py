@@ -30,7 +30,7 @@ from fgsf.rl.config import TrainConfig
 from fgsf.rl.metrics import read_metrics
 from fgsf.rl.train import Trainer
 from fgsf.study.estimate import estimate
-from fgsf.study.spec import BUILTIN, THESIS_PROTOCOL, THESIS_STEPS, Run
+from fgsf.study.spec import BUILTIN, THESIS_PROTOCOL, THESIS_STEPS, StudyRun
 
 # (steps, settings) of the two columns: the thesis study's runs, the baseline study's
 # (fgsf train's defaults: 5,000 random steps, 10 evaluation episodes every 10,000).
@@ -103,7 +103,7 @@ def main() -> None:
                         task=task, method=method, steps=steps, torch_threads=1, out=root,
                         **settings,
                     )  # fmt: skip
-                    run = Run("default", cfg)
+                    run = StudyRun("default", cfg)
                     guess = estimate([run], {})[run.name].seconds / 3600
                     cells.append((hours(rate, cfg), guess))
                 (short, short_guess), (full, full_guess) = cells

@@ -31,10 +31,10 @@ from fgsf.rl.metrics import read_metrics, training_rows
 from fgsf.study.estimate import Rates, busy, rates
 from fgsf.study.plan import plan, threads_per_run
 from fgsf.study.runner import usable_cpus
-from fgsf.study.spec import Run, load_study
+from fgsf.study.spec import StudyRun, load_study
 
 
-def _runs(name: str, part: int, root: Path, workers: int) -> list[Run]:
+def _runs(name: str, part: int, root: Path, workers: int) -> list[StudyRun]:
     """The part's runs as `fgsf study --workers N` plans them (torch threads: cores / N)."""
     study = load_study(name)
     runs = plan(study, root, threads_per_run("local", workers=workers))

@@ -181,25 +181,33 @@ fn on_pool<T: Send>(
         .map_err(|e| value_error(&e))
 }
 
-/// `relative` is `(floor, samples)` for [`Law::Relative`], None for the absolute law.
-fn options(
-    lam: f64,
+/// The noise law's parameters but λ, read by attribute off the `fgsf.kernels.ScrubOptions`
+/// Python hands over (its `relative` is `(floor, samples)` of the relative law, or None for the
+/// absolute one): one struct for every kernel that scrubs.
+#[derive(FromPyObject)]
+struct LawArgs {
     sigma: f64,
     damping: f64,
     power: f64,
     max_std: Option<f64>,
     relative: Option<(f64, f64)>,
-) -> ScrubOptions {
-    ScrubOptions {
-        lam,
-        sigma,
-        damping,
-        power,
-        max_std,
-        law: relative.map_or(Law::Absolute, |(floor, samples)| Law::Relative {
-            floor,
-            samples,
-        }),
+}
+
+impl LawArgs {
+    fn with_lam(&self, lam: f64) -> ScrubOptions {
+        ScrubOptions {
+            lam,
+            sigma: self.sigma,
+            damping: self.damping,
+            power: self.power,
+            max_std: self.max_std,
+            law: self
+                .relative
+                .map_or(Law::Absolute, |(floor, samples)| Law::Relative {
+                    floor,
+                    samples,
+                }),
+        }
     }
 }
 
@@ -225,16 +233,9 @@ fn average(decay: Option<f64>) -> Average {
 /// Raises:
 ///     ValueError: naming the first argument outside its domain.
 #[pyfunction]
-#[pyo3(signature = (lam, sigma, damping, power, max_std, relative=None))]
-fn check_options(
-    lam: f64,
-    sigma: f64,
-    damping: f64,
-    power: f64,
-    max_std: Option<f64>,
-    relative: Option<(f64, f64)>,
-) -> PyResult<()> {
-    options(lam, sigma, damping, power, max_std, relative)
+#[allow(clippy::needless_pass_by_value)] // PyO3 extracts by value
+fn check_options(lam: f64, law: LawArgs) -> PyResult<()> {
+    law.with_lam(lam)
         .noise_scale()
         .map(|_| ())
         .map_err(|e| value_error(&e))
@@ -255,8 +256,8 @@ fn check_decay(decay: Option<f64>) -> PyResult<()> {
 /// Args:
 ///     params: float32 weights, written in place, or None.
 ///     grads_sq: float32 diagonal Fisher, as long as `params`.
-///     lam, sigma, damping, power, max_std: see `fgsf.scrub_`.
-///     relative: `(floor, samples)` of the relative law, or None for the absolute one.
+///     lam: see `fgsf.scrub_`.
+///     law: the law's other parameters, a `fgsf.kernels.ScrubOptions`.
 ///     segments: one past the end of each segment (empty: one segment).
 ///     seed: the noise stream.
 ///     stats: whether to compute the statistics.
@@ -270,17 +271,13 @@ fn scrub_<'py>(
     params: Option<&Bound<'py, PyAny>>,
     grads_sq: &Bound<'py, PyAny>,
     lam: f64,
-    sigma: f64,
-    damping: f64,
-    power: f64,
-    max_std: Option<f64>,
-    relative: Option<(f64, f64)>,
+    law: LawArgs,
     segments: Vec<usize>,
     seed: u64,
     stats: bool,
 ) -> PyResult<(f64, PyStats<'py>)> {
     let req = Request {
-        opts: options(lam, sigma, damping, power, max_std, relative),
+        opts: law.with_lam(lam),
         segments: &segments,
         seed,
         stats,
@@ -326,11 +323,7 @@ fn scrub_rows_<'py>(
     params: Option<&Bound<'py, PyAny>>,
     grads_sq: &Bound<'py, PyAny>,
     lams: Vec<f64>,
-    sigma: f64,
-    damping: f64,
-    power: f64,
-    max_std: Option<f64>,
-    relative: Option<(f64, f64)>,
+    law: LawArgs,
     segments: Vec<usize>,
     seeds: Vec<u64>,
     stats: bool,
@@ -346,7 +339,7 @@ fn scrub_rows_<'py>(
         .iter()
         .zip(&seeds)
         .map(|(&lam, &seed)| Request {
-            opts: options(lam, sigma, damping, power, max_std, relative),
+            opts: law.with_lam(lam),
             segments: &segments,
             seed,
             stats,
@@ -402,11 +395,7 @@ fn accumulate_scrub_<'py>(
     count: u64,
     decay: Option<f64>,
     lam: f64,
-    sigma: f64,
-    damping: f64,
-    power: f64,
-    max_std: Option<f64>,
-    relative: Option<(f64, f64)>,
+    law: LawArgs,
     segments: Vec<usize>,
     seed: u64,
     stats: bool,
@@ -426,7 +415,7 @@ fn accumulate_scrub_<'py>(
     let f = contiguous(f.as_slice_mut(), "fisher")?;
     let g = contiguous(g.as_slice(), "grads_sq")?;
     let req = Request {
-        opts: options(lam, sigma, damping, power, max_std, relative),
+        opts: law.with_lam(lam),
         segments: &segments,
         seed,
         stats,

@@ -388,11 +388,11 @@ def test_replay_of_each_member_is_its_own():
 
 def test_a_study_packs_what_can_share_an_ensemble_evenly(tmp_path):
     from fgsf.study.runner import Pack, pack
-    from fgsf.study.spec import Run
+    from fgsf.study.spec import StudyRun
 
     def run(task="cartpole-balance", seed=0, **kw):
         cfg = TrainConfig(**{**TINY, "task": task, "seed": seed, "out": str(tmp_path), **kw})
-        return Run("default", cfg)
+        return StudyRun("default", cfg)
 
     runs = [run(seed=s) for s in range(5)]
     runs += [run(task="pendulum-swingup", seed=s) for s in range(2)]

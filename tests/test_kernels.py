@@ -304,33 +304,40 @@ def test_native_module_refuses_bad_arrays_itself():
     """Called directly, the extension still checks what reaches it."""
     from fgsf import _native
 
+    law = fgsf.ScrubOptions(law="absolute")
     buf = np.zeros(20, np.float32)
     with pytest.raises(ValueError, match="share memory"):
-        _native.scrub_(buf[:10], buf[5:15], 1e-3, 1.0, 1e-8, -0.25, None, None, [], 0, False)
+        _native.scrub_(buf[:10], buf[5:15], 1e-3, law, [], 0, False)
     with pytest.raises(TypeError, match="params must be a 1-D float32"):
-        _native.scrub_(
-            np.zeros(10), np.zeros(10, np.float32), 1e-3, 1.0, 1e-8, -0.25, None, None, [], 0, False
-        )
+        _native.scrub_(np.zeros(10), np.zeros(10, np.float32), 1e-3, law, [], 0, False)
     ro = np.zeros(10, np.float32)
     ro.setflags(write=False)
     with pytest.raises(ValueError, match="read-only"):
-        _native.scrub_(
-            ro, np.ones(10, np.float32), 1e-3, 1.0, 1e-8, -0.25, None, None, [], 0, False
-        )
+        _native.scrub_(ro, np.ones(10, np.float32), 1e-3, law, [], 0, False)
     with pytest.raises(ValueError, match="contiguous"):
         _native.scrub_(
-            np.zeros(20, np.float32)[::2],
-            np.ones(10, np.float32),
-            1e-3,
-            1.0,
-            1e-8,
-            -0.25,
-            None,
-            None,
-            [],
-            0,
-            False,
+            np.zeros(20, np.float32)[::2], np.ones(10, np.float32), 1e-3, law, [], 0, False
         )
+
+
+def test_native_module_reads_the_law_by_attribute_and_names_a_missing_one():
+    """The kernels take the law as one object (its attributes, as ``ScrubOptions`` has them):
+    one without ``power``, or with a ``power`` that is not a number, is refused naming it."""
+    from fgsf import _native
+
+    class NoPower:
+        sigma, damping, max_std, relative = 1.0, 1e-8, None, None
+
+    class TextPower(NoPower):
+        power = "-0.25"
+
+    with pytest.raises(AttributeError, match="power"):
+        _native.check_options(1e-3, NoPower())
+    with pytest.raises(TypeError, match="power"):
+        _native.check_options(1e-3, TextPower())
+    _native.check_options(1e-3, fgsf.ScrubOptions())
+    with pytest.raises(ValueError, match="sigma"):
+        _native.check_options(1e-3, fgsf.ScrubOptions(sigma=-1.0))
 
 
 def test_gil_is_released_during_a_long_scrub():

@@ -1,5 +1,7 @@
 """Type stubs for the Rust extension module (checked with ``python -m mypy.stubtest``)."""
 
+from typing import Protocol
+
 import numpy as np
 import numpy.typing as npt
 
@@ -32,15 +34,25 @@ HIST_SHIFT: int
 
 _Stats = tuple[int, float, npt.NDArray[np.uint64]] | None
 
+class _Law(Protocol):
+    """The law's parameters but λ, read by attribute (``fgsf.kernels.ScrubOptions``)."""
+
+    @property
+    def sigma(self) -> float: ...
+    @property
+    def damping(self) -> float: ...
+    @property
+    def power(self) -> float: ...
+    @property
+    def max_std(self) -> float | None: ...
+    @property
+    def relative(self) -> tuple[float, float] | None: ...
+
 def scrub_(
     params: npt.NDArray[np.float32] | None,
     grads_sq: npt.NDArray[np.float32],
     lam: float,
-    sigma: float,
-    damping: float,
-    power: float,
-    max_std: float | None,
-    relative: tuple[float, float] | None,
+    law: _Law,
     segments: list[int],
     seed: int,
     stats: bool,
@@ -49,11 +61,7 @@ def scrub_rows_(
     params: npt.NDArray[np.float32] | None,
     grads_sq: npt.NDArray[np.float32],
     lams: list[float],
-    sigma: float,
-    damping: float,
-    power: float,
-    max_std: float | None,
-    relative: tuple[float, float] | None,
+    law: _Law,
     segments: list[int],
     seeds: list[int],
     stats: bool,
@@ -71,11 +79,7 @@ def accumulate_scrub_(
     count: int,
     decay: float | None,
     lam: float,
-    sigma: float,
-    damping: float,
-    power: float,
-    max_std: float | None,
-    relative: tuple[float, float] | None,
+    law: _Law,
     segments: list[int],
     seed: int,
     stats: bool,
@@ -94,14 +98,7 @@ def kfac_scrub_(
     scale: float,
     seed: int,
 ) -> None: ...
-def check_options(
-    lam: float,
-    sigma: float,
-    damping: float,
-    power: float,
-    max_std: float | None,
-    relative: tuple[float, float] | None = None,
-) -> None: ...
+def check_options(lam: float, law: _Law) -> None: ...
 def check_decay(decay: float | None) -> None: ...
 def manual_seed(seed: int) -> None: ...
 def next_seed() -> int: ...

@@ -32,7 +32,7 @@ from fgsf.rl.config import (
 
 if TYPE_CHECKING:  # the study modules load only for the commands that use them
     from fgsf.study.runner import Backend
-    from fgsf.study.spec import Run, Study
+    from fgsf.study.spec import Study, StudyRun
 
 __all__ = ["main"]
 
@@ -363,7 +363,7 @@ def _study(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
-def _study_runs(args: argparse.Namespace) -> tuple[Study, list[Run], int]:
+def _study_runs(args: argparse.Namespace) -> tuple[Study, list[StudyRun], int]:
     from fgsf.study.plan import narrow, plan, threads_per_run
     from fgsf.study.spec import load_study
 
@@ -406,7 +406,7 @@ def _backend(args: argparse.Namespace, threads: int) -> Backend:
     return runner.LocalBackend(args.workers or runner.usable_cpus(), threads)
 
 
-def _dry_run(study: Study, runs: list[Run], args: argparse.Namespace) -> None:
+def _dry_run(study: Study, runs: list[StudyRun], args: argparse.Namespace) -> None:
     from fgsf.study import runner
     from fgsf.study.estimate import busy, estimate, makespan
 
@@ -428,7 +428,7 @@ def _dry_run(study: Study, runs: list[Run], args: argparse.Namespace) -> None:
             f"{f'{c.bytes / 2**30:.2f} GB' if c else '-':>8}"
         )
 
-    def total(what: str, chosen: list[Run]) -> str:
+    def total(what: str, chosen: list[StudyRun]) -> str:
         left = [costs[r.name].seconds for r in chosen if r.name in costs]
         line = f"{what}: {len(chosen)} runs, {len(left)} to do: {_hours(sum(left))} of run time"
         if slots:

@@ -122,7 +122,7 @@ class DiagonalFisher:
                 self._count,
                 self._decay,
                 lam,
-                *options.native(),
+                options,
                 _segment_ends(segments),
                 stream,
                 stats,

@@ -247,16 +247,12 @@ class ScrubOptions:
 
     @property
     def relative(self) -> tuple[float, float] | None:
-        """``(floor, samples)`` under the relative law, else None (the native kernel's form)."""
+        """``(floor, samples)`` under the relative law, else None (the native kernel reads it)."""
         return (self.floor, self.samples) if self.law == "relative" else None
-
-    def native(self) -> tuple[float, float, float, float | None, tuple[float, float] | None]:
-        """``(sigma, damping, power, max_std, relative)``, as the native kernel takes them."""
-        return self.sigma, self.damping, self.power, self.max_std, self.relative
 
     def check(self, lam: float) -> None:
         """``ValueError`` naming the first bad value, before any buffer is touched."""
-        _native.check_options(lam, *self.native())
+        _native.check_options(lam, self)
 
 
 def batch_weight(count: int, decay: float | None) -> float:
@@ -358,7 +354,7 @@ def scrub_(
             params, grads_sq, lam, segments=segments, seed=stream, stats=stats, **law
         )
     trace, raw = _native.scrub_(
-        as_numpy(params), as_numpy(grads_sq), lam, *options.native(), ends, stream, stats
+        as_numpy(params), as_numpy(grads_sq), lam, options, ends, stream, stats
     )
     mark_written(params)
     return _stats(trace, _numel(grads_sq), raw) if stats else trace
@@ -414,7 +410,7 @@ def scrub_rows_(
         assert isinstance(params, torch.Tensor) and isinstance(grads_sq, torch.Tensor)
         return scrub_rows_torch_(params, grads_sq, lams, streams, segments=segments, **law)
     out = _native.scrub_rows_(
-        as_numpy(params), as_numpy(grads_sq), lams, *options.native(), ends, streams, True
+        as_numpy(params), as_numpy(grads_sq), lams, options, ends, streams, True
     )
     mark_written(params)
     width = params.shape[1]
@@ -457,7 +453,7 @@ def scrub_stats(
     if device.type != "cpu":
         assert isinstance(grads_sq, torch.Tensor)
         return scrub_torch_(None, grads_sq, lam, segments=segments, stats=True, **law)
-    trace, raw = _native.scrub_(None, as_numpy(grads_sq), lam, *options.native(), ends, 0, True)
+    trace, raw = _native.scrub_(None, as_numpy(grads_sq), lam, options, ends, 0, True)
     return _stats(trace, _numel(grads_sq), raw)
 
 
@@ -495,7 +491,8 @@ def scrub_torch_(
     check_buffers(buffers, written=("params",))
     options = ScrubOptions(**law)
     options.check(lam)
-    sigma, damping, power, max_std, relative = options.native()
+    sigma, damping, power, max_std = options.sigma, options.damping, options.power, options.max_std
+    relative = options.relative
     f = grads_sq.view(-1)
     check_entries_torch("grads_sq", f)
     lengths = _segment_lengths(_segment_ends(segments), f.numel())

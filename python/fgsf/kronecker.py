@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TypedDict, Unpack
 
 import numpy as np
@@ -209,15 +209,10 @@ class KroneckerFisher:
         options = ScrubOptions(**law)
         if options.power != -0.25:
             raise ValueError(f"K-FAC's noise takes the power -1/4 only, got {options.power}")
-        sigma, damping, max_std, relative = (
-            options.sigma,
-            options.damping,
-            options.max_std,
-            options.relative,
-        )
+        sigma, damping, max_std = options.sigma, options.damping, options.max_std
         # lam, sigma and max_std as for the diagonal scrub; damping 0 is allowed here, since a
         # singular factor is then refused by its root rather than giving infinite noise.
-        _native.check_options(lam, sigma, 1.0, -0.25, max_std, relative)
+        replace(options, damping=1.0).check(lam)
         if not (math.isfinite(damping) and damping >= 0):
             raise ValueError(f"damping must be finite and >= 0, got {damping}")
         device = check_buffers({"params": params}, written=("params",))
@@ -229,7 +224,9 @@ class KroneckerFisher:
         if c == 0.0:
             return self.trace()
         if self.roots is None or self.scrubs % self.refresh_every == 0:
-            self.refresh_(damping, None if max_std is None else math.sqrt(max_std / c), relative)
+            self.refresh_(
+                damping, None if max_std is None else math.sqrt(max_std / c), options.relative
+            )
         self.scrubs += 1
         assert self.roots is not None
         seeds = (

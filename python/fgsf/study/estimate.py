@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 
 from fgsf.rl.config import TrainConfig
-from fgsf.study.spec import Run
+from fgsf.study.spec import StudyRun
 
 __all__ = ["Cost", "Rates", "busy", "estimate", "makespan", "rates"]
 
@@ -266,7 +266,7 @@ def _checkpoint_seconds(
     return sum(min(s, cfg.buffer_size) for s in at) * transition_bytes / CHECKPOINT_BYTES_PER_S
 
 
-def rates(runs: list[Run], workers: int = 1) -> dict[str, Rates]:
+def rates(runs: list[StudyRun], workers: int = 1) -> dict[str, Rates]:
     """Each run's :class:`Rates`, timed here beside ``workers − 1`` siblings: once per (task,
     network, batch, threads) and once per method with its settings, shared by the runs that
     have them in common."""
@@ -276,7 +276,7 @@ def rates(runs: list[Run], workers: int = 1) -> dict[str, Rates]:
         return _timed(runs)
 
 
-def _timed(runs: list[Run]) -> dict[str, Rates]:
+def _timed(runs: list[StudyRun]) -> dict[str, Rates]:
     units: dict[tuple[object, ...], tuple[_Unit, Any]] = {}
     updates: dict[tuple[object, ...], float] = {}
     out = {}
@@ -293,7 +293,7 @@ def _timed(runs: list[Run]) -> dict[str, Rates]:
     return out
 
 
-def estimate(runs: list[Run], done_steps: dict[str, int], workers: int = 1) -> dict[str, Cost]:
+def estimate(runs: list[StudyRun], done_steps: dict[str, int], workers: int = 1) -> dict[str, Cost]:
     """Remaining time and peak memory of each run, from ``done_steps`` already trained, as it
     runs among ``workers`` side by side (timed so)."""
     measured = rates(runs, workers)

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from fgsf.study.runner import usable_cpus
-from fgsf.study.spec import RUN_AXES, Run, Study
+from fgsf.study.spec import RUN_AXES, Study, StudyRun
 
 __all__ = ["narrow", "plan", "threads_per_run"]
 
@@ -71,7 +71,7 @@ def threads_per_run(
     return max(1, int(cpus_per_run))
 
 
-def plan(study: Study, out: Path, threads: int | None) -> list[Run]:
+def plan(study: Study, out: Path, threads: int | None) -> list[StudyRun]:
     """The study's runs under ``out`` (made absolute: Ray workers run elsewhere), each with
     ``threads`` torch threads (None: as the study sets them)."""
     runs = study.runs(out.resolve())

@@ -42,7 +42,7 @@ from typing import Any, Callable, Iterable, Protocol
 from fgsf.rl import checkpoint, layout, portable
 from fgsf.rl.config import TrainConfig, to_flags
 from fgsf.rl.process import PARENT_ENV, STOPPED_ON_TIME, Deadline
-from fgsf.study.spec import LOST, Run, identity
+from fgsf.study.spec import LOST, StudyRun, identity
 
 __all__ = [
     "Job",
@@ -96,7 +96,7 @@ class Outcome:
 class Pack:
     """Runs trained together as one ensemble (``fgsf ensemble``): one job of the study."""
 
-    members: tuple[Run, ...]
+    members: tuple[StudyRun, ...]
 
     @property
     def name(self) -> str:
@@ -115,20 +115,20 @@ class Pack:
         return len(self.members)
 
 
-Job = Run | Pack
+Job = StudyRun | Pack
 
 
-def runs_of(job: Job) -> tuple[Run, ...]:
+def runs_of(job: Job) -> tuple[StudyRun, ...]:
     return job.members if isinstance(job, Pack) else (job,)
 
 
-def pack(runs: list[Run], size: int) -> list[Job]:
+def pack(runs: list[StudyRun], size: int) -> list[Job]:
     """``runs`` with those that can share an ensemble (same shared settings, at the same
     state on disk) grouped into as few packs of at most ``size`` as they fit in, of
     sizes as even as possible, in study order; the rest, and packs of one, stay single runs."""
     from fgsf.rl.train import SHARED
 
-    groups: dict[tuple[Any, ...], list[Run]] = {}
+    groups: dict[tuple[Any, ...], list[StudyRun]] = {}
     jobs: list[Job] = []
     for run in runs:
         state = inspect(run)
@@ -199,7 +199,7 @@ def latest_step(run: Job) -> int:
         return 0
 
 
-def clear(run: Run, root: Path) -> Path | None:
+def clear(run: StudyRun, root: Path) -> Path | None:
     """Make way for a fresh start of ``run``, which has no checkpoint. A directory that logged
     no row is removed (a fresh start rewrites it); one that did is moved to the first free
     ``root/lost/RUN/N`` and that path returned, so a run whose checkpoints stayed on another

@@ -45,7 +45,7 @@ from typing import Any
 from fgsf.rl import methods as registry
 from fgsf.rl.config import TrainConfig, field_names
 
-__all__ = ["BUILTIN", "ELEVEN_TASKS", "RUN_AXES", "Arm", "Run", "Study", "load_study"]
+__all__ = ["BUILTIN", "ELEVEN_TASKS", "RUN_AXES", "Arm", "StudyRun", "Study", "load_study"]
 
 # One standard task per domain of the thesis's Table 4.1, as in Nikishin et al. (2022)'s DMC
 # set where the domain is there (acrobot, cheetah, finger, fish, hopper, humanoid, pendulum,
@@ -213,7 +213,7 @@ EXECUTION = ("torch_threads", "device")
 
 
 @dataclass(frozen=True)
-class Run:
+class StudyRun:
     """One training run of a study: its variant label and its full configuration."""
 
     variant: str
@@ -330,7 +330,7 @@ class Study:
             for values in combos
         ]
 
-    def runs(self, root: Path) -> list[Run]:
+    def runs(self, root: Path) -> list[StudyRun]:
         """Every run, variant-major then task, method, seed; each config validated."""
         self.validate()
         runs, problems = [], []
@@ -359,12 +359,12 @@ class Study:
                 except ValueError as e:
                     problems.append(f"{label}/{task}/{method}/seed{seed}: {e}")
                     continue
-                runs.append(Run(label, cfg))
+                runs.append(StudyRun(label, cfg))
         if problems:
             raise ValueError(f"study {self.name!r} has invalid runs:\n" + "\n".join(problems))
         return runs
 
-    def part_of(self, run: Run) -> int:
+    def part_of(self, run: StudyRun) -> int:
         """The part (1, 2, …) ``run`` belongs to; 1 in a study without parts."""
         for number, patterns in enumerate(self.parts, 1):
             if any(fnmatch.fnmatchcase(run.name, p) for p in patterns):

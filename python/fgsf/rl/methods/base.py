@@ -2,6 +2,10 @@
 what it is told of the run (:class:`RunContext`: a method reads no run configuration), several
 methods in one run (:class:`Composite`), and what methods share: the networks a target names
 (:func:`targeted`) and a fresh draw of a network's weights (:func:`fresh_weights`).
+
+A *method* is the kind ``--method`` names (its record, :class:`~fgsf.rl.methods.registry.Method`,
+in the registry); its *intervention* is what it does in one run, an instance with state of its
+own (kept in checkpoints under ``"intervention"``).
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """``gaussian``, the thesis's ablation of ``fgsf``: isotropic noise at the same frequency on the
 same networks, with variance 0.001·|mean of the network's parameters| (§5.4's N(0, 0.001 μ)), or
 the std given by ``noise_std``; with ``noise_match = "fgsf"`` the control that isolates the
-Fisher's shaping: at each scrub, isotropic noise with exactly the expected energy Σ std_i² the
-fgsf scrub would add to that network at that update (same Fisher, law and λ). What it shares
+Fisher's shaping: at each injection, isotropic noise with exactly the expected energy Σ std_i²
+the fgsf scrub would add to that network at that update (same Fisher, law and λ). What it shares
 with FGSF, ``--scrub-shrink`` included, is :mod:`fgsf.rl.methods.noise`'s.
 """
 
@@ -44,6 +44,12 @@ class GaussianOptions(NoiseOptions):
         return super().check() + (mixed if both else [])
 
 
+def _add_isotropic_noise_(params: torch.Tensor, std: float) -> fgsf.ScrubStats:
+    """N(0, std²) on every weight, drawn by the kernel's stream: the kernel under power 0 (every
+    std is (λσ²)^(1/4) = std, whatever the Fisher), so no Fisher shapes it."""
+    return fgsf.scrub_(params, torch.zeros_like(params), std**4, power=0.0, damping=1.0, stats=True)
+
+
 class GaussianNoise(PeriodicNoise[GaussianOptions]):
     @property
     def matched(self) -> bool:
@@ -71,12 +77,8 @@ class GaussianNoise(PeriodicNoise[GaussianOptions]):
         for name, net in self._networks(agent).items():
             with net.flat.editing() as params:
                 std = self._std(name, params, net.flat.segments(), fishers)
-                # Isotropic noise through the same kernel: power 0 makes every std (λσ²)^(1/4)
-                # = std.
                 self._shrink(params, std**2 * params.numel())
-                stats = fgsf.scrub_(
-                    params, torch.zeros_like(params), std**4, power=0.0, damping=1.0, stats=True
-                )
+                stats = _add_isotropic_noise_(params, std)
             self._record(name, stats)
         return list(self._networks(agent))
 

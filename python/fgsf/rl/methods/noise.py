@@ -2,13 +2,15 @@
 record :class:`NoiseOptions` (when, where, how much, and the noise law, whose energy the
 energy-matched Gaussian computes too) and their base :class:`PeriodicNoise`.
 
+An injection is one draw of noise onto a network; FGSF's is a scrub (Fisher-shaped), the
+Gaussian's is not, though both keep the ``--scrub-*`` flags and ``scrub_*`` columns they share.
 By default the noise only adds: nothing pulls the weights back, so ‖θ‖ grows with the count of
-scrubs (results/dose). With ``scrub_shrink`` each scrub first scales the network's weights by
-√(1 − E/‖θ‖²), E the scrub's expected energy, so that the noise replaces weight energy instead
-of piling onto it: E‖θ‖² stays what it was, and the dose per scrub is about E/‖θ‖².
+injections. With ``scrub_shrink`` each injection first scales the network's weights by
+√(1 − E/‖θ‖²), E the injection's expected energy, so that the noise replaces weight energy
+instead of piling onto it: E‖θ‖² stays what it was, and the dose per injection is about E/‖θ‖².
 
-Both noise methods record the statistics of their last scrub of each network and the noise
-energy since the previous metrics row (:meth:`PeriodicNoise.metrics`; FGSF its λ too).
+Both noise methods record the statistics of their last injection into each network and the
+noise energy since the previous metrics row (:meth:`PeriodicNoise.metrics`; FGSF its λ too).
 """
 
 from __future__ import annotations
@@ -132,8 +134,8 @@ class PeriodicNoise(Intervention[N]):
     def _shrink(self, params: torch.Tensor, energy: float) -> None:
         """With ``scrub_shrink``: scales ``params`` so that, after noise of expected energy
         ``energy``, E‖θ‖² is what it was (all weights zeroed where the noise outweighs them).
-        Without it, noise only adds, and ‖θ‖ grows as the root of the scrubs' count
-        (results/dose: the critic's ‖θ‖ 19 → 1,500 at λ = 1)."""
+        Without it, noise only adds, and ‖θ‖ grows as the root of the injections' count
+        (measured in ``results/dose/README.md``)."""
         if self.opts.scrub_shrink:
             norm_sq = float(params.pow(2).sum(dtype=torch.float64))
             params.mul_(math.sqrt(max(0.0, 1.0 - energy / norm_sq)) if norm_sq > 0 else 0.0)

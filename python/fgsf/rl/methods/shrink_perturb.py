@@ -3,10 +3,8 @@ weights become θ ← α·θ + p·θ_fresh, θ_fresh a freshly initialised netwo
 architecture drawn from the method's torch stream (each ``nn.Linear`` as its constructor draws
 it). Chosen here: the Adam moments are kept (the paper shrinks under SGD; the moments describe
 gradients, which the shrink does not change), and the target critic is shrunk and perturbed with
-the same θ_fresh, so α = 0, p = 1 is a reset of the weights. (Left to follow by Polyak
-averaging, as in the ``dose`` study's first S&P runs, the primed target's TD targets disagreed
-with the shrunk critic: its loss over the next 250 updates was 68 against primed SAC's 0.83, its
-features' effective rank fell to 1.7 against 3.6, and the curve area to 190–195 against 253.)
+the same θ_fresh, so α = 0, p = 1 is a reset of the weights (a target left to follow by Polyak
+averaging gives TD targets the shrunk critic disagrees with: ``results/dose/README.md``).
 """
 
 from __future__ import annotations
