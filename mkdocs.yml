@@ -46,6 +46,7 @@ nav:
       - Studies: reference/studies.md
       - metrics.csv: reference/metrics.md
       - Add a method: add-a-method.md
+      - Your own environment: own-env.md
   - Results:
       - Priming: results/priming/README.md
       - Priming, stronger FGSF: results/priming-lam/README.md

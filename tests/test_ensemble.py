@@ -309,7 +309,7 @@ def test_runs_trained_apart_resume_together_as_if_never_apart(tmp_path):
     listing = tmp_path / "members.json"
 
     def members(steps: int) -> str:
-        configs = [dataclasses.asdict(dataclasses.replace(c, steps=steps)) for c in cfgs]
+        configs = [dataclasses.replace(c, steps=steps).to_dict() for c in cfgs]
         listing.write_text(json.dumps(configs))
         return str(listing)
 

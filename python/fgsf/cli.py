@@ -68,9 +68,9 @@ def _stop_at_flag(p: argparse.ArgumentParser, what: str) -> None:
 def _train_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "train",
-        help="train SAC with one intervention on one dm-control task",
-        description="Train Soft Actor-Critic on a dm-control task with one of the "
-        "thesis's methods, logging its diagnostics to OUT/TASK/METHOD/seedN.",
+        help="train SAC with one intervention on one dm-control or Gymnasium task",
+        description="Train Soft Actor-Critic on a dm-control task (or a Gymnasium one, gym:ENV_ID) "
+        "with one of the thesis's methods, logging its diagnostics to OUT/TASK/METHOD/seedN.",
     )
     p.add_argument(
         "--resume",
@@ -570,6 +570,8 @@ EXTRAS = {
     "tqdm": "rl",
     "matplotlib": "study",
     "ray": "ray",
+    "gymnasium": "gym",
+    "imageio": "gym",  # Gymnasium's MuJoCo envs import it
 }
 
 

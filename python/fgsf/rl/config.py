@@ -87,7 +87,16 @@ class TrainConfig:
     takes records already made (``dataclasses.replace`` passes them).
     """
 
-    task: str = _f("cheetah-run", "dm-control suite task as domain-task, e.g. walker-walk")
+    task: str = _f(
+        "cheetah-run",
+        "dm-control suite task as domain-task, e.g. walker-walk; or gym:ENV_ID, a registered "
+        "Gymnasium id with a bounded Box action space, e.g. gym:HalfCheetah-v5",
+    )
+    task_kwargs: str = _f(
+        "",
+        "a gym: task's constructor keywords as a JSON object, e.g. "
+        "'{\"forward_reward_weight\": 2.0}'",
+    )
     method: str = _f(
         "sac",
         "intervention: a registered method (fgsf.rl.methods), or several joined by + (reset+fgsf)",
@@ -197,13 +206,7 @@ class TrainConfig:
             if not ok:
                 problems.append(f"--{name.replace('_', '-')} {what}, got {getattr(self, name)!r}")
 
-        from fgsf.rl.envs import task_names  # dm-control loads slowly; only when validating
-
-        need(
-            self.task in task_names(),
-            "task",
-            f"must be a dm-control suite task ({', '.join(task_names())})",
-        )
+        problems += self._task_problems()
         try:
             parts = methods.parts(self.method)
         except ValueError as e:
@@ -261,6 +264,26 @@ class TrainConfig:
         if problems:
             raise ValueError("invalid configuration:\n  " + "\n  ".join(problems))
 
+    def _task_problems(self) -> list[str]:
+        """What is wrong with the task and its keywords (made once, only to check them)."""
+        from fgsf.rl import gym_env
+        from fgsf.rl.envs import task_names  # dm-control loads slowly; only when validating
+
+        if self.task.startswith(gym_env.PREFIX):
+            try:
+                problem = gym_env.check_task(self.task, gym_env.parse_kwargs(self.task_kwargs))
+            except ValueError as e:
+                problem = str(e)
+            return [] if problem is None else [f"--task: {problem}"]
+        if self.task not in task_names():
+            return [
+                f"--task must be a dm-control suite task ({', '.join(task_names())}) or "
+                f"gym:ENV_ID, got {self.task!r}"
+            ]
+        if self.task_kwargs:
+            return [f"--task-kwargs is for gym: tasks, not the suite's {self.task!r}"]
+        return []
+
     def to_dict(self) -> dict[str, typing.Any]:
         """Every setting as ``config.json`` holds them, ``out`` too: the shared fields and,
         under ``options``, the method's settings by name."""
@@ -273,6 +296,8 @@ class TrainConfig:
         del data["out"]
         if not data["options"]:
             del data["options"]  # a method without settings: as configs always read
+        if not data["task_kwargs"]:
+            del data["task_kwargs"]  # as configs read before gym: tasks
         return data
 
     def to_json(self) -> str:

@@ -1,4 +1,5 @@
-"""DeepMind Control Suite tasks as flat float32 observations and actions in [-1, 1].
+"""DeepMind Control Suite tasks as flat float32 observations and actions in [-1, 1], and
+:func:`make_env`, which also makes Gymnasium's (``gym:ENV_ID``, :mod:`fgsf.rl.gym_env`).
 
 Real MuJoCo physics, no display. Suite episodes end by their time limit (1000 control steps),
 which is a truncation, not a termination: the last transition still bootstraps.
@@ -9,16 +10,34 @@ from __future__ import annotations
 import functools
 import hashlib
 import os
+import typing
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import numpy as np
 
+if typing.TYPE_CHECKING:
+    from fgsf.rl.gym_env import GymEnv
+
 # Training never renders. Without this dm-control probes GLFW (a warning without a display) and
 # EGL, whose library crashed the process here as soon as torch loaded triton (Adam's first use).
 os.environ.setdefault("MUJOCO_GL", "disable")
 
-__all__ = ["MARK_EVERY", "DMCEnv", "Episode", "Step", "evaluate", "task_names"]
+__all__ = [
+    "MARK_EVERY",
+    "DMCEnv",
+    "Env",
+    "EnvError",
+    "Episode",
+    "Step",
+    "evaluate",
+    "make_env",
+    "task_names",
+]
+
+
+class EnvError(ValueError):
+    """The environment returned what training cannot take (a non-finite observation)."""
 
 
 @functools.lru_cache(maxsize=1)
@@ -43,6 +62,8 @@ class DMCEnv:
         task: ``domain-task`` name (see :func:`task_names`).
         seed: seeds the task's own random state (initial states, targets).
     """
+
+    settable = True  # its physics can be set to a stored state (restart_from)
 
     def __init__(self, task: str, seed: int) -> None:
         if task not in task_names():
@@ -100,8 +121,23 @@ class DMCEnv:
         )
 
 
+Env = typing.Union[DMCEnv, "GymEnv"]
+
+
+def make_env(task: str, seed: int, task_kwargs: str = "") -> Env:
+    """The environment of ``task``: a suite task (``domain-task``), or a Gymnasium one
+    (``gym:ENV_ID``, made with the JSON keywords ``task_kwargs``)."""
+    from fgsf.rl import gym_env
+
+    if task.startswith(gym_env.PREFIX):
+        return gym_env.GymEnv(task, seed, gym_env.parse_kwargs(task_kwargs))
+    if task_kwargs:
+        raise ValueError(f"--task-kwargs is for gym: tasks, not the suite's {task!r}")
+    return DMCEnv(task, seed)
+
+
 def evaluate(
-    env: DMCEnv, act: Callable[[np.ndarray], np.ndarray], *, episodes: int, seed: int, index: int
+    env: Env, act: Callable[[np.ndarray], np.ndarray], *, episodes: int, seed: int, index: int
 ) -> float:
     """The mean return of ``episodes`` episodes of the policy ``act`` in ``env``, reseeded for
     evaluation ``index`` of the run of ``seed``: a fresh, fixed random state per evaluation,
@@ -140,7 +176,7 @@ class Episode:
 
     DIGESTS = ("physics", "obs", "reward")
 
-    def __init__(self, env: DMCEnv) -> None:
+    def __init__(self, env: Env) -> None:
         self.env = env
         self.start()
 

@@ -1,8 +1,9 @@
 """The run directory, in one place: where a run lives, how to read one back, when it is finished.
 
-A run of ``--out OUT`` lives in ``OUT/TASK/METHOD/seedN`` and holds ``config.json`` (written
-first), ``provenance.json`` (:mod:`fgsf.rl.provenance`), ``metrics.csv``, ``tensorboard/``,
-``checkpoints/`` and, once it reached its steps, ``summary.json``. No file holds the
+A run of ``--out OUT`` lives in ``OUT/TASK/METHOD/seedN`` (TASK: :func:`task_folder`) and
+holds ``config.json`` (written first), ``provenance.json`` (:mod:`fgsf.rl.provenance`),
+``metrics.csv``, ``tensorboard/``, ``checkpoints/`` and, once it reached its steps,
+``summary.json``. No file holds the
 directory's own path: a run directory can be moved or committed as it is. Nothing else
 records a run, so everything that reads runs asks this module.
 """
@@ -22,6 +23,7 @@ __all__ = [
     "out_of",
     "run_dir",
     "summary_steps",
+    "task_folder",
 ]
 
 CONFIG, METRICS, SUMMARY = "config.json", "metrics.csv", "summary.json"
@@ -29,7 +31,13 @@ PROVENANCE = "provenance.json"
 
 
 def run_dir(out: str | Path, task: str, method: str, seed: int) -> Path:
-    return Path(out) / task / method / f"seed{seed}"
+    return Path(out) / task_folder(task) / method / f"seed{seed}"
+
+
+def task_folder(task: str) -> str:
+    """The one path component of ``task``: a Gymnasium id's namespace (``gym:ns/Env-v0``)
+    joined by ``+`` (``gym:ns+Env-v0``), since a run lives three folders below ``OUT``."""
+    return task.replace("/", "+")
 
 
 def out_of(directory: Path) -> Path:

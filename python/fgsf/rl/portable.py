@@ -46,7 +46,7 @@ import numpy as np
 import torch
 
 from fgsf.rl import checkpoint
-from fgsf.rl.envs import MARK_EVERY, DMCEnv, Episode, Step
+from fgsf.rl.envs import MARK_EVERY, Episode, Step, make_env
 from fgsf.rl.replay import ReplayBuffer
 
 __all__ = [
@@ -421,7 +421,7 @@ def load(
     step = int(state["step"])
     if step != int(index["step"]):
         raise PortableError(f"{folder}: its index is of step {index['step']}, its state of {step}")
-    env = DMCEnv(task, seed)
+    env = make_env(task, seed, config.get("task_kwargs", ""))
     in_progress = state["episode_actions"].numpy()
     first, records, actions = _episodes(
         folder, index, state["experience"], env.act_dim, step - len(in_progress)
@@ -499,7 +499,12 @@ def from_checkpoint(run_dir: Path, progress: bool | None = None) -> int:
             f"{run_dir}: its replay holds {int(replay['size']):,} of its {step:,} steps; a "
             "portable state can be made from a checkpoint only while the replay holds them all"
         )
-    env = DMCEnv(config["task"], int(config["seed"]))
+    env = make_env(config["task"], int(config["seed"]), config.get("task_kwargs", ""))
+    if not env.settable:
+        raise PortableError(
+            f"{run_dir}: task {config['task']!r} cannot be set to a stored state (no MuJoCo), "
+            "so it has no portable state; resume it from its full checkpoints"
+        )
     experience = Experience(env.act_dim, len(env.physics_state()))
     episode = Episode(env)  # the run's first reset, from the task's seeded random state
     obs, actions = replay["obs"].numpy(), replay["action"].numpy()

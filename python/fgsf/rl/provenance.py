@@ -77,8 +77,10 @@ def _cpu() -> str:
     return platform.processor() or platform.machine()
 
 
-def collect() -> dict[str, Any]:
-    """This process's code, libraries and machine."""
+def collect(task: str = "") -> dict[str, Any]:
+    """This process's code, libraries and machine; for a Gymnasium task, Gymnasium's version
+    too (a suite task's entries stay as they were)."""
+    gym = {"gymnasium": _version("gymnasium")} if task.startswith("gym:") else {}
     return {
         "fgsf": _version("fgsf"),
         **_code(),
@@ -88,6 +90,7 @@ def collect() -> dict[str, Any]:
         "numpy": np.__version__,
         "mujoco": _version("mujoco"),
         "dm_control": _version("dm-control"),
+        **gym,
         "cpu": _cpu(),
         "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "torch_threads": torch.get_num_threads(),
@@ -101,10 +104,10 @@ def read(run_dir: Path) -> list[dict[str, Any]]:
     return list(json.loads(path.read_text())) if path.exists() else []
 
 
-def record(run_dir: Path, from_step: int, rebuilt: dict[str, Any] | None = None) -> None:
-    """Appends this process's entry for the part of the run that starts at ``from_step``;
-    ``rebuilt``: what rebuilding its replay from the portable state found, where it was."""
-    entry = {"from_step": from_step, **collect()}
+def record(run_dir: Path, from_step: int, task: str, rebuilt: dict[str, Any] | None = None) -> None:
+    """Appends this process's entry for the part of the run of ``task`` that starts at
+    ``from_step``; ``rebuilt``: what rebuilding its replay from the portable state found."""
+    entry = {"from_step": from_step, **collect(task)}
     if rebuilt is not None:
         entry["rebuilt_from_portable"] = rebuilt
     entries = read(run_dir) + [entry]
@@ -127,6 +130,9 @@ def signature(entry: dict[str, Any]) -> dict[str, str]:
     if built:
         head, _, tail = built.partition("+")
         build = f"from {head[:10]}" + (f"+{tail}" if tail else "")
+    libraries = ["torch", "numpy", "mujoco", "dm_control"]
+    if "gymnasium" in entry:  # a Gymnasium task's
+        libraries.append("gymnasium")
     machine = f"{entry.get('cpu')} ({entry.get('cpu_capability')})"
     if entry.get("cuda"):
         machine += f", {entry['cuda']}"
@@ -134,9 +140,7 @@ def signature(entry: dict[str, Any]) -> dict[str, str]:
         "code": code,
         "build": build,
         "python": str(entry.get("python")),
-        "libraries": ", ".join(
-            f"{lib} {entry.get(lib)}" for lib in ("torch", "numpy", "mujoco", "dm_control")
-        ),
+        "libraries": ", ".join(f"{lib} {entry.get(lib)}" for lib in libraries),
         "threads": str(entry.get("torch_threads")),
         "machine": machine,
     }

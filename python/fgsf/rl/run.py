@@ -37,7 +37,7 @@ from fgsf.rl import checkpoint, layout, portable, provenance
 from fgsf.rl.config import TrainConfig
 from fgsf.rl.diagnostics import Diagnostics
 from fgsf.rl.dose import DoseMeter
-from fgsf.rl.envs import DMCEnv, Episode, evaluate
+from fgsf.rl.envs import EnvError, Episode, evaluate, make_env
 from fgsf.rl.metrics import MetricsLog, read_metrics, scrub_summary, segment_phases, training_rows
 from fgsf.rl.process import DirectoryLock
 from fgsf.rl.replay import Batch, ReplayBuffer
@@ -71,7 +71,8 @@ class LoopState:
 
 
 class TrainingDiverged(RuntimeError):
-    """A loss or a parameter became NaN or infinite; the last good checkpoint is kept."""
+    """A loss or a parameter became NaN or infinite, or the environment returned a non-finite
+    observation or reward; the last good checkpoint is kept."""
 
 
 class RngState(NamedTuple):
@@ -150,8 +151,8 @@ class Run:
         torch.manual_seed(cfg.seed)
         fgsf.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)  # exploration and replay sampling
-        self.env = DMCEnv(cfg.task, cfg.seed)
-        self.eval_env = DMCEnv(cfg.task, cfg.seed + 1)
+        self.env = make_env(cfg.task, cfg.seed, cfg.task_kwargs)
+        self.eval_env = make_env(cfg.task, cfg.seed + 1, cfg.task_kwargs)
         self.buffer = ReplayBuffer(cfg.buffer_size, self.env.obs_dim, self.env.act_dim)
         self.experience = portable.Experience(self.env.act_dim, len(self.env.physics_state()))
         self.agent = make_agent(self.env.obs_dim, self.env.act_dim)
@@ -168,7 +169,9 @@ class Run:
         self.dose = DoseMeter()
         self.target_every = max(1, round(cfg.replay_ratio))
         self.state = LoopState()
-        self.portable = True  # whether its checkpoints write the portable state beside them
+        # Whether its checkpoints write the portable state beside them: not where the env's
+        # physics cannot be set to a stored state (a Gymnasium env without MuJoCo).
+        self.portable = self.env.settable
         if saved is None:
             self._start()
         else:
@@ -189,7 +192,7 @@ class Run:
                 f"fgsf train --resume {self.run_dir}, or choose another --out"
             )
         (self.run_dir / layout.CONFIG).write_text(self.cfg.to_json())
-        provenance.record(self.run_dir, 0)
+        provenance.record(self.run_dir, 0, self.cfg.task)
         self.metrics = MetricsLog(self.run_dir, tensorboard=self.cfg.tensorboard)
         self.episode = Episode(self.env)
         self.diagnostics.built(self.agent)
@@ -205,8 +208,8 @@ class Run:
         rebuilt = saved.pop("rebuilt", None)  # from a portable state: what its rebuild found
         self.agent.load_state_dict(saved["agent"])
         self.experience.load_state_dict(saved["experience"])
-        self.portable = self.experience.chunks_in(self.run_dir / portable.DIR)
-        if not self.portable:
+        self.portable = self.env.settable and self.experience.chunks_in(self.run_dir / portable.DIR)
+        if self.env.settable and not self.portable:
             print(
                 f"fgsf: {self.run_dir}: the chunks of its portable state were removed when it "
                 "finished, so it writes none as it goes on; make one with "
@@ -236,7 +239,7 @@ class Run:
         # Only once restored, and with steps (or priming) left: a resume that fails or trains
         # nothing made no part of the run.
         if self.state.step < self.cfg.steps or self.priming_due():
-            provenance.record(self.run_dir, self.state.step, rebuilt)
+            provenance.record(self.run_dir, self.state.step, self.cfg.task, rebuilt)
 
     def _payload(self) -> dict[str, Any]:
         return {
@@ -289,7 +292,10 @@ class Run:
             else:
                 action = self.agent.act(self.episode.obs, deterministic=False)
             obs = self.episode.obs
-            result = self.experience.step(self.episode, action, st.step + 1)
+            try:
+                result = self.experience.step(self.episode, action, st.step + 1)
+            except EnvError as e:
+                raise TrainingDiverged(f"step {st.step + 1}: {e}") from None
             self.buffer.add(obs, action, result.reward, result.obs, result.terminated)
             st.episode_return += result.reward
             st.step += 1
@@ -358,13 +364,16 @@ class Run:
     def _evaluate(self) -> float:
         with self._timed("eval"):
             index, self.state.evals = self.state.evals, self.state.evals + 1
-            return evaluate(
-                self.eval_env,
-                lambda obs: self.agent.act(obs, deterministic=True),
-                episodes=self.cfg.eval_episodes,
-                seed=self.cfg.seed,
-                index=index,
-            )
+            try:
+                return evaluate(
+                    self.eval_env,
+                    lambda obs: self.agent.act(obs, deterministic=True),
+                    episodes=self.cfg.eval_episodes,
+                    seed=self.cfg.seed,
+                    index=index,
+                )
+            except EnvError as e:
+                raise TrainingDiverged(f"evaluation at step {self.state.step}: {e}") from None
 
     def log(self, *, priming: bool = False) -> dict[str, float]:
         """Writes a metrics row of the current step and returns it."""

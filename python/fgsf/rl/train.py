@@ -21,9 +21,9 @@ from __future__ import annotations
 import signal
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import torch
 
@@ -51,6 +51,7 @@ __all__ = [
 # settings, buffer sizes, evaluation episodes and output folders may differ.
 SHARED = (
     "task",
+    "task_kwargs",
     "steps",
     "replay_ratio",
     "lr",
@@ -68,6 +69,8 @@ SHARED = (
     "device",
     "torch_threads",
 )
+
+T = TypeVar("T")
 
 
 class RunInterrupted(Exception):
@@ -282,6 +285,16 @@ class Trainer:
         self.diverged[run.run_dir] = str(error)
         run.close()
 
+    def _each_live(self, call: Callable[[Run], T]) -> list[T]:
+        """``call`` on every live run, halting those it finds diverged; what the others gave."""
+        out = []
+        for r in list(self.live):
+            try:
+                out.append(call(r))
+            except TrainingDiverged as e:
+                self._halt(r, e)
+        return out
+
     def _update(self, *, logged: bool, first: int | None = None) -> None:
         """One update of every run's agent, then each live run's intervention."""
         assert self.learner is not None
@@ -357,11 +370,10 @@ class Trainer:
         row and checkpoint when due; returns the first live run's row, if one was written.
         Raises :class:`RunInterrupted` once a stop was asked for or is due, after
         checkpointing."""
-        for r in self.live:
-            r.step_env()
+        self._each_live(Run.step_env)
         for flags in zip(*(r.updates_due() for r in self.live), strict=True):
             self._update(logged=flags[0])
-        rows = [r.end_step() for r in self.live]
+        rows = self._each_live(Run.end_step)
         if self.live and (self.live[0].checkpoint_due() or self._stopping()):
             self._checkpoint()
         return rows[0] if rows else None

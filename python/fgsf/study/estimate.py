@@ -119,13 +119,13 @@ def _environment(cfg: TrainConfig) -> tuple[_Unit, Any]:
     """The task's step and the policy's action, timed; and a replay buffer of 200 steps."""
     import torch
 
-    from fgsf.rl.envs import DMCEnv
+    from fgsf.rl.envs import make_env
     from fgsf.rl.replay import ReplayBuffer
     from fgsf.rl.sac import SAC
 
     torch.set_num_threads(cfg.torch_threads)
     rng = np.random.default_rng(0)
-    env = DMCEnv(cfg.task, 0)
+    env = make_env(cfg.task, 0, cfg.task_kwargs)
     buffer = ReplayBuffer(max(2 * cfg.batch_size, 200), env.obs_dim, env.act_dim)
     obs = env.reset()
     t0 = time.perf_counter()

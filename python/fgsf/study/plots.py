@@ -48,7 +48,7 @@ from typing import TYPE_CHECKING, Any, Callable, TypeVar
 
 import numpy as np
 
-from fgsf.rl import methods
+from fgsf.rl import layout, methods
 from fgsf.rl.methods import colour_of, width_of
 from fgsf.study.controls import control_target, default_options, is_control, top_level
 from fgsf.study.intervals import MIN_BOOTSTRAP, seed_interval
@@ -909,7 +909,7 @@ def _plasticity_figure(
     groups: dict[Group, list[RunRecord]], variants: list[str], task: str, study: str, out: Path
 ) -> list[Path]:
     figure = _plasticity_plot(groups, variants, task, study)
-    return [] if figure is None else _save(figure, out, f"plasticity_{task}")
+    return [] if figure is None else _save(figure, out, f"plasticity_{layout.task_folder(task)}")
 
 
 # ---------------------------------------------------------------------------------------------

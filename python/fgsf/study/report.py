@@ -63,6 +63,7 @@ from typing import Any
 import numpy as np
 
 from fgsf.rl import provenance
+from fgsf.rl.gym_env import PREFIX as GYM_PREFIX
 from fgsf.rl.metrics import NETWORKS, scrub_summary, segment_phases
 from fgsf.study.controls import is_control
 from fgsf.study.intervals import (
@@ -109,6 +110,11 @@ PLASTICITY = {
 }
 MAX_RETURN = 1000.0  # every DMC task's episode return is at most 1000 (1000 steps, reward ≤ 1)
 SAC_LEVEL = 0.9  # of SAC's IQM final return: the target of "steps to SAC's level"
+
+
+def _max_return(task: str) -> float:
+    """A suite task's largest return; a Gymnasium task has none (NaN: not normalised)."""
+    return math.nan if task.startswith(GYM_PREFIX) else MAX_RETURN
 
 
 def _stats(values: list[float]) -> dict[str, float]:
@@ -187,12 +193,12 @@ def _kept(groups: dict[Group, list[RunRecord]], rows: list[dict[str, Any]], ref:
 
 
 def _dimensions(tasks: list[str]) -> dict[str, dict[str, int]]:
-    """Each task's observation and action sizes, from dm-control (thesis Table 4.1)."""
-    from fgsf.rl.envs import DMCEnv
+    """Each task's observation and action sizes, from its environment (thesis Table 4.1)."""
+    from fgsf.rl.envs import make_env
 
     out = {}
     for task in tasks:
-        env = DMCEnv(task, 0)
+        env = make_env(task, 0)
         out[task] = {"obs_dim": env.obs_dim, "act_dim": env.act_dim}
     return out
 
@@ -287,7 +293,7 @@ def _group_row(g: Group, runs: list[RunRecord]) -> dict[str, Any]:
         "seeds": sorted(r.config.seed for r in runs),
         "steps": int(max(r.config.steps for r in runs)),
         "final_return": _stats([final_return(r) for r in runs]),
-        "final_return_normalised": _stats([final_return(r) / MAX_RETURN for r in runs]),
+        "final_return_normalised": _stats([final_return(r) / _max_return(g.task) for r in runs]),
         "final_return_interval": seed_interval([final_return(r) for r in runs]),
         "curve_area_interval": seed_interval([curve_area(r) for r in runs]),
         "steps_to_90": _stats([steps_to_fraction(r) for r in runs]),
@@ -701,7 +707,12 @@ def _final_return(report: dict[str, Any], lead: _Lead) -> list[str]:
         "",
         "Last evaluation of each run (mean return over its evaluation episodes); mean ± sample "
         "std over seeds, (min–max); and the same as a fraction of the task's maximum return "
-        "of 1000 (Fig. 5.1). Bold: the best mean on the task.",
+        "of 1000 (Fig. 5.1). Bold: the best mean on the task."
+        + (
+            " A Gymnasium task has no maximum (–)."
+            if any(r["task"].startswith(GYM_PREFIX) for r in rows)
+            else ""
+        ),
         "",
     ]
     return out + _table(

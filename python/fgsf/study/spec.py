@@ -42,6 +42,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from fgsf.rl import layout
 from fgsf.rl import methods as registry
 from fgsf.rl.config import TrainConfig, field_names
 
@@ -222,7 +223,7 @@ class StudyRun:
     @property
     def name(self) -> str:
         c = self.config
-        return f"{self.variant}/{c.task}/{c.method}/seed{c.seed}"
+        return f"{self.variant}/{layout.task_folder(c.task)}/{c.method}/seed{c.seed}"
 
     @property
     def dir(self) -> Path:
