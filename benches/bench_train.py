@@ -7,7 +7,7 @@ from the same seed with the same networks, batch and learning start:
 - ``sac-nodiag``: the same with diagnostics off (one log row at the end), for their overhead;
 - ``fgsf``: FGSF (λ = 5e-7, every 10 updates, both networks), for its overhead over ``sac``;
 - ``fgsf-kfac``: the same with the Kronecker-factored Fisher (roots every 10 scrubs);
-- ``sb3``: Stable-Baselines3's SAC on the same dm-control task through a gymnasium wrapper.
+- ``sb3``: Stable-Baselines3's SAC on the same task through a gymnasium wrapper.
 
 Contenders alternate round by round; each figure is the median over rounds.
 

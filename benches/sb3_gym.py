@@ -1,11 +1,12 @@
-"""A dm-control task as a gymnasium environment, and Stable-Baselines3's SAC set up as fgsf's
-(for the benchmarks that compare the two; needs ``pip install ".[bench]"``)."""
+"""A task as fgsf sees it (a dm-control task, or a ``gym:`` one with its actions in [-1, 1]) as a
+gymnasium environment, and Stable-Baselines3's SAC set up as fgsf's (for the benchmarks that
+compare the two; needs ``pip install ".[bench]"``)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from fgsf.rl.envs import DMCEnv
+from fgsf.rl.envs import make_env
 
 
 def make_sb3_sac(task: str, seed: int, learning_starts: int):  # type: ignore[no-untyped-def]
@@ -20,7 +21,7 @@ def make_sb3_sac(task: str, seed: int, learning_starts: int):  # type: ignore[no
 
     class DMCGym(gym.Env):
         def __init__(self) -> None:
-            self.env = DMCEnv(task, seed)
+            self.env = make_env(task, seed)
             self.observation_space = gym.spaces.Box(
                 -np.inf, np.inf, (self.env.obs_dim,), np.float32
             )

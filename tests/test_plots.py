@@ -18,24 +18,12 @@ import numpy as np
 import pytest
 
 from fgsf.rl.config import TrainConfig
-from fgsf.study.plots import (
-    FIGURES,
-    MARKER_LABELS,
-    MAX_ARMS,
-    PLASTICITY,
-    RESET,
-    _aggregate,
-    _area,
-    _by_arm_figure,
-    _by_arm_plot,
-    _curve_plot,
-    _dose_plot,
-    _line_of,
-    _markers,
-    _panel_groups,
-    _phase_plot,
-    _plasticity_plot,
-)
+from fgsf.study.plots import FIGURES, MAX_ARMS
+from fgsf.study.plots.by_arm import _by_arm_figure, _by_arm_plot, _panel_groups
+from fgsf.study.plots.diagnostics import PLASTICITY, _phase_plot, _plasticity_plot
+from fgsf.study.plots.dose import _area, _dose_plot, _line_of
+from fgsf.study.plots.drawing import _curve_plot, _markers
+from fgsf.study.plots.panels import MARKER_LABELS, RESET, _aggregate
 from fgsf.study.results import Group, RunRecord
 
 matplotlib.use("Agg")
