@@ -254,3 +254,28 @@ def test_reinit_layer_renews_one_layer_its_adam_moments_and_its_target() -> None
     twin = [m for m in critic.target.modules() if isinstance(m, torch.nn.Linear)][-1]
     assert torch.equal(twin.weight, last.weight) and torch.equal(twin.bias, last.bias)
     assert last.weight.data_ptr() >= critic.flat.params.data_ptr()  # still a view of the buffer
+
+
+def test_which_arm_a_run_is_a_control_of_is_its_methods_record_to_say(monkeypatch) -> None:
+    """The matched Gaussian is read against the method it matches, at its settings and with
+    the options that method shares; a fisher-sp selecting otherwise against its own Fisher
+    selection; a plugin's ``control_of`` is read the same way, and no other run is a control."""
+    from fgsf.study.controls import control_target
+
+    matched = TrainConfig(method="gaussian", noise_match="fgsf", lam=5e-3, scrub_every=3)
+    method, settings, options = control_target(matched)
+    assert (method, settings["task"]) == ("fgsf", matched.task)
+    assert options["lam"] == 5e-3 and options["scrub_every"] == 3 and "noise_match" not in options
+    shuffled = TrainConfig(method="fisher-sp", sp_select="shuffled", sp_alpha=0.4)
+    target = control_target(shuffled)
+    assert target and target[0] == "fisher-sp"
+    assert target[2]["sp_select"] == "fisher" and target[2]["sp_alpha"] == 0.4
+    assert control_target(TrainConfig(method="fgsf")) is None
+    assert control_target(TrainConfig(method="gaussian")) is None
+    importlib.import_module("plugins.toy_method")
+    toy = methods.get("shrink")
+    registry = methods.registry._REGISTRY
+    monkeypatch.setitem(
+        registry, "shrink", dataclasses.replace(toy, control_of=lambda o: ("sac", {}))
+    )
+    assert control_target(TrainConfig(method="shrink"))[0] == "sac"

@@ -1,4 +1,5 @@
-"""Which arm of a study is a control of which: the Gaussian whose noise is matched to a
+"""Which arm of a study is a control of which, as each method's record says
+(:attr:`~fgsf.rl.methods.Method.control_of`): the Gaussian whose noise is matched to a
 method's is read against that method at the same settings, a fisher-sp that selects other
 than by the Fisher (shuffled, inverse) against fisher-sp's own selection. The report tests
 each control against its arm, and the figures draw them side by side."""
@@ -33,17 +34,19 @@ def default_options(method: str) -> dict[str, Any]:
 
 def control_target(cfg: Any) -> tuple[str, dict[str, Any], dict[str, Any]] | None:
     """(method, settings, options) of the arm that a run with configuration ``cfg`` is a
-    control of: the Gaussian with noise matched to method m is read against m at the same
-    settings; a fisher-sp that selects other than by the Fisher against fisher-sp's own
-    selection. None for any other run."""
+    control of, by its method's ``control_of``: the arm's method at the run's settings, with
+    the run's options that method has, but those ``control_of`` sets. None for any other run
+    (a composition of methods is no control)."""
+    from fgsf.rl import methods
+
+    record = methods.get(cfg.method) if cfg.method in methods.names() else None
     opts = dict(cfg.options)
-    match, select = opts.get("noise_match"), opts.get("sp_select")
-    if cfg.method == "gaussian" and match not in (None, "none"):
-        keys = default_options(str(match))
-        return str(match), top_level(cfg), {k: v for k, v in opts.items() if k in keys}
-    if select not in (None, "fisher"):
-        return cfg.method, top_level(cfg), {**opts, "sp_select": "fisher"}
-    return None
+    target = record.control_of(opts) if record and record.control_of else None
+    if target is None:
+        return None
+    method, changed = target
+    keys = default_options(method)
+    return method, top_level(cfg), {**{k: v for k, v in opts.items() if k in keys}, **changed}
 
 
 def is_control(control: Any, arm: Any, drop: Sequence[str] = ()) -> bool:

@@ -163,5 +163,8 @@ register(
         knobs={"sp_alpha": "α", "sp_perturb": "p"},
         line_names={"sp_select": lambda s: None if s in (None, "fisher") else str(s)},
         controls=("sp_select",),
+        control_of=lambda o: (
+            None if o["sp_select"] == "fisher" else ("fisher-sp", {"sp_select": "fisher"})
+        ),
     )
 )

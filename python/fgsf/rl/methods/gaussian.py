@@ -100,5 +100,6 @@ register(
             "noise_match": lambda m: None if m in (None, "none") else f"matched to {m}",
         },
         controls=("noise_match",),
+        control_of=lambda o: None if o["noise_match"] == "none" else (o["noise_match"], {}),
     )
 )

@@ -49,6 +49,10 @@ class Method:
     knobs: dict[str, str] = field(default_factory=dict)
     line_names: dict[str, Callable[[Any], str | None]] = field(default_factory=dict)
     controls: tuple[str, ...] = ()
+    # The arm a run of these options is a control of, for the report and the figures: its
+    # method and the options that differ from the control's own (the rest it shares, where
+    # that method has them); None for a run that is no control.
+    control_of: Callable[[dict[str, Any]], tuple[str, dict[str, Any]] | None] | None = None
 
 
 _REGISTRY: dict[str, Method] = {}
