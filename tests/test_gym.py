@@ -7,6 +7,10 @@ runs of their seeds; bad input is refused by name before anything is written."""
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import gymnasium
 import numpy as np
@@ -197,3 +201,32 @@ def test_an_ensembles_members_are_the_single_runs_of_their_seeds_on_a_gym_task(t
     Trainer(members).run()
     for a, b in zip(alone, members, strict=True):
         assert_same_metrics(a.run_dir(), b.run_dir())
+
+
+@pytest.mark.slow
+def test_a_study_of_a_namespaced_gym_task_runs_reports_and_plots(tmp_path):
+    """A Gymnasium id with a namespace and module (``test_gym:fgsftest/Dict-v0``) through
+    ``fgsf study``, ``report`` and ``plot``: its runs in one folder each, its return not
+    normalised (no maximum), its plasticity figure named by the folder."""
+    spec = tmp_path / "gym.toml"
+    spec.write_text(
+        'name = "gym"\nmethods = ["sac", "fgsf"]\ntasks = ["gym:test_gym:fgsftest/Dict-v0"]\n'
+        "seeds = 1\nsteps = 600\n[overrides]\nlearning_starts = 300\neval_every = 300\n"
+        "eval_episodes = 1\nlog_every = 150\ncheckpoint_every = 300\nhidden = [16, 16]\n"
+        "batch_size = 16\nprobe_size = 32\ntensorboard = false\n"
+    )
+    out = tmp_path / "out"
+    tests = str(Path(__file__).parent)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([tests, os.environ.get("PYTHONPATH", "")])}
+    for args in (["study", str(spec), "--out", str(out), "--no-progress"], ["report", str(out)],
+                 ["plot", str(out)]):  # fmt: skip
+        done = subprocess.run(
+            [sys.executable, "-m", "fgsf.cli", *args], capture_output=True, text=True, env=env
+        )
+        assert done.returncode == 0, done.stderr
+    folder = out / "runs" / "default" / "gym:test_gym:fgsftest+Dict-v0"
+    assert sorted(p.name for p in folder.iterdir()) == ["fgsf", "sac"]
+    report = (out / "report.md").read_text()
+    assert "A Gymnasium task has no maximum" in report
+    assert "| gym:test_gym:fgsftest/Dict-v0 | sac | 1 |" in report
+    assert (out / "figures" / "plasticity_gym:test_gym:fgsftest+Dict-v0.png").exists()
