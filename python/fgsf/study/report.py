@@ -946,7 +946,12 @@ def _tasks(report: dict[str, Any], lead: _Lead) -> list[str]:
     out = [
         "## Tasks",
         "",
-        "Observation and action dimensions (thesis Table 4.1), from dm-control.",
+        "Observation and action dimensions (thesis Table 4.1), from "
+        + (
+            "their environments."
+            if any(t.startswith(GYM_PREFIX) for t in report["dimensions"])
+            else "dm-control."
+        ),
         "",
     ]
     return out + _table(
