@@ -12,9 +12,11 @@ import hashlib
 import os
 import typing
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
+
+from fgsf.rl.step import EnvError, Step
 
 if typing.TYPE_CHECKING:
     from fgsf.rl.gym_env import GymEnv
@@ -36,23 +38,12 @@ __all__ = [
 ]
 
 
-class EnvError(ValueError):
-    """The environment returned what training cannot take (a non-finite observation)."""
-
-
 @functools.lru_cache(maxsize=1)
 def task_names() -> tuple[str, ...]:
     """Every suite task, as ``domain-task`` (e.g. ``cheetah-run``, ``swimmer-swimmer6``)."""
     from dm_control import suite
 
     return tuple(f"{domain}-{task}" for domain, task in suite.ALL_TASKS)
-
-
-class Step(NamedTuple):
-    obs: np.ndarray
-    reward: float
-    terminated: bool  # the task ended: no bootstrapping (never in the suite's own tasks)
-    truncated: bool  # the time limit ended the episode: bootstrap as usual
 
 
 class DMCEnv:

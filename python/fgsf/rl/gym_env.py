@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from fgsf.rl.envs import EnvError, Step
+from fgsf.rl.step import EnvError, Step
 
 __all__ = ["PREFIX", "GymEnv", "GymRandom", "check_task", "parse_kwargs"]
 
